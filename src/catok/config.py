@@ -1,0 +1,194 @@
+"""Typed, frozen configs: the architecture of a tokenizer apart from the settings of a training run.
+
+Axes used throughout the package: B batch, H horizon (timesteps per chunk), D action dims,
+K tokens per chunk, W model width, D' codebook dim (``code_dim``), C codebook size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Dual-stream (MMDiT-style) action encoder.
+
+    The 2D CNN runs over the full [H, D] grid; its output is then cut into patches of
+    ``patch_time`` timesteps x ``patch_dims`` action dims (``None`` = all dims) to form the action
+    stream. ``patch_time=1, patch_dims=1`` is the paper's full-grid stream (H*D tokens);
+    ``patch_dims=None`` gives one token per timestep (H tokens), the CPU presets' choice.
+    """
+
+    depth: int = 2
+    num_heads: int = 4
+    mlp_ratio: float = 4.0
+    cnn_channels: int = 32
+    cnn_layers: int = 2
+    patch_time: int = 1
+    patch_dims: int | None = None
+
+
+@dataclass(frozen=True)
+class QuantizerConfig:
+    """Factorized-code VQ bottleneck (ViT-VQGAN style) with an EMA codebook.
+
+    ``dead_code_threshold`` is in units of EMA assignment count (the EMA of how many vectors of one
+    batch were assigned to the code); codes below it are re-initialised from random encoder outputs
+    of the current batch, and their EMA count is reset to ``dead_code_reset_count`` (a grace period:
+    with the defaults, a restarted code that is never assigned is restarted again after ~15 steps).
+    """
+
+    codebook_size: int = 4096
+    code_dim: int = 16
+    ema_decay: float = 0.99
+    eps: float = 1e-5
+    dead_code_threshold: float = 0.03
+    dead_code_reset_count: float = 0.035
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """MMDiT flow-matching velocity network with adaLN timestep conditioning."""
+
+    depth: int = 2
+    num_heads: int = 4
+    mlp_ratio: float = 4.0
+    # Conditional annealing: at flow time t the first floor(t*K) token embeddings are zeros.
+    # False gives ablation B of the paper's Table 3.
+    conditional_annealing: bool = True
+    # Seam for the VQ-VAE ablations C/D (the baselines issue): probability of random token masking
+    # during training when conditional annealing is off.
+    random_token_mask_prob: float = 0.0
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """L = L_FM + alpha * L_smooth + beta * L_VQ (paper Eq. 5), with the flow-time distribution.
+
+    ``L_VQ`` is the commitment term averaged over tokens and code dims (the paper's sum over K
+    tokens divided by the constant K*D', which ``beta`` absorbs).
+    ``t_zero_fraction``: fraction of each batch trained at exactly t=0 (all tokens active), the
+    point used by single-step decoding; 0 gives pure U[0, 1] flow times as in rectified flow.
+    """
+
+    alpha: float = 0.5
+    beta: float = 0.25
+    t_zero_fraction: float = 0.0
+
+
+@dataclass(frozen=True)
+class CATokConfig:
+    """Architecture of one CATok tokenizer. Derived values are properties."""
+
+    horizon: int = 20
+    action_dim: int = 7
+    num_tokens: int = 16
+    width: int = 128
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    # Decoding: x_0 used by the deterministic ODE solve. "zeros" (the mean of the training noise).
+    decode_x0: Literal["zeros"] = "zeros"
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "action_dim", "num_tokens", "width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"CATokConfig.{name} must be a positive int, got {value!r}")
+        if self.quantizer.code_dim >= self.width:
+            raise ValueError(
+                f"factorized codes need code_dim < width, got code_dim={self.quantizer.code_dim}, "
+                f"width={self.width}"
+            )
+        for name, heads in (("encoder", self.encoder.num_heads), ("decoder", self.decoder.num_heads)):
+            if self.width % heads:
+                raise ValueError(f"width {self.width} is not divisible by {name}.num_heads={heads}")
+        if self.horizon % self.encoder.patch_time:
+            raise ValueError(
+                f"horizon {self.horizon} is not divisible by encoder.patch_time={self.encoder.patch_time}"
+            )
+        if self.action_dim % self.patch_dims:
+            raise ValueError(
+                f"action_dim {self.action_dim} is not divisible by encoder.patch_dims={self.patch_dims}"
+            )
+
+    @property
+    def patch_dims(self) -> int:
+        return self.encoder.patch_dims or self.action_dim
+
+    @property
+    def num_action_patches(self) -> int:
+        return (self.horizon // self.encoder.patch_time) * (self.action_dim // self.patch_dims)
+
+    @property
+    def vocab_size(self) -> int:
+        return self.quantizer.codebook_size
+
+    def replace(self, **changes: Any) -> CATokConfig:
+        """A copy with top-level fields changed (nested configs are replaced whole)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model_type": "catok", **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CATokConfig:
+        data = dict(data)
+        model_type = data.pop("model_type", "catok")
+        if model_type != "catok":
+            raise ValueError(f"config.json has model_type={model_type!r}, expected 'catok'")
+        nested = {"encoder": EncoderConfig, "quantizer": QuantizerConfig, "decoder": DecoderConfig,
+                  "loss": LossConfig}
+        kwargs: dict[str, Any] = {}
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"config.json has unknown fields {sorted(unknown)}; known: {sorted(known)}")
+        for key, value in data.items():
+            if key in nested:
+                sub = nested[key]
+                sub_known = {f.name for f in dataclasses.fields(sub)}
+                bad = set(value) - sub_known
+                if bad:
+                    raise ValueError(f"config.json field {key!r} has unknown keys {sorted(bad)}")
+                kwargs[key] = sub(**value)
+            else:
+                kwargs[key] = value
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (not part of the saved architecture)."""
+
+    steps: int = 6000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-2
+    warmup_steps: int = 200
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 1.0
+    betas: tuple[float, float] = (0.9, 0.99)
+    stride: int = 1
+    val_fraction: float = 0.1
+    eval_every: int = 1000
+    save_every: int = 1000
+    log_every: int = 50
+    eval_max_chunks: int = 2048
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps <= 0:
+            raise ValueError(f"steps must be positive, got {self.steps}")
+        if self.batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.stride <= 0:
+            raise ValueError(f"stride must be positive, got {self.stride}")
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,482 @@
+"""Meta-World expert-demonstration generator.
+
+Rolls out Meta-World's scripted expert policies (``metaworld.policies.ENV_POLICY_MAP``) on the v3
+benchmark tasks and stores the successful episodes in catok's own ``.npz`` format (version 1):
+
+* ``actions``: float32 ``(N, 4)``, all kept episodes concatenated (task order, then episode order);
+* ``observations``: float32 ``(N, 39)``, the observation on which each action was taken;
+* ``episode_ends``: int64 ``(E,)``, exclusive cumulative end index of each episode (like the
+  ``meta/episode_ends`` array of zarr replay buffers), strictly increasing, last entry ``== N``;
+* ``task_names``: unicode ``(E,)``, the task of each episode (e.g. ``"reach-v3"``);
+* ``instructions``: unicode ``(E,)``, the English instruction (:data:`TASK_DESCRIPTIONS`) of each episode;
+* ``format_version``: int64 scalar array, ``1``.
+
+Episodes never terminate on success in Meta-World (``terminated`` stays ``False``, episodes are
+truncated at ``env.max_path_length == 500``), so an episode is stopped at the first step whose
+``info["success"]`` is true (that step is kept); episodes that do not succeed within
+``max_path_length`` steps are discarded.
+
+Generation is fully deterministic: every task draws its Meta-World benchmark seed, the order in which
+its 50 task variants are visited and its action noise from ``np.random.SeedSequence([seed, k])``
+where ``k`` is the task's index in :data:`MT50_TASKS`. The data of a task therefore depends only on
+``seed`` and the task itself, not on the other requested tasks nor on the number of workers.
+
+``metaworld`` is an optional dependency (``pip install 'catok[metaworld]'``) imported lazily.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import difflib
+import logging
+import multiprocessing
+import os
+import tempfile
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+"""Version of catok's demonstration ``.npz`` format written by :func:`generate_metaworld`."""
+
+ACTION_DIM = 4
+OBS_DIM = 39
+
+BUNDLED_MT10 = Path(__file__).resolve().parent / "bundled" / "metaworld-mt10.npz"
+"""Path of the bundled MT10 dataset (20 successful episodes per task, seed 0, no noise)."""
+
+# Verified against metaworld==3.1.1: ``metaworld.MT10().train_classes`` (same order).
+MT10_TASKS: tuple[str, ...] = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+# Verified against metaworld==3.1.1: ``metaworld.MT50().train_classes`` (same order), which also
+# equals the key set of ``metaworld.policies.ENV_POLICY_MAP``.
+MT50_TASKS: tuple[str, ...] = (
+    "assembly-v3",
+    "basketball-v3",
+    "bin-picking-v3",
+    "box-close-v3",
+    "button-press-topdown-v3",
+    "button-press-topdown-wall-v3",
+    "button-press-v3",
+    "button-press-wall-v3",
+    "coffee-button-v3",
+    "coffee-pull-v3",
+    "coffee-push-v3",
+    "dial-turn-v3",
+    "disassemble-v3",
+    "door-close-v3",
+    "door-lock-v3",
+    "door-open-v3",
+    "door-unlock-v3",
+    "hand-insert-v3",
+    "drawer-close-v3",
+    "drawer-open-v3",
+    "faucet-open-v3",
+    "faucet-close-v3",
+    "hammer-v3",
+    "handle-press-side-v3",
+    "handle-press-v3",
+    "handle-pull-side-v3",
+    "handle-pull-v3",
+    "lever-pull-v3",
+    "pick-place-wall-v3",
+    "pick-out-of-hole-v3",
+    "pick-place-v3",
+    "plate-slide-v3",
+    "plate-slide-side-v3",
+    "plate-slide-back-v3",
+    "plate-slide-back-side-v3",
+    "peg-insert-side-v3",
+    "peg-unplug-side-v3",
+    "soccer-v3",
+    "stick-push-v3",
+    "stick-pull-v3",
+    "push-v3",
+    "push-wall-v3",
+    "push-back-v3",
+    "reach-v3",
+    "reach-wall-v3",
+    "shelf-place-v3",
+    "sweep-into-v3",
+    "sweep-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+TASK_DESCRIPTIONS: dict[str, str] = {
+    "assembly-v3": "pick up the nut and place it onto the peg",
+    "basketball-v3": "dunk the basketball into the basket",
+    "bin-picking-v3": "pick the puck from one bin and place it into the other bin",
+    "box-close-v3": "grasp the lid and close the box with it",
+    "button-press-topdown-v3": "press the button from the top",
+    "button-press-topdown-wall-v3": "bypass the wall and press the button from the top",
+    "button-press-v3": "press the button",
+    "button-press-wall-v3": "bypass the wall and press the button",
+    "coffee-button-v3": "push the button on the coffee machine",
+    "coffee-pull-v3": "pull the mug away from the coffee machine",
+    "coffee-push-v3": "push the mug under the coffee machine",
+    "dial-turn-v3": "rotate the dial 180 degrees",
+    "disassemble-v3": "pick the nut off the peg",
+    "door-close-v3": "close the door",
+    "door-lock-v3": "lock the door by rotating the lock clockwise",
+    "door-open-v3": "open the door",
+    "door-unlock-v3": "unlock the door by rotating the lock counter-clockwise",
+    "hand-insert-v3": "insert the gripper into the hole",
+    "drawer-close-v3": "push the drawer closed",
+    "drawer-open-v3": "pull the drawer open",
+    "faucet-open-v3": "rotate the faucet counter-clockwise to open it",
+    "faucet-close-v3": "rotate the faucet clockwise to close it",
+    "hammer-v3": "hammer the nail into the wall",
+    "handle-press-side-v3": "press the handle down sideways",
+    "handle-press-v3": "press the handle down",
+    "handle-pull-side-v3": "pull the handle up sideways",
+    "handle-pull-v3": "pull the handle up",
+    "lever-pull-v3": "pull the lever up",
+    "pick-place-wall-v3": "pick up the puck, bypass the wall and place it at the goal",
+    "pick-out-of-hole-v3": "pick the puck up out of the hole",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+    "plate-slide-v3": "slide the plate into the cabinet",
+    "plate-slide-side-v3": "slide the plate sideways into the cabinet",
+    "plate-slide-back-v3": "slide the plate back out of the cabinet",
+    "plate-slide-back-side-v3": "slide the plate sideways out of the cabinet",
+    "peg-insert-side-v3": "insert the peg sideways into the hole",
+    "peg-unplug-side-v3": "unplug the peg sideways",
+    "soccer-v3": "kick the soccer ball into the goal",
+    "stick-push-v3": "grasp the stick and push the box with it",
+    "stick-pull-v3": "grasp the stick and pull the box with it",
+    "push-v3": "push the puck to the goal",
+    "push-wall-v3": "bypass the wall and push the puck to the goal",
+    "push-back-v3": "push the puck back to the goal",
+    "reach-v3": "reach the goal position",
+    "reach-wall-v3": "bypass the wall and reach the goal position",
+    "shelf-place-v3": "pick up the puck and place it onto the shelf",
+    "sweep-into-v3": "sweep the puck into the hole",
+    "sweep-v3": "sweep the puck off the table",
+    "window-open-v3": "slide the window open",
+    "window-close-v3": "slide the window closed",
+}
+
+_SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "mt50": MT50_TASKS}
+_VERSION_SUFFIX = "-v3"
+
+
+def _import_metaworld() -> ModuleType:
+    """Import ``metaworld`` lazily.
+
+    Returns:
+        The ``metaworld`` module.
+
+    Raises:
+        ImportError: If Meta-World is not installed.
+    """
+    try:
+        import metaworld
+        import metaworld.policies  # noqa: F401  (make ``metaworld.policies`` available)
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "Meta-World is required to generate demonstrations: pip install 'catok[metaworld]'"
+        ) from exc
+    return metaworld
+
+
+def resolve_tasks(spec: str | Sequence[str]) -> list[str]:
+    """Resolve a task specification into a list of Meta-World v3 task names.
+
+    Args:
+        spec: ``"mt10"``, ``"mt50"``, a comma-separated string of task names, or a sequence of
+            such strings. Names may be given with or without the ``"-v3"`` suffix
+            (``"reach"`` -> ``"reach-v3"``); matching is case-insensitive. Duplicates are dropped
+            (first occurrence wins).
+
+    Returns:
+        The task names, in the given order (suite order for ``"mt10"`` / ``"mt50"``).
+
+    Raises:
+        ValueError: If the specification is empty or names an unknown task; the message names the
+            bad entry and suggests the nearest valid task name.
+    """
+    items = spec.split(",") if isinstance(spec, str) else [part for s in spec for part in str(s).split(",")]
+    resolved: list[str] = []
+    for raw in items:
+        name = raw.strip().lower()
+        if not name:
+            continue
+        if name in _SUITES:
+            candidates: Sequence[str] = _SUITES[name]
+        else:
+            full = name if name.endswith(_VERSION_SUFFIX) else name + _VERSION_SUFFIX
+            if full not in TASK_DESCRIPTIONS:
+                matches = difflib.get_close_matches(full, MT50_TASKS, n=1, cutoff=0.0)
+                hint = f"; did you mean {matches[0]!r}?" if matches else ""
+                raise ValueError(
+                    f"unknown Meta-World task {raw.strip()!r}{hint} "
+                    "(valid: 'mt10', 'mt50' or any v3 task name of MT50)"
+                )
+            candidates = (full,)
+        resolved.extend(t for t in candidates if t not in resolved)
+    if not resolved:
+        raise ValueError(f"empty Meta-World task specification: {spec!r}")
+    return resolved
+
+
+def _task_seed_sequence(task: str, seed: int) -> np.random.SeedSequence:
+    """Per-task seed sequence, independent of the other requested tasks."""
+    return np.random.SeedSequence([seed, MT50_TASKS.index(task)])
+
+
+def _generate_task(
+    task: str,
+    episodes_per_task: int,
+    seed: int,
+    noise_std: float,
+    max_attempts_factor: int,
+    show_progress: bool = False,
+) -> dict[str, Any]:
+    """Collect successful expert episodes for a single task.
+
+    Module-level so that it can be pickled and run in a worker process.
+
+    Args:
+        task: Meta-World v3 task name.
+        episodes_per_task: Number of successful episodes to keep.
+        seed: Global seed.
+        noise_std: Std of the Gaussian noise added to the executed actions.
+        max_attempts_factor: At most ``max_attempts_factor * episodes_per_task`` attempts.
+        show_progress: Show a tqdm bar over kept episodes.
+
+    Returns:
+        A dict with ``observations`` / ``actions`` (lists of per-episode float32 arrays),
+        ``attempts`` and ``successes``.
+    """
+    metaworld = _import_metaworld()
+    from metaworld.policies import ENV_POLICY_MAP
+
+    ss = _task_seed_sequence(task, seed)
+    benchmark_ss, rng_ss = ss.spawn(2)
+    benchmark_seed = int(benchmark_ss.generate_state(1)[0])
+    rng = np.random.default_rng(rng_ss)
+
+    mt1 = metaworld.MT1(task, seed=benchmark_seed)
+    env = mt1.train_classes[task]()
+    variants = list(mt1.train_tasks)
+    order = rng.permutation(len(variants))
+    policy = ENV_POLICY_MAP[task]()
+    max_len = int(env.max_path_length)
+
+    max_attempts = max_attempts_factor * episodes_per_task
+    ep_obs: list[np.ndarray] = []
+    ep_act: list[np.ndarray] = []
+    attempts = 0
+    bar = None
+    if show_progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes_per_task, desc=task, unit="ep", leave=False)
+    try:
+        with warnings.catch_warnings():
+            # The scripted policies warn about their proportional gains on every call.
+            warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+            while len(ep_act) < episodes_per_task and attempts < max_attempts:
+                env.set_task(variants[int(order[attempts % len(variants)])])
+                attempts += 1
+                obs, _ = env.reset()
+                observations = np.empty((max_len, OBS_DIM), dtype=np.float32)
+                actions = np.empty((max_len, ACTION_DIM), dtype=np.float32)
+                success = False
+                length = 0
+                for t in range(max_len):
+                    action = np.clip(np.asarray(policy.get_action(obs), dtype=np.float64), -1.0, 1.0)
+                    if noise_std > 0.0:
+                        action = np.clip(action + rng.normal(0.0, noise_std, size=ACTION_DIM), -1.0, 1.0)
+                    observations[t] = obs
+                    actions[t] = action
+                    length = t + 1
+                    obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+                    if float(info.get("success", 0.0)) > 0.0:
+                        success = True
+                        break
+                    if terminated or truncated:
+                        break
+                if success:
+                    ep_obs.append(observations[:length].copy())
+                    ep_act.append(actions[:length].copy())
+                    if bar is not None:
+                        bar.update(1)
+                if bar is not None:
+                    bar.set_postfix(attempts=attempts)
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close()
+    return {"observations": ep_obs, "actions": ep_act, "attempts": attempts, "successes": len(ep_act)}
+
+
+def generate_metaworld(
+    tasks: str | Sequence[str],
+    episodes_per_task: int,
+    seed: int = 0,
+    noise_std: float = 0.0,
+    workers: int = 1,
+    max_attempts_factor: int = 3,
+    progress: bool = True,
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Generate successful scripted-expert demonstrations on Meta-World v3 tasks.
+
+    For each task the scripted policy is rolled out on the task's 50 training variants (visited in
+    a seed-dependent permuted order, cycling) and only successful episodes are kept, until
+    ``episodes_per_task`` successes were kept or ``max_attempts_factor * episodes_per_task``
+    attempts were made (a warning is logged if fewer successes were collected).
+
+    Args:
+        tasks: Task specification, see :func:`resolve_tasks` (``"mt10"``, ``"reach,push"``, ...).
+        episodes_per_task: Number of successful episodes to keep per task (>= 1).
+        seed: Non-negative seed; same arguments give identical arrays, whatever ``workers``.
+        noise_std: Std of Gaussian noise added to the expert action before execution (the noisy,
+            clipped action is the one stored). ``0`` disables noise.
+        workers: Number of worker processes; ``> 1`` runs whole tasks in parallel in a
+            :class:`concurrent.futures.ProcessPoolExecutor` (spawn context).
+        max_attempts_factor: Attempt budget per task, as a multiple of ``episodes_per_task``.
+        progress: Show a tqdm progress bar (over episodes, or over tasks when parallel).
+
+    Returns:
+        ``(arrays, summary)``: ``arrays`` in catok's ``.npz`` format version 1 (see the module
+        docstring) and ``summary`` with, per task, ``{"attempts", "successes", "success_rate",
+        "mean_length"}`` plus ``"total_episodes"`` and ``"total_steps"``.
+
+    Raises:
+        ValueError: On invalid arguments or unknown task names.
+        ImportError: If Meta-World is not installed.
+    """
+    task_list = resolve_tasks(tasks)
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if seed < 0:
+        raise ValueError(f"seed must be non-negative, got {seed}")
+    if noise_std < 0:
+        raise ValueError(f"noise_std must be non-negative, got {noise_std}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if max_attempts_factor < 1:
+        raise ValueError(f"max_attempts_factor must be >= 1, got {max_attempts_factor}")
+    _import_metaworld()  # fail early, in the parent process, with a clear message
+
+    n_workers = min(workers, len(task_list))
+    logger.info(
+        "generating %d successful episodes for each of %d Meta-World task(s) (seed=%d, noise_std=%g, "
+        "workers=%d)",
+        episodes_per_task,
+        len(task_list),
+        seed,
+        noise_std,
+        n_workers,
+    )
+    args = (episodes_per_task, seed, float(noise_std), max_attempts_factor)
+    results: list[dict[str, Any]] = []
+    if n_workers <= 1:
+        for task in task_list:
+            results.append(_generate_task(task, *args, show_progress=progress))
+    else:
+        ctx = multiprocessing.get_context("spawn")  # MuJoCo / torch are not fork-safe
+        with concurrent.futures.ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_generate_task, task, *args) for task in task_list]
+            bar = None
+            if progress:
+                from tqdm.auto import tqdm
+
+                bar = tqdm(total=len(futures), desc="metaworld tasks", unit="task")
+            try:
+                for fut in concurrent.futures.as_completed(futures):
+                    fut.result()  # re-raise worker errors early
+                    if bar is not None:
+                        bar.update(1)
+            finally:
+                if bar is not None:
+                    bar.close()
+            results = [fut.result() for fut in futures]
+
+    summary: dict[str, Any] = {}
+    all_obs: list[np.ndarray] = []
+    all_act: list[np.ndarray] = []
+    names: list[str] = []
+    for task, res in zip(task_list, results, strict=True):
+        lengths = [len(a) for a in res["actions"]]
+        summary[task] = {
+            "attempts": int(res["attempts"]),
+            "successes": int(res["successes"]),
+            "success_rate": float(res["successes"] / res["attempts"]) if res["attempts"] else 0.0,
+            "mean_length": float(np.mean(lengths)) if lengths else 0.0,
+        }
+        if res["successes"] < episodes_per_task:
+            logger.warning(
+                "%s: only %d/%d successful episodes after %d attempts",
+                task,
+                res["successes"],
+                episodes_per_task,
+                res["attempts"],
+            )
+        all_obs.extend(res["observations"])
+        all_act.extend(res["actions"])
+        names.extend([task] * res["successes"])
+
+    lengths = np.array([len(a) for a in all_act], dtype=np.int64)
+    arrays: dict[str, np.ndarray] = {
+        "actions": (np.concatenate(all_act) if all_act else np.zeros((0, ACTION_DIM))).astype(np.float32),
+        "observations": (np.concatenate(all_obs) if all_obs else np.zeros((0, OBS_DIM))).astype(np.float32),
+        "episode_ends": np.cumsum(lengths, dtype=np.int64),
+        "task_names": np.array(names, dtype=np.str_),
+        "instructions": np.array([TASK_DESCRIPTIONS[t] for t in names], dtype=np.str_),
+        "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+    }
+    summary["total_episodes"] = int(len(lengths))
+    summary["total_steps"] = int(lengths.sum())
+    logger.info("kept %d episodes, %d steps", summary["total_episodes"], summary["total_steps"])
+    return arrays, summary
+
+
+def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) -> Path:
+    """Write ``arrays`` with :func:`numpy.savez_compressed`, atomically.
+
+    The data is written to a temporary file in the destination directory and then moved into place
+    with :func:`os.replace`, so readers never see a partially written file. Parent directories are
+    created as needed. The file is written at exactly ``path`` (no ``.npz`` suffix is appended).
+
+    Args:
+        path: Destination file.
+        arrays: Mapping from array name to array.
+
+    Returns:
+        The destination path.
+    """
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **{k: np.asarray(v) for k, v in arrays.items()})
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp_name, 0o644)  # mkstemp creates 0600 files
+        os.replace(tmp_name, dest)
+    except BaseException:
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+        raise
+    logger.info("wrote %s (%d bytes)", dest, dest.stat().st_size)
+    return dest

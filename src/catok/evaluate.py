@@ -1,0 +1,81 @@
+"""Evaluate a CATok tokenizer on held-out chunks: fidelity, compression, codebook, throughput."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from . import metrics
+from .tokenizer import CATokTokenizer
+
+
+def evaluate_tokenizer(
+    tok: CATokTokenizer,
+    chunks: np.ndarray,
+    sigmas: Sequence[float] = metrics.SIGMAS,
+    decode_steps: Sequence[int] = (1, 10),
+    measure_speed: bool = True,
+) -> dict:
+    """chunks: raw (N, H, D). Returns a JSON-ready dict (``steps{n}`` blocks per decode setting)."""
+    x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
+    gt_norm = x.numpy()
+    ids = tok.encode_normalized(x)
+    report: dict = {
+        "num_chunks": int(len(chunks)), "horizon": tok.horizon, "action_dim": tok.action_dim,
+        "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
+        "cr": metrics.compression_rate(tok.horizon, tok.action_dim, tok.num_tokens),
+        "codebook": metrics.codebook_stats(ids.numpy(), tok.vocab_size),
+    }
+    for steps in decode_steps:
+        pred_norm = tok.decode_normalized(ids, num_steps=steps)
+        block = metrics.reconstruction_metrics(pred_norm.numpy(), gt_norm, sigmas)
+        raw_diff = tok.normalizer.unnormalize(pred_norm).numpy() - np.asarray(chunks, np.float64)
+        block["mse_raw"] = float((raw_diff**2).mean())
+        block["mae_raw"] = float(np.abs(raw_diff).mean())
+        report[f"steps{steps}"] = block
+    first = report[f"steps{decode_steps[0]}"]
+    report.update(mse=first["mse"], mae=first["mae"], vrr=first["vrr"],
+                  vrr_x_cr=first["vrr"].get("0.02", float("nan")) * report["cr"])
+    if measure_speed:
+        report["throughput"] = measure_throughput(tok, gt_norm)
+    report["machine"] = metrics.machine_info()
+    return report
+
+
+def measure_throughput(tok: CATokTokenizer, x_norm: np.ndarray, batches: Sequence[int] = (1, 256)) -> dict:
+    """Chunks/s of encode and decode (1 and 10 flow steps) at each batch size, raw-unit API included."""
+    out: dict = {"threads": torch.get_num_threads()}
+    reps = int(np.ceil(max(batches) / len(x_norm)))
+    pool = np.concatenate([x_norm] * max(reps, 1))
+    raw = tok.normalizer.unnormalize(torch.as_tensor(pool)).numpy()
+    for b in batches:
+        chunk = raw[:b]
+        ids = tok.encode(chunk)
+        out[f"encode_batch{b}"] = metrics.throughput(lambda c=chunk: tok.encode(c), b)
+        for steps in (1, 10):
+            out[f"decode_batch{b}_steps{steps}"] = metrics.throughput(
+                lambda i=ids, s=steps: tok.decode(i, num_steps=s), b)
+    return out
+
+
+def format_report(report: dict) -> str:
+    """A human-readable table of an ``evaluate_tokenizer`` report."""
+    lines = [f"chunks: {report['num_chunks']}  H={report['horizon']} D={report['action_dim']} "
+             f"K={report['num_tokens']} |C|={report['vocab_size']}  CR={report['cr']:.2f}",
+             f"codebook: {report['codebook']['codes_used']} codes used, "
+             f"perplexity {report['codebook']['perplexity']:.1f}"]
+    sig = list(report["vrr"])
+    lines.append("decode   " + "  ".join(["MSE(norm)", "MAE(norm)", "MSE(raw)"] + [f"VRR@{s}" for s in sig]))
+    for key in [k for k in report if k.startswith("steps")]:
+        b = report[key]
+        vals = [f"{b['mse']:.5f}", f"{b['mae']:.5f}", f"{b['mse_raw']:.5f}"] + [f"{b['vrr'][s]:.3f}" for s in sig]
+        lines.append(f"{key:8s} " + "  ".join(f"{v:>9s}" for v in vals))
+    lines.append(f"VRR x CR (sigma=0.02, {next(k for k in report if k.startswith('steps'))}): "
+                 f"{report['vrr_x_cr']:.2f}")
+    if "throughput" in report:
+        t = report["throughput"]
+        lines.append(f"throughput (chunks/s, {t['threads']} threads): "
+                     + ", ".join(f"{k} {v:,.0f}" for k, v in t.items() if k != "threads"))
+    return "\n".join(lines)

@@ -1,0 +1,105 @@
+"""The MMDiT joint-attention block shared by the encoder and the decoder.
+
+Two explicit streams, x (actions) and c (queries / token embeddings): each has its own norms, QKV,
+output projection and MLP; one attention runs over the concatenation [x; c] and is split back by
+length. With ``conditioned=True`` both streams are modulated by a timestep embedding (adaLN-Zero,
+as in DiT/SD3); otherwise the block is a plain pre-norm transformer block per stream.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import nn
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """x (B, N, W), shift/scale (B, W)."""
+    return x * (1 + scale[:, None]) + shift[:, None]
+
+
+class Mlp(nn.Sequential):
+    def __init__(self, width: int, mlp_ratio: float) -> None:
+        hidden = int(width * mlp_ratio)
+        super().__init__(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+
+
+class StreamParams(nn.Module):
+    """Everything one stream owns inside a joint block."""
+
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float, conditioned: bool) -> None:
+        super().__init__()
+        affine = not conditioned
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=affine, eps=1e-6)
+        self.qkv = nn.Linear(width, 3 * width)
+        # RMS norm of queries and keys per head (SD3) keeps joint attention logits bounded.
+        self.q_norm = nn.RMSNorm(width // num_heads, eps=1e-6)
+        self.k_norm = nn.RMSNorm(width // num_heads, eps=1e-6)
+        self.proj = nn.Linear(width, width)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=affine, eps=1e-6)
+        self.mlp = Mlp(width, mlp_ratio)
+        self.modulation: nn.Linear | None = None
+        if conditioned:
+            self.modulation = nn.Linear(width, 6 * width)
+            nn.init.zeros_(self.modulation.weight)
+            nn.init.zeros_(self.modulation.bias)
+
+
+class JointBlock(nn.Module):
+    """MMDiT block: returns (x, c) in the order they were given."""
+
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float = 4.0, conditioned: bool = False) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.x_stream = StreamParams(width, num_heads, mlp_ratio, conditioned)
+        self.c_stream = StreamParams(width, num_heads, mlp_ratio, conditioned)
+
+    def _pre_attention(self, s: StreamParams, h: torch.Tensor, mod: list[torch.Tensor] | None):
+        y = s.norm1(h)
+        if mod is not None:
+            y = modulate(y, mod[0], mod[1])
+        q, k, v = rearrange(s.qkv(y), "b n (three h d) -> three b h n d", three=3, h=self.num_heads)
+        return s.q_norm(q), s.k_norm(k), v
+
+    def _post_attention(self, s: StreamParams, h: torch.Tensor, attn: torch.Tensor, mod: list[torch.Tensor] | None):
+        out = s.proj(rearrange(attn, "b h n d -> b n (h d)"))
+        if mod is None:
+            h = h + out
+            return h + s.mlp(s.norm2(h))
+        h = h + mod[2][:, None] * out
+        return h + mod[5][:, None] * s.mlp(modulate(s.norm2(h), mod[3], mod[4]))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, temb: torch.Tensor | None = None):
+        """x (B, Nx, W), c (B, Nc, W), temb (B, W) or None -> (x, c) with the same shapes."""
+        x_mod = c_mod = None
+        if self.x_stream.modulation is not None:
+            assert temb is not None, "a conditioned block needs a timestep embedding"
+            x_mod = list(self.x_stream.modulation(F.silu(temb)).chunk(6, dim=-1))
+            c_mod = list(self.c_stream.modulation(F.silu(temb)).chunk(6, dim=-1))
+        xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
+        cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
+        attn = F.scaled_dot_product_attention(
+            torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
+        )  # (B, heads, Nx + Nc, W / heads)
+        x_attn, c_attn = attn.split([x.shape[1], c.shape[1]], dim=2)
+        return (self._post_attention(self.x_stream, x, x_attn, x_mod),
+                self._post_attention(self.c_stream, c, c_attn, c_mod))
+
+
+class TimestepEmbedding(nn.Module):
+    """Sinusoidal features of t in [0, 1] followed by an MLP: (B,) -> (B, W)."""
+
+    def __init__(self, width: int, freq_dim: int = 128, max_period: float = 10_000.0) -> None:
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.max_period = max_period
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, width), nn.SiLU(), nn.Linear(width, width))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.freq_dim // 2
+        freqs = torch.exp(-math.log(self.max_period) * torch.arange(half, device=t.device) / half)
+        args = 1000.0 * t.float()[:, None] * freqs[None]  # (B, half)
+        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))

@@ -1,0 +1,88 @@
+"""CATokModel: encoder -> factorized VQ -> flow-matching decoder, and the training loss.
+
+Works in normalized action space; ``CATokTokenizer`` wraps it with the normalizer and input checks.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from . import flow
+from .config import CATokConfig
+from .decoder import FlowDecoder
+from .encoder import DualStreamEncoder
+from .quantizer import FactorizedVQ
+
+
+def dct_matrix(n: int) -> torch.Tensor:
+    """Orthonormal DCT-II matrix M (n, n): dct(x) = M @ x along time (matches scipy norm='ortho')."""
+    k = torch.arange(n, dtype=torch.float64)[:, None]
+    i = torch.arange(n, dtype=torch.float64)[None, :]
+    m = torch.cos(math.pi * (i + 0.5) * k / n) * math.sqrt(2.0 / n)
+    m[0] /= math.sqrt(2.0)
+    return m.float()
+
+
+class LossOutput(NamedTuple):
+    loss: torch.Tensor
+    metrics: dict[str, float]
+
+
+class CATokModel(nn.Module):
+    def __init__(self, config: CATokConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = DualStreamEncoder(config)
+        self.quantizer = FactorizedVQ(config.width, config.quantizer)
+        self.decoder = FlowDecoder(config)
+        self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
+
+    def encode(self, x1: torch.Tensor) -> torch.Tensor:
+        """Normalized chunks (B, H, D) -> token ids (B, K)."""
+        return self.quantizer(self.encoder(x1)).indices
+
+    def decode(self, indices: torch.Tensor, num_steps: int = 1, x0: torch.Tensor | None = None) -> torch.Tensor:
+        """Token ids (B, K) -> normalized chunks (B, H, D) by an Euler solve from x_0 (zeros by default)."""
+        tokens = self.quantizer.lookup(indices)  # (B, K, W)
+        if x0 is None:
+            x0 = tokens.new_zeros(indices.shape[0], self.config.horizon, self.config.action_dim)
+        return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
+
+    def sample_t(self, batch: int, device: torch.device) -> torch.Tensor:
+        t = torch.rand(batch, device=device)
+        n_zero = int(round(self.config.loss.t_zero_fraction * batch))
+        if n_zero:
+            t[:n_zero] = 0.0
+        return t
+
+    def forward(self, x1: torch.Tensor) -> LossOutput:
+        """The training loss (so that data-parallel wrappers see it as the forward pass)."""
+        return self.loss(x1)
+
+    def loss(self, x1: torch.Tensor) -> LossOutput:
+        """x1: normalized chunks (B, H, D) -> L = L_FM + alpha L_smooth + beta L_VQ and metrics."""
+        cfg = self.config.loss
+        vq = self.quantizer(self.encoder(x1))
+        t = self.sample_t(x1.shape[0], x1.device)  # (B,)
+        x0 = torch.randn_like(x1)
+        x_t = flow.interpolate(x0, x1, t)
+        target = flow.target_velocity(x0, x1)  # (B, H, D)
+        v = self.decoder(x_t, t, vq.quantized)
+        l_fm = (v - target).abs().mean()
+        # DCT along time: (H, H) @ (B, H, D)
+        l_smooth = (torch.einsum("kh,bhd->bkd", self.dct, v - target)).abs().mean()
+        loss = l_fm + cfg.alpha * l_smooth + cfg.beta * vq.commit_loss
+        with torch.no_grad():
+            counts = torch.bincount(vq.indices.flatten(), minlength=self.quantizer.codebook_size).float()
+            p = counts / counts.sum()
+            perplexity = torch.exp(-(p[p > 0] * p[p > 0].log()).sum())
+        metrics = {
+            "loss": float(loss.detach()), "l_fm": float(l_fm.detach()), "l_smooth": float(l_smooth.detach()),
+            "l_vq": float(vq.commit_loss.detach()), "batch_codes_used": float((counts > 0).sum()),
+            "batch_perplexity": float(perplexity), "restarts": float(self.quantizer.last_num_restarts),
+        }
+        return LossOutput(loss, metrics)

@@ -1,0 +1,79 @@
+"""Named presets: the paper's three settings (Appendix A) and CPU-sized ones.
+
+The paper gives H, K, |C|, D', the optimizer and the batch size but not the width or depth of its
+networks; the paper presets use width 256 with 4 + 4 MMDiT layers over the full H x D grid, our
+choice. ``action_dim`` of a preset is a default: ``catok train`` takes it from the data.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+
+from .config import CATokConfig, DecoderConfig, EncoderConfig, LossConfig, QuantizerConfig, TrainConfig
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    model: CATokConfig
+    train: TrainConfig
+    description: str
+
+
+def _paper(name: str, horizon: int, action_dim: int, num_tokens: int, steps: int, what: str) -> Preset:
+    model = CATokConfig(
+        horizon=horizon, action_dim=action_dim, num_tokens=num_tokens, width=256,
+        encoder=EncoderConfig(depth=4, num_heads=8, cnn_channels=64, patch_time=1, patch_dims=1),
+        quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
+        decoder=DecoderConfig(depth=4, num_heads=8),
+    )
+    train = TrainConfig(steps=steps, batch_size=512, lr=1e-4, weight_decay=1e-2, warmup_steps=1000,
+                        eval_every=5000, save_every=5000, log_every=100)
+    return Preset(name, model, train, what)
+
+
+_CPU_SMALL_MODEL = CATokConfig(
+    horizon=20, action_dim=4, num_tokens=16, width=64,
+    encoder=EncoderConfig(depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None),
+    quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
+    decoder=DecoderConfig(depth=2, num_heads=4),
+    loss=LossConfig(t_zero_fraction=0.25),
+)
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        _paper("libero", 20, 7, 16, 300_000, "paper, LIBERO: H=20, K=16, 7-D actions"),
+        _paper("bridge", 10, 7, 16, 300_000, "paper, Bridge: H=10, K=16, 7-D actions"),
+        _paper("robotwin", 20, 14, 32, 200_000, "paper, RoboTwin 2.0: H=20, K=32, 14-D actions"),
+        Preset(
+            "small", _CPU_SMALL_MODEL,
+            TrainConfig(steps=6000, batch_size=64, lr=1e-3, weight_decay=1e-2, warmup_steps=200,
+                        eval_every=1000, save_every=1000),
+            "CPU main job: width 64, 2+2 layers, one encoder token per timestep, K=16, |C|=4096",
+        ),
+        Preset(
+            "tiny",
+            CATokConfig(
+                horizon=20, action_dim=4, num_tokens=8, width=32,
+                encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=8, cnn_layers=2, patch_dims=None),
+                quantizer=QuantizerConfig(codebook_size=256, code_dim=8),
+                decoder=DecoderConfig(depth=1, num_heads=2),
+                loss=LossConfig(t_zero_fraction=0.25),
+            ),
+            TrainConfig(steps=200, batch_size=32, lr=2e-3, warmup_steps=10, eval_every=100, save_every=100,
+                        log_every=20, eval_max_chunks=256),
+            "tests: seconds on one core",
+        ),
+    )
+}
+
+
+def get_preset(name: str) -> Preset:
+    """Look a preset up by name; an unknown name raises ValueError suggesting the nearest."""
+    if name in PRESETS:
+        return PRESETS[name]
+    close = difflib.get_close_matches(name, PRESETS, n=1, cutoff=0.0)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise ValueError(f"unknown preset {name!r}.{hint} Available: {', '.join(PRESETS)}")

@@ -1,0 +1,108 @@
+"""Bottleneck vector quantizer with factorized codes (ViT-VQGAN) and an EMA codebook.
+
+psi: W -> D' (linear), nearest neighbour in a C-entry codebook (Euclidean), phi: D' -> W.
+Straight-through gradients; commitment loss ||psi(q) - sg(e)||^2; the codebook is not trained by
+gradients but by exponential moving averages of the vectors assigned to each entry, and entries
+whose EMA usage falls below a threshold are re-initialized from random projected vectors of the
+current batch (van den Oord et al. 2017; Lee et al. 2022).
+
+Written here rather than taken from vector-quantize-pytorch because the paper's dead-code rule (an
+absolute EMA-usage threshold, re-initialization from the current batch, synchronized across
+data-parallel ranks) is part of the method, and that library's dead-code semantics changed across
+versions (a ratio of the mean count since 1.2x); this module is ~100 lines and tested by hand.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+
+from .config import QuantizerConfig
+
+
+class VQOutput(NamedTuple):
+    quantized: torch.Tensor  # (B, K, W) phi(e_c), straight-through w.r.t. the encoder
+    indices: torch.Tensor  # (B, K) int64
+    commit_loss: torch.Tensor  # scalar
+    projected: torch.Tensor  # (B, K, D') psi(q)
+
+
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+class FactorizedVQ(nn.Module):
+    """(B, K, W) -> VQOutput. Buffers: codebook (C, D'), ema_count (C,), ema_sum (C, D')."""
+
+    def __init__(self, width: int, config: QuantizerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.proj_in = nn.Linear(width, config.code_dim)  # psi
+        self.proj_out = nn.Linear(config.code_dim, width)  # phi
+        self.register_buffer("codebook", torch.randn(config.codebook_size, config.code_dim) * 0.01)
+        # All counts start at zero: every entry is "dead" before the first update, so the first
+        # training batch initializes the codebook from data.
+        self.register_buffer("ema_count", torch.zeros(config.codebook_size))
+        self.register_buffer("ema_sum", torch.zeros(config.codebook_size, config.code_dim))
+        self.last_num_restarts = 0
+
+    @property
+    def codebook_size(self) -> int:
+        return self.config.codebook_size
+
+    def nearest(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, D') -> (N,) index of the nearest codebook entry (Euclidean)."""
+        dist2 = (z.pow(2).sum(-1, keepdim=True) - 2 * z @ self.codebook.t()
+                 + self.codebook.pow(2).sum(-1)[None])  # (N, C)
+        return dist2.argmin(dim=-1)
+
+    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, W) phi(e_c)."""
+        return self.proj_out(F.embedding(indices, self.codebook))
+
+    def forward(self, latent: torch.Tensor) -> VQOutput:
+        projected = self.proj_in(latent)  # (B, K, D')
+        flat = projected.reshape(-1, projected.shape[-1])  # (B*K, D')
+        indices = self.nearest(flat.detach())
+        if self.training:
+            self.ema_update(flat.detach(), indices)
+            indices = self.nearest(flat.detach())  # re-assign against the updated codebook
+        codes = F.embedding(indices, self.codebook).view_as(projected)  # (B, K, D')
+        commit = F.mse_loss(projected, codes.detach())
+        straight = projected + (codes - projected).detach()
+        return VQOutput(self.proj_out(straight), indices.view(projected.shape[:-1]), commit, projected)
+
+    @torch.no_grad()
+    def ema_update(self, flat: torch.Tensor, indices: torch.Tensor) -> None:
+        """One EMA step on the assignment statistics, then dead-code re-initialization.
+
+        counts n_j = #{i : c_i = j}, sums s_j = sum_{c_i = j} z_i (summed over ranks),
+        N_j <- d N_j + (1 - d) n_j,  S_j <- d S_j + (1 - d) s_j,  e_j <- S_j / N_j;
+        entries with N_j < threshold get e_j <- a random z of the batch, N_j <- reset, S_j <- reset e_j.
+        """
+        cfg = self.config
+        onehot = F.one_hot(indices, cfg.codebook_size).to(flat.dtype)  # (N, C)
+        counts = onehot.sum(0)  # (C,)
+        sums = onehot.t() @ flat  # (C, D')
+        if _distributed():
+            dist.all_reduce(counts)
+            dist.all_reduce(sums)
+        self.ema_count.mul_(cfg.ema_decay).add_(counts, alpha=1 - cfg.ema_decay)
+        self.ema_sum.mul_(cfg.ema_decay).add_(sums, alpha=1 - cfg.ema_decay)
+        dead = self.ema_count < cfg.dead_code_threshold  # (C,)
+        live = ~dead
+        self.codebook[live] = self.ema_sum[live] / self.ema_count[live, None].clamp_min(cfg.eps)
+        num_dead = int(dead.sum())
+        self.last_num_restarts = num_dead
+        if num_dead:
+            choice = torch.randint(0, flat.shape[0], (num_dead,), device=flat.device)
+            new_codes = flat[choice].contiguous()  # (num_dead, D')
+            if _distributed():
+                dist.broadcast(new_codes, src=0)
+            self.codebook[dead] = new_codes
+            self.ema_count[dead] = cfg.dead_code_reset_count
+            self.ema_sum[dead] = new_codes * cfg.dead_code_reset_count
