@@ -58,9 +58,20 @@ class DecoderConfig:
     # Conditional annealing: at flow time t the first floor(t*K) token embeddings are zeros.
     # False gives ablation B of the paper's Table 3.
     conditional_annealing: bool = True
-    # Seam for the VQ-VAE ablations C/D (the baselines issue): probability of random token masking
-    # during training when conditional annealing is off.
+    # "flow": the flow-matching decoder of the paper. "direct": the same MMDiT network used as a
+    # plain VQ-VAE decoder (input x_t = 0 at t = 0, predicts the chunk in one pass) -- ablations C/D.
+    objective: Literal["flow", "direct"] = "flow"
+    # Probability of masking each token at random during training when conditional annealing is
+    # off (ablation C: "VQ-VAE + MMDiT + random masking").
     random_token_mask_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.objective not in ("flow", "direct"):
+            raise ValueError(f"decoder.objective must be 'flow' or 'direct', got {self.objective!r}")
+        if self.objective == "direct" and self.conditional_annealing:
+            raise ValueError("decoder.objective='direct' (VQ-VAE) has no flow time: set conditional_annealing=False")
+        if not 0.0 <= self.random_token_mask_prob < 1.0:
+            raise ValueError(f"random_token_mask_prob must be in [0, 1), got {self.random_token_mask_prob}")
 
 
 @dataclass(frozen=True)

@@ -48,9 +48,16 @@ class CATokModel(nn.Module):
     def decode(self, indices: torch.Tensor, num_steps: int = 1, x0: torch.Tensor | None = None) -> torch.Tensor:
         """Token ids (B, K) -> normalized chunks (B, H, D) by an Euler solve from x_0 (zeros by default)."""
         tokens = self.quantizer.lookup(indices)  # (B, K, W)
+        if self.config.decoder.objective == "direct":  # VQ-VAE ablations: one pass, no ODE
+            return self._direct(tokens)
         if x0 is None:
             x0 = tokens.new_zeros(indices.shape[0], self.config.horizon, self.config.action_dim)
         return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
+
+    def _direct(self, tokens: torch.Tensor) -> torch.Tensor:
+        b = tokens.shape[0]
+        zeros = tokens.new_zeros(b, self.config.horizon, self.config.action_dim)
+        return self.decoder(zeros, tokens.new_zeros(b), tokens)  # (B, H, D)
 
     def sample_t(self, batch: int, device: torch.device) -> torch.Tensor:
         t = torch.rand(batch, device=device)
@@ -67,11 +74,15 @@ class CATokModel(nn.Module):
         """x1: normalized chunks (B, H, D) -> L = L_FM + alpha L_smooth + beta L_VQ and metrics."""
         cfg = self.config.loss
         vq = self.quantizer(self.encoder(x1))
-        t = self.sample_t(x1.shape[0], x1.device)  # (B,)
-        x0 = torch.randn_like(x1)
-        x_t = flow.interpolate(x0, x1, t)
-        target = flow.target_velocity(x0, x1)  # (B, H, D)
-        v = self.decoder(x_t, t, vq.quantized)
+        if self.config.decoder.objective == "direct":
+            # VQ-VAE ablations: the same loss terms on the one-pass reconstruction.
+            v, target = self._direct(vq.quantized), x1
+        else:
+            t = self.sample_t(x1.shape[0], x1.device)  # (B,)
+            x0 = torch.randn_like(x1)
+            x_t = flow.interpolate(x0, x1, t)
+            target = flow.target_velocity(x0, x1)  # (B, H, D)
+            v = self.decoder(x_t, t, vq.quantized)
         l_fm = (v - target).abs().mean()
         # DCT along time: (H, H) @ (B, H, D)
         l_smooth = (torch.einsum("kh,bhd->bkd", self.dct, v - target)).abs().mean()

@@ -7,6 +7,7 @@ choice. ``action_dim`` of a preset is a default: ``catok train`` takes it from t
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from dataclasses import dataclass
 
@@ -68,6 +69,30 @@ PRESETS: dict[str, Preset] = {
         ),
     )
 }
+
+
+ABLATIONS = {
+    "a": "CATok (conditional annealing)",
+    "b": "CATok without conditional annealing",
+    "c": "VQ-VAE + the same MMDiT decoder + random token masking",
+    "d": "VQ-VAE + the same MMDiT decoder",
+}
+
+
+def ablation_config(base: CATokConfig, variant: str, mask_prob: float = 0.5) -> CATokConfig:
+    """The paper's Table 3 variants of ``base``: a (unchanged), b, c, d."""
+    variant = variant.lower()
+    dec = base.decoder
+    if variant == "a":
+        return base
+    if variant == "b":
+        return base.replace(decoder=dataclasses.replace(dec, conditional_annealing=False))
+    if variant == "c":
+        return base.replace(decoder=dataclasses.replace(
+            dec, conditional_annealing=False, objective="direct", random_token_mask_prob=mask_prob))
+    if variant == "d":
+        return base.replace(decoder=dataclasses.replace(dec, conditional_annealing=False, objective="direct"))
+    raise ValueError(f"unknown ablation {variant!r}; expected one of {sorted(ABLATIONS)}")
 
 
 def get_preset(name: str) -> Preset:

@@ -1,0 +1,202 @@
+"""The ``catok`` command line: train, eval, data (metaworld, info), presets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+USER_ERRORS = (ValueError, TypeError, FileNotFoundError, ImportError, KeyError)
+
+
+def _set_threads(n: int | None) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    from .presets import PRESETS
+
+    for p in PRESETS.values():
+        m, t = p.model, p.train
+        print(f"{p.name:9s} H={m.horizon:<3d} K={m.num_tokens:<3d} |C|={m.vocab_size:<5d} width={m.width:<4d} "
+              f"layers={m.encoder.depth}+{m.decoder.depth} batch={t.batch_size:<4d} lr={t.lr:g} "
+              f"steps={t.steps:<7d} {p.description}")
+    return 0
+
+
+def _overrides(args: argparse.Namespace, train_cfg):
+    changes = {k: getattr(args, k) for k in ("steps", "batch_size", "lr", "seed") if getattr(args, k) is not None}
+    if changes.get("steps") is not None:
+        changes.setdefault("eval_every", min(train_cfg.eval_every, changes["steps"]))
+        changes.setdefault("save_every", min(train_cfg.save_every, changes["steps"]))
+    return train_cfg.replace(**changes)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .data import load_data
+    from .evaluate import evaluate_tokenizer, format_report
+    from .presets import get_preset
+    from .train import train
+
+    _set_threads(args.threads)
+    preset = get_preset(args.preset)
+    data = load_data(args.data)
+    model_cfg = preset.model.replace(action_dim=data.action_dim)
+    if args.horizon:
+        model_cfg = model_cfg.replace(horizon=args.horizon)
+    train_cfg = _overrides(args, preset.train)
+    result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    if result.split["val"] and args.eval and _is_main():
+        from .data.episodes import ChunkDataset
+
+        val = ChunkDataset(data, np.asarray(result.split["val"]), model_cfg.horizon, train_cfg.stride)
+        report = evaluate_tokenizer(result.tokenizer, val.chunks())
+        report["data"] = str(args.data)
+        Path(args.out, "eval.json").write_text(json.dumps(report, indent=2))
+        print(f"\nEvaluation on {len(result.split['val'])} held-out episodes of {args.data}:")
+        print(format_report(report))
+    print(f"tokenizer saved to {args.out}")
+    return 0
+
+
+def _is_main() -> bool:
+    import torch.distributed as dist
+
+    return not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .data import load_data
+    from .data.episodes import ChunkDataset
+    from .evaluate import evaluate_tokenizer, format_report
+    from .tokenizer import CATokTokenizer
+
+    _set_threads(args.threads)
+    tok = CATokTokenizer.from_pretrained(args.tokenizer)
+    data = load_data(args.data)
+    if data.action_dim != tok.action_dim:
+        raise ValueError(f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}")
+    episodes = None
+    split_file = Path(args.tokenizer) / "split.json"
+    if args.episodes == "val":
+        if not split_file.is_file():
+            raise FileNotFoundError(f"--episodes val needs {split_file}; use --episodes all")
+        episodes = np.asarray(json.loads(split_file.read_text())["val"], np.int64)
+        if episodes.size and episodes.max() >= data.num_episodes:
+            raise ValueError(f"{split_file} names episodes beyond the {data.num_episodes} of {args.data}")
+    ds = ChunkDataset(data, episodes, tok.horizon, args.stride)
+    chunks = ds.chunks()
+    if args.max_chunks and len(chunks) > args.max_chunks:
+        chunks = chunks[np.linspace(0, len(chunks) - 1, args.max_chunks).astype(np.int64)]
+    report = evaluate_tokenizer(tok, chunks, measure_speed=not args.no_speed)
+    report["data"] = str(args.data)
+    report["episodes"] = args.episodes
+    print(format_report(report))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_data_metaworld(args: argparse.Namespace) -> int:
+    from .data.metaworld import generate_metaworld, save_npz
+
+    arrays, summary = generate_metaworld(args.tasks, args.episodes_per_task, seed=args.seed,
+                                         noise_std=args.noise_std, workers=args.workers,
+                                         progress=not args.no_progress)
+    save_npz(args.out, arrays)
+    print(f"{'task':28s} {'success':>8s} {'kept':>5s} {'mean len':>9s}")
+    for task, s in summary.items():
+        if isinstance(s, dict):
+            print(f"{task:28s} {s['success_rate']:8.2f} {s['successes']:5d} {s['mean_length']:9.1f}")
+    print(f"{summary['total_episodes']} episodes, {summary['total_steps']} steps -> {args.out}")
+    return 0
+
+
+def cmd_data_info(args: argparse.Namespace) -> int:
+    from .data import load_data
+    from .data.info import format_info, summarize
+
+    data = load_data(args.data, check=False)
+    info = summarize(data)
+    print(format_info(info))
+    if args.json:
+        Path(args.json).write_text(json.dumps(info, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="catok", description="CATok: causal action tokenizer")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a tokenizer")
+    t.add_argument("--data", required=True, help="a path or a bundled name (metaworld-mt10)")
+    t.add_argument("--preset", default="small")
+    t.add_argument("--out", required=True)
+    t.add_argument("--steps", type=int)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--horizon", type=int, help="override the preset's H")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(fn=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a tokenizer on held-out chunks")
+    e.add_argument("--tokenizer", required=True)
+    e.add_argument("--data", required=True)
+    e.add_argument("--episodes", choices=("val", "all"), default="val",
+                   help="val: the held-out episodes recorded in TOKENIZER/split.json; all: every episode")
+    e.add_argument("--stride", type=int, default=1)
+    e.add_argument("--max-chunks", type=int, default=0)
+    e.add_argument("--json")
+    e.add_argument("--threads", type=int)
+    e.add_argument("--no-speed", action="store_true", help="skip throughput measurement")
+    e.set_defaults(fn=cmd_eval)
+
+    d = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)
+    m = d.add_parser("metaworld", help="generate Meta-World expert demonstrations (.npz)")
+    m.add_argument("--tasks", default="mt10", help="mt10, mt50 or comma-separated task names")
+    m.add_argument("--episodes-per-task", type=int, default=20)
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--noise-std", type=float, default=0.0, help="Gaussian action noise for diversity")
+    m.add_argument("--workers", type=int, default=1)
+    m.add_argument("--out", required=True)
+    m.add_argument("--no-progress", action="store_true")
+    m.set_defaults(fn=cmd_data_metaworld)
+    i = d.add_parser("info", help="summarize a dataset")
+    i.add_argument("data")
+    i.add_argument("--json")
+    i.set_defaults(fn=cmd_data_info)
+
+    pr = sub.add_parser("presets", help="list the named presets")
+    pr.set_defaults(fn=cmd_presets)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    try:
+        return args.fn(args)
+    except USER_ERRORS as e:
+        if args.verbose:
+            raise
+        print(f"catok: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
