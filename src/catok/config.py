@@ -42,6 +42,9 @@ class QuantizerConfig:
 
     codebook_size: int = 4096
     code_dim: int = 16
+    # l2-normalize psi(q) and the codebook entries (ViT-VQGAN's "factorized and l2-normalized
+    # codes"); the nearest neighbour stays Euclidean, which on the unit sphere equals cosine.
+    l2_normalize: bool = True
     ema_decay: float = 0.99
     eps: float = 1e-5
     dead_code_threshold: float = 0.03

@@ -29,7 +29,9 @@ class FlowDecoder(nn.Module):
         self.token_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.t_embed = TimestepEmbedding(config.width)
         self.blocks = nn.ModuleList(
-            JointBlock(config.width, dec.num_heads, dec.mlp_ratio, conditioned=True) for _ in range(dec.depth)
+            JointBlock(config.width, dec.num_heads, dec.mlp_ratio, conditioned=True,
+                       discard="c" if i == dec.depth - 1 else None)
+            for i in range(dec.depth)
         )
         self.final_norm = nn.LayerNorm(config.width, elementwise_affine=False, eps=1e-6)
         self.final_mod = nn.Linear(config.width, 2 * config.width)

@@ -46,7 +46,9 @@ class DualStreamEncoder(nn.Module):
         self.queries = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.query_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.blocks = nn.ModuleList(
-            JointBlock(config.width, enc.num_heads, enc.mlp_ratio, conditioned=False) for _ in range(enc.depth)
+            JointBlock(config.width, enc.num_heads, enc.mlp_ratio, conditioned=False,
+                       discard="x" if i == enc.depth - 1 else None)
+            for i in range(enc.depth)
         )
         self.out_norm = nn.LayerNorm(config.width)
 

@@ -30,32 +30,41 @@ class Mlp(nn.Sequential):
 class StreamParams(nn.Module):
     """Everything one stream owns inside a joint block."""
 
-    def __init__(self, width: int, num_heads: int, mlp_ratio: float, conditioned: bool) -> None:
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float, conditioned: bool, pre_only: bool) -> None:
         super().__init__()
         affine = not conditioned
+        self.pre_only = pre_only
         self.norm1 = nn.LayerNorm(width, elementwise_affine=affine, eps=1e-6)
         self.qkv = nn.Linear(width, 3 * width)
         # RMS norm of queries and keys per head (SD3) keeps joint attention logits bounded.
         self.q_norm = nn.RMSNorm(width // num_heads, eps=1e-6)
         self.k_norm = nn.RMSNorm(width // num_heads, eps=1e-6)
-        self.proj = nn.Linear(width, width)
-        self.norm2 = nn.LayerNorm(width, elementwise_affine=affine, eps=1e-6)
-        self.mlp = Mlp(width, mlp_ratio)
+        if not pre_only:  # a stream whose output is discarded only supplies keys/values
+            self.proj = nn.Linear(width, width)
+            self.norm2 = nn.LayerNorm(width, elementwise_affine=affine, eps=1e-6)
+            self.mlp = Mlp(width, mlp_ratio)
         self.modulation: nn.Linear | None = None
         if conditioned:
-            self.modulation = nn.Linear(width, 6 * width)
+            self.modulation = nn.Linear(width, (2 if pre_only else 6) * width)
             nn.init.zeros_(self.modulation.weight)
             nn.init.zeros_(self.modulation.bias)
 
 
 class JointBlock(nn.Module):
-    """MMDiT block: returns (x, c) in the order they were given."""
+    """MMDiT block: returns (x, c) in the order they were given.
 
-    def __init__(self, width: int, num_heads: int, mlp_ratio: float = 4.0, conditioned: bool = False) -> None:
+    ``discard`` names a stream whose output the model never reads (the action stream in the
+    encoder's last block, the token stream in the decoder's last block, like SD3's
+    ``context_pre_only``): that stream only supplies keys and values and is returned unchanged.
+    """
+
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float = 4.0, conditioned: bool = False,
+                 discard: str | None = None) -> None:
         super().__init__()
+        assert discard in (None, "x", "c")
         self.num_heads = num_heads
-        self.x_stream = StreamParams(width, num_heads, mlp_ratio, conditioned)
-        self.c_stream = StreamParams(width, num_heads, mlp_ratio, conditioned)
+        self.x_stream = StreamParams(width, num_heads, mlp_ratio, conditioned, pre_only=discard == "x")
+        self.c_stream = StreamParams(width, num_heads, mlp_ratio, conditioned, pre_only=discard == "c")
 
     def _pre_attention(self, s: StreamParams, h: torch.Tensor, mod: list[torch.Tensor] | None):
         y = s.norm1(h)
@@ -65,6 +74,8 @@ class JointBlock(nn.Module):
         return s.q_norm(q), s.k_norm(k), v
 
     def _post_attention(self, s: StreamParams, h: torch.Tensor, attn: torch.Tensor, mod: list[torch.Tensor] | None):
+        if s.pre_only:
+            return h
         out = s.proj(rearrange(attn, "b h n d -> b n (h d)"))
         if mod is None:
             h = h + out
@@ -77,8 +88,8 @@ class JointBlock(nn.Module):
         x_mod = c_mod = None
         if self.x_stream.modulation is not None:
             assert temb is not None, "a conditioned block needs a timestep embedding"
-            x_mod = list(self.x_stream.modulation(F.silu(temb)).chunk(6, dim=-1))
-            c_mod = list(self.c_stream.modulation(F.silu(temb)).chunk(6, dim=-1))
+            x_mod = list(self.x_stream.modulation(F.silu(temb)).chunk(2 if self.x_stream.pre_only else 6, dim=-1))
+            c_mod = list(self.c_stream.modulation(F.silu(temb)).chunk(2 if self.c_stream.pre_only else 6, dim=-1))
         xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
         cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
         attn = F.scaled_dot_product_attention(

@@ -11,7 +11,7 @@ import dataclasses
 import difflib
 from dataclasses import dataclass
 
-from .config import CATokConfig, DecoderConfig, EncoderConfig, LossConfig, QuantizerConfig, TrainConfig
+from .config import CATokConfig, DecoderConfig, EncoderConfig, QuantizerConfig, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,6 @@ _CPU_SMALL_MODEL = CATokConfig(
     encoder=EncoderConfig(depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None),
     quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
     decoder=DecoderConfig(depth=2, num_heads=4),
-    loss=LossConfig(t_zero_fraction=0.25),
 )
 
 PRESETS: dict[str, Preset] = {
@@ -61,7 +60,6 @@ PRESETS: dict[str, Preset] = {
                 encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=8, cnn_layers=2, patch_dims=None),
                 quantizer=QuantizerConfig(codebook_size=256, code_dim=8),
                 decoder=DecoderConfig(depth=1, num_heads=2),
-                loss=LossConfig(t_zero_fraction=0.25),
             ),
             TrainConfig(steps=200, batch_size=32, lr=2e-3, warmup_steps=10, eval_every=100, save_every=100,
                         log_every=20, eval_max_chunks=256),

@@ -64,8 +64,13 @@ class FactorizedVQ(nn.Module):
         """(B, K) int64 -> (B, K, W) phi(e_c)."""
         return self.proj_out(F.embedding(indices, self.codebook))
 
+    def project(self, latent: torch.Tensor) -> torch.Tensor:
+        """psi: (B, K, W) -> (B, K, D'), on the unit sphere when ``l2_normalize``."""
+        projected = self.proj_in(latent)
+        return F.normalize(projected, dim=-1) if self.config.l2_normalize else projected
+
     def forward(self, latent: torch.Tensor) -> VQOutput:
-        projected = self.proj_in(latent)  # (B, K, D')
+        projected = self.project(latent)  # (B, K, D')
         flat = projected.reshape(-1, projected.shape[-1])  # (B*K, D')
         indices = self.nearest(flat.detach())
         if self.training:
@@ -81,7 +86,8 @@ class FactorizedVQ(nn.Module):
         """One EMA step on the assignment statistics, then dead-code re-initialization.
 
         counts n_j = #{i : c_i = j}, sums s_j = sum_{c_i = j} z_i (summed over ranks),
-        N_j <- d N_j + (1 - d) n_j,  S_j <- d S_j + (1 - d) s_j,  e_j <- S_j / N_j;
+        N_j <- d N_j + (1 - d) n_j,  S_j <- d S_j + (1 - d) s_j,  e_j <- S_j / N_j (then scaled to unit
+        norm when ``l2_normalize``);
         entries with N_j < threshold get e_j <- a random z of the batch, N_j <- reset, S_j <- reset e_j.
         """
         cfg = self.config
@@ -96,6 +102,8 @@ class FactorizedVQ(nn.Module):
         dead = self.ema_count < cfg.dead_code_threshold  # (C,)
         live = ~dead
         self.codebook[live] = self.ema_sum[live] / self.ema_count[live, None].clamp_min(cfg.eps)
+        if cfg.l2_normalize:  # spherical k-means step: the mean of unit vectors, renormalized
+            self.codebook[live] = F.normalize(self.codebook[live], dim=-1)
         num_dead = int(dead.sum())
         self.last_num_restarts = num_dead
         if num_dead:

@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,6 +126,8 @@ def train(
     progress: bool = True,
     accelerator=None,
     stop_after: int | None = None,
+    max_seconds: float | None = None,
+    callback: Callable[[int, CATokModel, QuantileNormalizer], bool | None] | None = None,
 ) -> TrainResult:
     """Train on ``data`` and write the tokenizer folder to ``out_dir``.
 
@@ -138,6 +141,9 @@ def train(
             multi-process settings from ``accelerate launch`` / ``torchrun``).
         stop_after: stop (with a checkpoint) after this many steps of the schedule, e.g. to
             simulate an interruption; the schedule still runs to ``train_config.steps``.
+        max_seconds: stop (with a checkpoint) once this much wall time has passed.
+        callback: called as ``callback(step, model, normalizer)`` after every step on the main
+            process (e.g. for time-based evaluation); returning True stops training.
     """
     from accelerate import Accelerator
 
@@ -205,7 +211,9 @@ def train(
     bar = tqdm(range(start_step, end_step), initial=start_step, total=cfg.steps, desc="train",
                disable=not (progress and acc.is_main_process), dynamic_ncols=True)
     t_last, n_last = time.perf_counter(), 0
+    t_start = time.perf_counter()
     step = start_step
+    stop = False
     for step in bar:
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
         rng = np.random.default_rng([cfg.seed, step, rank])
@@ -233,10 +241,21 @@ def train(
             history.append(rec)
             with log_path.open("a") as f:
                 f.write(json.dumps(rec) + "\n")
+        if acc.is_main_process and callback is not None and callback(done, model, normalizer):
+            stop = True
+        if max_seconds is not None and time.perf_counter() - t_start >= max_seconds:
+            stop = True
+        if world > 1 and (max_seconds is not None or callback is not None):  # ranks must agree to stop
+            flag = torch.tensor([float(stop)], device=acc.device)
+            stop = bool(acc.reduce(flag, reduction="sum").item() > 0)
+        if stop:
+            end_step = done
         if done % cfg.save_every == 0 or done == end_step:
             acc.wait_for_everyone()
             if acc.is_main_process:
                 _save_checkpoint(out, done, model, optimizer, scheduler, normalizer, model_config, cfg, split)
+        if stop:
+            break
     bar.close()
     tok = CATokTokenizer(model_config, normalizer, model)
     acc.wait_for_everyone()

@@ -1,13 +1,25 @@
-"""Episodes -> action chunks of horizon H, and the reproducible split by episode.
+"""Episodes -> action chunks of horizon H, the reproducible split by episode, and lazy row arrays.
 
 Chunks start at every ``stride``-th step of an episode and never cross an episode boundary: a chunk
 that runs past the end of its episode is padded by repeating the episode's last action (the robot
 holds its final command), so every step of every episode starts a chunk when stride=1.
+
+Actions may live on disk. :class:`EpisodeData` only needs an ``(N, D)`` array-like that supports
+``shape`` and row slicing; the lazy array-likes here (:class:`ConcatRows`, :class:`BlockCache`,
+:class:`ColumnSelect`) give HDF5 / zarr / memory-mapped data that interface without reading it
+whole, and :class:`ChunkDataset` keeps O(episodes) index memory (not O(steps)), so a dataset much
+larger than RAM can be sampled.
+
+A dataset can be a *mixture* of sources (``load_data("a.h5:1,b:5")``): then
+``EpisodeData.episode_source`` gives each episode's source and ``ChunkDataset.sample`` first draws
+the source of every chunk with probability proportional to ``source_weights`` (among the sources
+that have chunks in that dataset), then a chunk uniformly among that source's chunks.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,17 +28,254 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 
+# --------------------------------------------------------------------------------------------------
+# Lazy (N, D) array-likes
+# --------------------------------------------------------------------------------------------------
+
+
+class LazyRows:
+    """Base of the lazy (N, D) array-likes: numpy-style row indexing on top of ``_slice(lo, hi)``.
+
+    Supports ``a[i]``, ``a[lo:hi(:step)]``, ``a[int_array]`` (any shape, any order, repeats),
+    ``a[bool_mask]``, ``a[rows, cols]``, ``len(a)``, ``a.shape`` / ``a.dtype`` / ``a.ndim`` and
+    ``np.asarray(a)`` (reads everything: only for data that fits in memory). Every read returns a
+    new numpy array.
+    """
+
+    ndim = 2
+    fancy_fast = False  # True when a[int_array] is as fast as numpy's (ChunkDataset then uses it)
+    shape: tuple[int, int]
+    dtype: np.dtype
+    name: str = "<lazy>"
+
+    def __len__(self) -> int:
+        return int(self.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.shape[0]) * int(self.shape[1]) * np.dtype(self.dtype).itemsize
+
+    def _slice(self, lo: int, hi: int) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _take(self, rows: np.ndarray) -> np.ndarray:
+        """Rows at sorted unique indices: read runs of nearby rows as single slices."""
+        if rows.size == 0:
+            return np.empty((0, self.shape[1]), self.dtype)
+        breaks = np.flatnonzero(np.diff(rows) > 64) + 1
+        out = []
+        for run in np.split(rows, breaks):
+            block = self._slice(int(run[0]), int(run[-1]) + 1)
+            out.append(block[run - run[0]])
+        return np.concatenate(out) if len(out) > 1 else out[0]
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        n = int(self.shape[0])
+        if isinstance(key, tuple):
+            if len(key) == 1:
+                key = key[0]
+            elif len(key) == 2:
+                return np.asarray(self[key[0]])[..., key[1]]
+            else:
+                raise IndexError(f"{self.name}: too many indices for a 2-D array ({len(key)})")
+        if key is Ellipsis:
+            return self._slice(0, n)
+        if isinstance(key, int | np.integer):
+            i = int(key) + (n if int(key) < 0 else 0)
+            if not 0 <= i < n:
+                raise IndexError(f"{self.name}: row {int(key)} out of range for {n} rows")
+            return self._slice(i, i + 1)[0]
+        if isinstance(key, slice):
+            start, stop, step = key.indices(n)
+            if step == 1:
+                return self._slice(start, max(start, stop))
+            key = np.arange(start, stop, step, dtype=np.int64)
+        idx = np.asarray(key)
+        if idx.dtype == bool:
+            if idx.shape != (n,):
+                raise IndexError(f"{self.name}: boolean index of shape {idx.shape} for {n} rows")
+            idx = np.flatnonzero(idx)
+        if idx.dtype.kind not in "iu":
+            raise IndexError(f"{self.name}: unsupported index {key!r}")
+        idx = idx.astype(np.int64)
+        idx = np.where(idx < 0, idx + n, idx)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"{self.name}: row index out of range for {n} rows")
+        uniq, inv = np.unique(idx.ravel(), return_inverse=True)
+        return self._take(uniq)[inv.reshape(-1)].reshape(idx.shape + (int(self.shape[1]),))
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        a = self._slice(0, int(self.shape[0]))
+        return a if dtype is None else a.astype(dtype, copy=False)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({self.name!r}, shape={tuple(self.shape)}, "
+                f"dtype={np.dtype(self.dtype)})")
+
+
+class ConcatRows(LazyRows):
+    """Lazy row-wise concatenation of 2-D array-likes (h5py / zarr datasets, memmaps, other lazies).
+
+    Used for per-demo HDF5 datasets (robomimic / LIBERO: one ``actions`` dataset per demo) and for
+    mixtures of sources. A read touches only the parts it overlaps.
+    """
+
+    def __init__(self, parts: list[Any], name: str = "<concat>") -> None:
+        if not parts:
+            raise ValueError(f"{name}: nothing to concatenate")
+        dims = {int(p.shape[1]) for p in parts}
+        if len(dims) != 1:
+            raise ValueError(f"{name}: parts have different widths {sorted(dims)}")
+        self.parts = list(parts)
+        self.lengths = np.array([int(p.shape[0]) for p in parts], dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
+        self.shape = (int(self.offsets[-1]), dims.pop())
+        self.dtype = np.result_type(*[np.dtype(p.dtype) for p in parts])
+        self.name = name
+
+    def read_part(self, k: int, lo: int, hi: int) -> np.ndarray:
+        """Rows lo:hi (local) of part k; subclasses may read differently (e.g. whole small parts)."""
+        return np.asarray(self.parts[k][lo:hi])
+
+    def _slice(self, lo: int, hi: int) -> np.ndarray:
+        if hi <= lo:
+            return np.empty((0, self.shape[1]), self.dtype)
+        k = int(np.searchsorted(self.offsets, lo, side="right")) - 1
+        pieces = []
+        while lo < hi:
+            end = min(hi, int(self.offsets[k + 1]))
+            pieces.append(self.read_part(k, lo - int(self.offsets[k]), end - int(self.offsets[k])))
+            lo, k = end, k + 1
+        if len(pieces) == 1:
+            return pieces[0].astype(self.dtype, copy=False)
+        return np.concatenate(pieces).astype(self.dtype, copy=False)
+
+    def _take(self, rows: np.ndarray) -> np.ndarray:
+        part = np.searchsorted(self.offsets, rows, side="right") - 1
+        out = np.empty((len(rows), self.shape[1]), self.dtype)
+        for k in np.unique(part):
+            sel = part == k
+            local = rows[sel] - self.offsets[k]
+            p = self.parts[int(k)]
+            if isinstance(p, np.ndarray) or getattr(p, "fancy_fast", False):
+                out[sel] = np.asarray(p[local])
+            else:
+                breaks = np.flatnonzero(np.diff(local) > 64) + 1
+                pieces = []
+                for run in np.split(local, breaks):
+                    block = self.read_part(int(k), int(run[0]), int(run[-1]) + 1)
+                    pieces.append(block[run - run[0]])
+                out[sel] = np.concatenate(pieces)
+        return out
+
+
+class BlockCache(LazyRows):
+    """Reads a slow 2-D array (e.g. a compressed zarr array) in aligned blocks of rows and keeps the
+    most recently used blocks, up to ``max_bytes``, in memory (LRU).
+
+    Chunk stores pay a fixed cost per read (zarr: ~0.5 ms plus decompressing a whole stored chunk),
+    so reading a 20-row action chunk directly would be slow; with the cache, rows of a recently
+    used block cost a numpy slice. Memory stays bounded by ``max_bytes`` + one block.
+    """
+
+    def __init__(self, array: Any, block_rows: int, max_bytes: int = 256 << 20,
+                 name: str = "<blocks>") -> None:
+        if len(array.shape) != 2:
+            raise ValueError(f"{name}: expected a 2-D array, got shape {tuple(array.shape)}")
+        self.array = array
+        self.shape = (int(array.shape[0]), int(array.shape[1]))
+        self.dtype = np.dtype(array.dtype)
+        self.block_rows = max(1, int(block_rows))
+        self.max_bytes = int(max_bytes)
+        self.name = name
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cached_bytes = 0
+        self.reads = 0  # blocks read from the store (for benchmarks)
+
+    def _block(self, b: int) -> np.ndarray:
+        hit = self._cache.get(b)
+        if hit is not None:
+            self._cache.move_to_end(b)
+            return hit
+        lo, hi = b * self.block_rows, min((b + 1) * self.block_rows, self.shape[0])
+        try:
+            block = np.asarray(self.array[lo:hi])
+        except Exception as e:  # noqa: BLE001 - any store/codec error becomes a clear ValueError
+            raise ValueError(f"{self.name}: could not read rows {lo}:{hi} ({type(e).__name__}: {e}); "
+                             f"the file may be truncated or corrupt") from e
+        if block.shape != (hi - lo, self.shape[1]):
+            raise ValueError(f"{self.name}: rows {lo}:{hi} read back with shape {block.shape}")
+        self.reads += 1
+        self._cache[b] = block
+        self._cached_bytes += block.nbytes
+        while self._cached_bytes > self.max_bytes and len(self._cache) > 1:
+            _, old = self._cache.popitem(last=False)
+            self._cached_bytes -= old.nbytes
+        return block
+
+    def _slice(self, lo: int, hi: int) -> np.ndarray:
+        if hi <= lo:
+            return np.empty((0, self.shape[1]), self.dtype)
+        b0, b1 = lo // self.block_rows, (hi - 1) // self.block_rows
+        pieces = []
+        for b in range(b0, b1 + 1):
+            base = b * self.block_rows
+            block = self._block(b)
+            pieces.append(block[max(lo - base, 0):min(hi - base, len(block))])
+        return pieces[0].copy() if len(pieces) == 1 else np.concatenate(pieces)
+
+
+class ColumnSelect(LazyRows):
+    """The columns ``cols`` (in that order) of a 2-D array-like, selected lazily on each read."""
+
+    def __init__(self, array: Any, cols: list[int] | tuple[int, ...] | np.ndarray,
+                 name: str = "<columns>") -> None:
+        self.array = array
+        self.cols = np.asarray(cols, dtype=np.int64)
+        self.shape = (int(array.shape[0]), len(self.cols))
+        self.dtype = np.dtype(array.dtype)
+        self.name = name
+        self.fancy_fast = isinstance(array, np.ndarray) or bool(getattr(array, "fancy_fast", False))
+
+    def _slice(self, lo: int, hi: int) -> np.ndarray:
+        return np.asarray(self.array[lo:hi])[:, self.cols]
+
+    def _take(self, rows: np.ndarray) -> np.ndarray:
+        return np.asarray(self.array[rows])[:, self.cols]
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        if self.fancy_fast and isinstance(key, np.ndarray) and key.dtype.kind in "iu":
+            return np.asarray(self.array[key])[..., self.cols]
+        return super().__getitem__(key)
+
+
+def is_lazy(actions: Any) -> bool:
+    """True unless ``actions`` is an in-memory numpy array (np.memmap counts as lazy)."""
+    return not isinstance(actions, np.ndarray) or isinstance(actions, np.memmap)
+
+
+# --------------------------------------------------------------------------------------------------
+# Episodes
+# --------------------------------------------------------------------------------------------------
+
+
 @dataclass
 class EpisodeData:
     """A set of episodes stored as one flat action array plus episode boundaries.
 
     Attributes:
-        actions: (N, D) array-like supporting slicing (numpy array, np.memmap, h5py/zarr dataset).
+        actions: (N, D) array-like supporting slicing (numpy array, np.memmap, one of the lazy
+            array-likes of this module, h5py/zarr dataset).
         episode_ends: (E,) int64 exclusive end index of each episode, strictly increasing, last == N.
         observations: optional (N, S) state observations aligned with ``actions``.
         task_names: optional (E,) task name per episode.
         instructions: optional (E,) language instruction per episode.
         source: where the data came from (for messages and logs).
+        extra: format-specific details (e.g. ``episode_names`` of HDF5 demos, the LeRobot
+            ``episode_index`` of each episode, ``sources``: the per-source EpisodeData of a mixture).
+        episode_source: mixtures only: (E,) int64 source id of each episode.
+        source_weights: mixtures only: (S,) positive sampling weight per source.
+        source_names: mixtures only: (S,) name (path or bundled name) per source.
     """
 
     actions: Any
@@ -36,12 +285,21 @@ class EpisodeData:
     instructions: np.ndarray | None = None
     source: str = "<memory>"
     extra: dict = field(default_factory=dict)
+    episode_source: np.ndarray | None = None
+    source_weights: np.ndarray | None = None
+    source_names: list[str] | None = None
 
     def __post_init__(self) -> None:
-        self.episode_ends = np.asarray(self.episode_ends, dtype=np.int64).reshape(-1)
+        self.episode_ends = np.asarray(self.episode_ends).reshape(-1)
+        ends = self.episode_ends
+        if ends.dtype.kind not in "iu" and ends.size and not np.all(np.mod(ends, 1) == 0):
+            raise ValueError(f"{self.source}: episode_ends must be integers, got dtype {ends.dtype}")
+        self.episode_ends = self.episode_ends.astype(np.int64)
         shape = tuple(self.actions.shape)
         if len(shape) != 2:
             raise ValueError(f"{self.source}: actions must have shape (N, D), got {shape}")
+        if shape[1] == 0:
+            raise ValueError(f"{self.source}: actions have no dims (shape {shape})")
         if len(self.episode_ends) == 0:
             raise ValueError(f"{self.source}: no episodes (episode_ends is empty)")
         lengths = np.diff(np.concatenate([[0], self.episode_ends]))
@@ -56,16 +314,42 @@ class EpisodeData:
                 f"{self.source}: ragged episodes: episode_ends ends at {int(self.episode_ends[-1])} but "
                 f"there are {shape[0]} action rows"
             )
-        if self.observations is not None and self.observations.shape[0] != shape[0]:
-            raise ValueError(
-                f"{self.source}: observations have {self.observations.shape[0]} rows but actions have {shape[0]}"
-            )
+        if self.observations is not None:
+            obs_shape = tuple(self.observations.shape)
+            if len(obs_shape) != 2 or obs_shape[0] != shape[0]:
+                raise ValueError(
+                    f"{self.source}: observations have shape {obs_shape} but actions have {shape[0]} rows "
+                    f"(expected ({shape[0]}, S))"
+                )
         for name in ("task_names", "instructions"):
             value = getattr(self, name)
             if value is not None and len(value) != len(self.episode_ends):
                 raise ValueError(
-                    f"{self.source}: {name} has {len(value)} entries but there are {len(self.episode_ends)} episodes"
+                    f"{self.source}: {name} has {len(value)} entries but there are "
+                    f"{len(self.episode_ends)} episodes"
                 )
+        self._check_mixture()
+
+    def _check_mixture(self) -> None:
+        fields = (self.episode_source, self.source_weights, self.source_names)
+        if all(f is None for f in fields):
+            return
+        if any(f is None for f in fields):
+            raise ValueError(f"{self.source}: episode_source, source_weights and source_names go together")
+        self.episode_source = np.asarray(self.episode_source, dtype=np.int64).reshape(-1)
+        self.source_weights = np.asarray(self.source_weights, dtype=np.float64).reshape(-1)
+        self.source_names = [str(s) for s in self.source_names]
+        n_src = len(self.source_names)
+        if len(self.source_weights) != n_src:
+            raise ValueError(f"{self.source}: {len(self.source_weights)} source weights for {n_src} sources")
+        if not (np.isfinite(self.source_weights).all() and (self.source_weights > 0).all()):
+            raise ValueError(f"{self.source}: source weights must be positive numbers, "
+                             f"got {self.source_weights}")
+        if len(self.episode_source) != self.num_episodes:
+            raise ValueError(f"{self.source}: episode_source has {len(self.episode_source)} entries "
+                             f"for {self.num_episodes} episodes")
+        if self.episode_source.size and (self.episode_source.min() < 0 or self.episode_source.max() >= n_src):
+            raise ValueError(f"{self.source}: episode_source has ids outside 0..{n_src - 1}")
 
     @property
     def num_episodes(self) -> int:
@@ -80,6 +364,14 @@ class EpisodeData:
         return int(self.actions.shape[1])
 
     @property
+    def is_mixture(self) -> bool:
+        return self.episode_source is not None
+
+    @property
+    def num_sources(self) -> int:
+        return len(self.source_names) if self.source_names is not None else 1
+
+    @property
     def episode_starts(self) -> np.ndarray:
         return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
 
@@ -89,7 +381,8 @@ class EpisodeData:
 
     def episode(self, i: int) -> np.ndarray:
         """(L, D) float32 actions of episode i."""
-        return np.asarray(self.actions[int(self.episode_starts[i]):int(self.episode_ends[i])], dtype=np.float32)
+        lo, hi = int(self.episode_starts[i]), int(self.episode_ends[i])
+        return np.asarray(self.actions[lo:hi], dtype=np.float32)
 
     def check_finite(self, block: int = 1 << 20) -> None:
         """Raise ValueError naming the episode and step of the first NaN/inf action (reads in blocks)."""
@@ -100,25 +393,58 @@ class EpisodeData:
                 row = lo + int(np.flatnonzero(bad.any(axis=1))[0])
                 ep = int(np.searchsorted(self.episode_ends, row, side="right"))
                 step = row - int(self.episode_starts[ep])
-                raise ValueError(f"{self.source}: NaN/inf action in episode {ep} at step {step} (row {row})")
+                names = self.extra.get("episode_names")
+                named = f" ({names[ep]})" if names is not None and ep < len(names) else ""
+                dims = np.flatnonzero(bad[row - lo]).tolist()
+                raise ValueError(f"{self.source}: NaN/inf action in episode {ep}{named} at step {step} "
+                                 f"(row {row}, dims {dims})")
 
 
-def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded split of episode indices into (train, val); val has at least one episode when E >= 2."""
+def split_episodes(num_episodes: int, val_fraction: float, seed: int,
+                   groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded split of episode indices into (train, val); val has at least one episode when E >= 2.
+
+    With ``groups`` ((E,) ints, e.g. ``EpisodeData.episode_source`` of a mixture) the split is made
+    within each group (seeded by ``(seed, group)``), so every group with >= 2 episodes has
+    validation episodes. Without it the result is the same as it always was.
+    """
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if groups is not None:
+        groups = np.asarray(groups, dtype=np.int64).reshape(-1)
+        if len(groups) != num_episodes:
+            raise ValueError(f"groups has {len(groups)} entries for {num_episodes} episodes")
+        train, val = [], []
+        for g in np.unique(groups):
+            members = np.flatnonzero(groups == g)
+            perm = members[np.random.default_rng([seed, int(g)]).permutation(len(members))]
+            n_val = _n_val(len(members), val_fraction)
+            train.append(perm[n_val:])
+            val.append(perm[:n_val])
+        return np.sort(np.concatenate(train)).astype(np.int64), np.sort(np.concatenate(val)).astype(np.int64)
     perm = np.random.default_rng(seed).permutation(num_episodes)
-    n_val = int(round(val_fraction * num_episodes))
-    if val_fraction > 0 and num_episodes >= 2:
-        n_val = min(max(n_val, 1), num_episodes - 1)
+    n_val = _n_val(num_episodes, val_fraction)
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _n_val(n: int, val_fraction: float) -> int:
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    return n_val
+
+
+def split_data(data: EpisodeData, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`split_episodes` for ``data``: within each source for a mixture."""
+    return split_episodes(data.num_episodes, val_fraction, seed, groups=data.episode_source)
 
 
 class ChunkDataset:
     """All chunks of horizon H (every ``stride`` steps) of the chosen episodes, read on demand.
 
-    ``chunks(idx)`` reads only the rows it needs, so data that lives on disk (memmap, HDF5, zarr)
-    is never loaded whole.
+    Chunk ids run over the episodes in the order given, and within an episode by start step.
+    ``chunks(idx)`` reads only the rows it needs (one read per episode touched), so data that lives
+    on disk (memmap, HDF5, zarr) is never loaded whole; the index takes O(episodes) memory.
     """
 
     def __init__(self, data: EpisodeData, episodes: np.ndarray | None, horizon: int, stride: int = 1) -> None:
@@ -126,39 +452,122 @@ class ChunkDataset:
             raise ValueError(f"horizon and stride must be positive, got horizon={horizon}, stride={stride}")
         self.data = data
         self.horizon = horizon
-        self.episodes = np.arange(data.num_episodes) if episodes is None else np.asarray(episodes, dtype=np.int64)
-        starts, ends = data.episode_starts, data.episode_ends
-        rows, eps = [], []
-        for e in self.episodes:
-            s = np.arange(starts[e], ends[e], stride, dtype=np.int64)
-            rows.append(s)
-            eps.append(np.full(len(s), e, dtype=np.int64))
-        self.start_rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)  # (M,) global start row
-        self.chunk_episode = np.concatenate(eps) if eps else np.zeros(0, np.int64)  # (M,) episode of chunk
-        self._in_memory = isinstance(data.actions, np.ndarray)
+        self.stride = stride
+        eps = np.arange(data.num_episodes) if episodes is None else np.asarray(episodes, dtype=np.int64)
+        self.episodes = eps.reshape(-1)
+        if self.episodes.size and (self.episodes.min() < 0 or self.episodes.max() >= data.num_episodes):
+            raise ValueError(f"{data.source}: episode ids outside 0..{data.num_episodes - 1}")
+        self._ep_start, self._ep_end = data.episode_starts, data.episode_ends
+        self._counts = (self._ep_end[self.episodes] - self._ep_start[self.episodes] + stride - 1) // stride
+        self._cum = np.cumsum(self._counts).astype(np.int64)  # (E',) chunks up to and including episode k
+        self._first = self._cum - self._counts  # (E',) first chunk id of episode k
+        actions = data.actions
+        self._in_memory = isinstance(actions, np.ndarray) or bool(getattr(actions, "fancy_fast", False))
+        self._start_rows: np.ndarray | None = None
+        self._chunk_episode: np.ndarray | None = None
+        self._mix = self._mixture_index()
 
     def __len__(self) -> int:
-        return len(self.start_rows)
+        return int(self._cum[-1]) if len(self._cum) else 0
+
+    def locate(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) chunk ids -> ((n,) episode, (n,) global start row)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        n = len(self)
+        idx = np.where(idx < 0, idx + n, idx)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"chunk index out of range for {n} chunks")
+        k = np.searchsorted(self._cum, idx, side="right")
+        ep = self.episodes[k]
+        return ep, self._ep_start[ep] + self.stride * (idx - self._first[k])
+
+    @property
+    def start_rows(self) -> np.ndarray:
+        """(M,) global start row of every chunk (materialized on first use: O(M) memory)."""
+        if self._start_rows is None:
+            self._chunk_episode, self._start_rows = self.locate(np.arange(len(self), dtype=np.int64))
+        return self._start_rows
+
+    @property
+    def chunk_episode(self) -> np.ndarray:
+        """(M,) episode of every chunk (materialized on first use: O(M) memory)."""
+        if self._chunk_episode is None:
+            self._chunk_episode, self._start_rows = self.locate(np.arange(len(self), dtype=np.int64))
+        return self._chunk_episode
+
+    def chunk_source(self, idx: np.ndarray) -> np.ndarray:
+        """(n,) chunk ids -> (n,) source id (all 0 without a mixture)."""
+        ep, _ = self.locate(idx)
+        if self.data.episode_source is None:
+            return np.zeros(len(ep), np.int64)
+        return self.data.episode_source[ep]
 
     def row_indices(self, idx: np.ndarray) -> np.ndarray:
         """(n,) chunk ids -> (n, H) global action rows, clipped to each chunk's episode end (padding)."""
-        last = self.data.episode_ends[self.chunk_episode[idx]] - 1  # (n,)
-        rows = self.start_rows[idx, None] + np.arange(self.horizon)[None]  # (n, H)
-        return np.minimum(rows, last[:, None])
+        ep, start = self.locate(idx)
+        rows = start[:, None] + np.arange(self.horizon)[None]  # (n, H)
+        return np.minimum(rows, (self._ep_end[ep] - 1)[:, None])
 
     def chunks(self, idx: np.ndarray | None = None) -> np.ndarray:
         """(n,) chunk ids (all if None) -> (n, H, D) float32 raw actions."""
-        idx = np.arange(len(self)) if idx is None else np.asarray(idx, dtype=np.int64)
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx, dtype=np.int64).reshape(-1)
         rows = self.row_indices(idx)
+        actions = self.data.actions
         if self._in_memory:
-            return np.asarray(self.data.actions[rows], dtype=np.float32)
-        # Lazy backends: one contiguous slice read per chunk.
+            return np.asarray(actions[rows], dtype=np.float32)
+        # Lazy backends: one contiguous read per episode touched (chunks never cross episodes).
         out = np.empty((len(idx), self.horizon, self.data.action_dim), dtype=np.float32)
-        for j, r in enumerate(rows):
-            block = np.asarray(self.data.actions[int(r[0]):int(r[-1]) + 1], dtype=np.float32)
-            out[j] = block[r - r[0]]
+        if not len(idx):
+            return out
+        lo_row, hi_row = rows[:, 0], rows[:, -1] + 1
+        ep = np.searchsorted(self._ep_end, lo_row, side="right")
+        order = np.argsort(ep, kind="stable")
+        bounds = np.flatnonzero(np.diff(ep[order])) + 1
+        for group in np.split(order, bounds):
+            lo, hi = int(lo_row[group].min()), int(hi_row[group].max())
+            if hi - lo <= max(4096, 4 * self.horizon * len(group)):
+                block = np.asarray(actions[lo:hi], dtype=np.float32)
+                out[group] = block[rows[group] - lo]
+            else:  # a few chunks far apart in one long episode: read each chunk alone
+                for j in group:
+                    r = rows[j]
+                    block = np.asarray(actions[int(r[0]):int(r[-1]) + 1], dtype=np.float32)
+                    out[j] = block[r - r[0]]
         return out
 
+    # ---- sampling -------------------------------------------------------------------------------
+
+    def _mixture_index(self) -> dict | None:
+        d = self.data
+        if d.episode_source is None or d.source_weights is None or not len(self.episodes):
+            return None
+        n_src = len(d.source_weights)
+        src = d.episode_source[self.episodes]  # (E',)
+        order = np.argsort(src, kind="stable")  # listed episodes grouped by source
+        counts_sorted = self._counts[order]
+        per_source = np.bincount(src, weights=self._counts, minlength=n_src).astype(np.int64)
+        present = per_source > 0
+        p = np.where(present, d.source_weights, 0.0)
+        return {"order": order, "cum": np.cumsum(counts_sorted), "counts_sorted": counts_sorted,
+                "count": per_source, "first": np.cumsum(per_source) - per_source, "p": p / p.sum()}
+
+    def source_probabilities(self) -> np.ndarray | None:
+        """(S,) probability that a sampled chunk comes from each source (None without a mixture)."""
+        return None if self._mix is None else self._mix["p"].copy()
+
+    def sample_indices(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n chunk ids with replacement: uniform over chunks, or source-weighted for a mixture."""
+        if len(self) == 0:
+            raise ValueError(f"{self.data.source}: no chunks to sample")
+        m = self._mix
+        if m is None:
+            return rng.integers(0, len(self), size=n)
+        s = rng.choice(len(m["p"]), size=n, p=m["p"])
+        g = m["first"][s] + rng.integers(0, m["count"][s])  # position among chunks grouped by source
+        j = np.searchsorted(m["cum"], g, side="right")
+        within = g - (m["cum"][j] - m["counts_sorted"][j])
+        return self._first[m["order"][j]] + within
+
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """n chunks drawn uniformly with replacement: (n, H, D)."""
-        return self.chunks(rng.integers(0, len(self), size=n))
+        """n chunks drawn with replacement (uniformly, or source-weighted for a mixture): (n, H, D)."""
+        return self.chunks(self.sample_indices(rng, n))

@@ -1,0 +1,138 @@
+"""Learning curve of the CPU `small` preset on the bundled Meta-World MT10 data.
+
+Trains for a wall-clock budget (default 120 minutes) with the cosine schedule laid over the whole
+budget (the step count is set from the measured step time), and evaluates the tokenizer on every
+chunk of the held-out episodes at the milestones (default 10, 30, 60, 120 minutes): VRR at each
+sigma, MSE, codebook usage, for 1 and 10 flow steps. Results are rewritten after every milestone:
+
+    benchmarks/results/core.json, benchmarks/results/core.md
+
+Usage: python benchmarks/core_curve.py [--minutes 120] [--milestones 10,30,60,120] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from catok import CATokTokenizer, get_preset
+from catok.data import load_data
+from catok.data.episodes import ChunkDataset
+from catok.evaluate import evaluate_tokenizer, measure_throughput
+from catok.metrics import machine_info
+from catok.train import train
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def measure_step_time(data, model_cfg, train_cfg, out: Path, steps: int = 60) -> float:
+    t0 = time.perf_counter()
+    train(data, model_cfg, train_cfg.replace(steps=steps, warmup_steps=1, eval_every=10**9, save_every=10**9),
+          out, progress=False)
+    return (time.perf_counter() - t0) / steps
+
+
+def write_results(path_json: Path, result: dict) -> None:
+    path_json.write_text(json.dumps(result, indent=2) + "\n")
+    lines = [f"# CATok `{result['preset']}` on {result['data']} (held-out episodes, K={result['num_tokens']})", "",
+             f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
+             f"{result['batch_size']}, cosine schedule over {result['scheduled_steps']} steps. "
+             f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes.", "",
+             "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in result["curve"]:
+        for s in ("1", "10"):
+            b = c["by_decode_steps"][s]
+            lines.append(f"| {c['minutes']:.1f} | {c['step']} | {s} | {b['mse']:.5f} | "
+                         + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05"))
+                         + f" | {c['codes_used']} |")
+    if "decode_chunks_per_s" in result:
+        lines += ["", "Throughput (chunks/s): " + ", ".join(
+            f"{k} {v:,.0f}" for k, v in {**result["encode_chunks_per_s"], **result["decode_chunks_per_s"]}.items())]
+    m = result["machine"]
+    lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}."]
+    path_json.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=120.0)
+    ap.add_argument("--milestones", default="10,30,60,120")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--data", default="metaworld-mt10")
+    ap.add_argument("--out", default=str(RESULTS / "core.json"))
+    ap.add_argument("--work", default="runs/core_curve")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    torch.set_num_threads(args.threads)
+    preset = get_preset(args.preset)
+    data = load_data(args.data)
+    model_cfg = preset.model.replace(action_dim=data.action_dim)
+    work = Path(args.work)
+    step_time = measure_step_time(data, model_cfg, preset.train, work / "probe")
+    budget_s = args.minutes * 60
+    steps = int(budget_s / step_time * 0.95)
+    train_cfg = preset.train.replace(steps=steps, eval_every=max(steps // 20, 1), save_every=max(steps // 20, 1))
+    milestones = sorted(float(m) for m in args.milestones.split(",") if float(m) <= args.minutes)
+    val_eps = None
+    result: dict = {"preset": args.preset, "data": args.data, "num_tokens": model_cfg.num_tokens,
+                    "budget_minutes": args.minutes, "threads": args.threads, "lr": train_cfg.lr,
+                    "batch_size": train_cfg.batch_size, "scheduled_steps": steps,
+                    "probe_step_seconds": step_time, "curve": [], "machine": machine_info()}
+    out_json = Path(args.out)
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    pending = list(milestones)
+    state: dict = {}
+
+    def callback(step: int, model, normalizer) -> bool:
+        nonlocal val_eps
+        minutes = (time.perf_counter() - t0) / 60
+        if not pending or minutes < pending[0]:
+            return False
+        pending.pop(0)
+        if val_eps is None:
+            from catok.data.episodes import split_episodes
+
+            _, val_eps = split_episodes(data.num_episodes, train_cfg.val_fraction, train_cfg.seed)
+            state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
+        tok = CATokTokenizer(model_cfg, normalizer, model)
+        report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
+        model.train()
+        point = {"minutes": round(minutes, 2), "step": step, "mse": report["steps1"]["mse"],
+                 "vrr": report["steps1"]["vrr"], "codes_used": report["codebook"]["codes_used"],
+                 "perplexity": report["codebook"]["perplexity"],
+                 "by_decode_steps": {"1": report["steps1"], "10": report["steps10"]}}
+        result["curve"].append(point)
+        result.update(train_minutes=point["minutes"], mse=point["mse"], vrr=point["vrr"],
+                      mse_steps10=report["steps10"]["mse"], vrr_steps10=report["steps10"]["vrr"],
+                      val_chunks=len(state["val"]), val_episodes=len(val_eps))
+        logging.info("milestone %.1f min (step %d): MSE %.5f VRR@0.02 %.3f (1 step) %.3f (10 steps), %d codes",
+                     minutes, step, point["mse"], point["vrr"]["0.02"], report["steps10"]["vrr"]["0.02"],
+                     point["codes_used"])
+        write_results(out_json, result)
+        return not pending
+
+    res = train(data, model_cfg, train_cfg, work / "run", progress=False, max_seconds=budget_s + 60,
+                callback=callback)
+    x = res.tokenizer.normalizer.normalize(torch.from_numpy(state["val"][:256])).numpy()
+    tp = measure_throughput(res.tokenizer, x)
+    result["encode_chunks_per_s"] = {"batch1": tp["encode_batch1"], "batch256": tp["encode_batch256"]}
+    result["decode_chunks_per_s"] = {"batch1_steps1": tp["decode_batch1_steps1"],
+                                     "batch256_steps1": tp["decode_batch256_steps1"],
+                                     "batch1_steps10": tp["decode_batch1_steps10"],
+                                     "batch256_steps10": tp["decode_batch256_steps10"]}
+    result["final_step"] = res.steps
+    write_results(out_json, result)
+    logging.info("wrote %s", out_json)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,216 @@
+"""CATok and its Table-3 ablations behind the common tokenizer interface.
+
+``catok``   the method (conditional annealing), ``catok-b`` without conditional annealing,
+``catok-c`` VQ-VAE with the same MMDiT decoder trained with random token masking,
+``catok-d`` VQ-VAE with the same MMDiT decoder (``catok.presets.ablation_config``).
+
+``fit`` runs the real training loop (``catok.train.train``): each training chunk becomes one
+"episode" of length H read with stride H, so ``ChunkDataset`` yields exactly the given chunks, none
+crossing another and none padded; the normalizer is fitted on all their rows, as for the baselines.
+No validation split is taken inside (``val_fraction=0``): pass ``val_chunks`` to get a held-out MSE
+in ``fit_info``. A folder written by ``save_pretrained`` is a plain ``CATokTokenizer`` folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import flow
+from ..config import CATokConfig, TrainConfig
+from ..data.episodes import EpisodeData
+from ..model import CATokModel
+from ..presets import ablation_config, get_preset
+from ..tokenizer import CATokTokenizer
+from ..validation import ArrayLike
+from .protocol import (
+    ActionTokenizer,
+    DecodeOutput,
+    check_mode,
+    check_num_steps,
+    check_prefix_length,
+    read_config,
+)
+
+logger = logging.getLogger(__name__)
+
+VARIANTS = {"catok": "a", "catok-b": "b", "catok-c": "c", "catok-d": "d"}
+_BUDGET_SAFETY = 0.85  # fraction of the remaining budget given to training steps (setup and saving take the rest)
+
+
+def variant_of(config: CATokConfig) -> str:
+    """The registry name of a CATok config, read off its decoder settings."""
+    dec = config.decoder
+    if dec.objective == "direct":
+        return "catok-c" if dec.random_token_mask_prob > 0 else "catok-d"
+    return "catok" if dec.conditional_annealing else "catok-b"
+
+
+def _measure_step_seconds(config: CATokConfig, x: torch.Tensor, batch_size: int, seed: int) -> float:
+    """Seconds per training step of a throwaway model (second of two timed steps)."""
+    torch.manual_seed(seed)
+    model = CATokModel(config).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    gen = torch.Generator().manual_seed(seed)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        out = model.loss(x[torch.randint(len(x), (batch_size,), generator=gen)])
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return times[-1]
+
+
+class CATokAdapter(ActionTokenizer):
+    """A CATok variant as an ``ActionTokenizer``.
+
+    Args:
+        horizon, action_dim: H and D (they override those of ``model_config``).
+        variant: ``"catok"``, ``"catok-b"``, ``"catok-c"`` or ``"catok-d"``.
+        model_config: base architecture (default: the ``small`` preset's); the variant is applied
+            to it with ``ablation_config``.
+        train_config: run settings (default: the ``small`` preset's). ``fit`` overrides ``stride``
+            (H), ``val_fraction`` (0), ``seed`` and, when given, ``steps``.
+        mask_prob: random token masking probability of variant C.
+    """
+
+    fixed_length = True
+    supports_prefix = True
+
+    def __init__(self, horizon: int, action_dim: int, variant: str = "catok", model_config: CATokConfig | None = None,
+                 train_config: TrainConfig | None = None, mask_prob: float = 0.5) -> None:
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown CATok variant {variant!r}; expected one of {list(VARIANTS)}")
+        preset = get_preset("small")
+        base = (model_config or preset.model).replace(horizon=int(horizon), action_dim=int(action_dim))
+        self._setup(ablation_config(base, VARIANTS[variant], mask_prob), train_config or preset.train)
+
+    def _setup(self, config: CATokConfig, train_config: TrainConfig, tokenizer: CATokTokenizer | None = None) -> None:
+        self.model_config, self.train_config = config, train_config
+        self.name = variant_of(config)
+        self.horizon, self.action_dim = config.horizon, config.action_dim
+        self.tokenizer = tokenizer
+        self.normalizer = tokenizer.normalizer if tokenizer is not None else None
+        self.fit_info: dict[str, Any] = {}
+
+    @classmethod
+    def from_tokenizer(cls, tokenizer: CATokTokenizer, train_config: TrainConfig | None = None) -> CATokAdapter:
+        """Wrap an existing (trained) ``CATokTokenizer``; the variant is read off its config."""
+        self = cls.__new__(cls)
+        self._setup(tokenizer.config, train_config or get_preset("small").train, tokenizer)
+        return self
+
+    @property
+    def vocab_size(self) -> int:
+        return self.model_config.vocab_size
+
+    @property
+    def num_tokens(self) -> int:
+        return self.model_config.num_tokens
+
+    def _require_tokenizer(self) -> CATokTokenizer:
+        self._require_fitted()
+        assert self.tokenizer is not None
+        return self.tokenizer
+
+    # ---- fit -----------------------------------------------------------------------------------
+    def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
+            budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
+            progress: bool = False) -> CATokAdapter:
+        """Train with ``catok.train.train`` for ``steps`` or as many as fit in ``budget_seconds``.
+
+        With a budget, the step count is chosen up front from the measured time of one training
+        step (so the warm-up + cosine schedule runs to its end within the budget).
+        """
+        from ..train import train
+
+        start = time.perf_counter()
+        x_norm = torch.from_numpy(self._fit_normalizer(train_chunks))  # checks the chunks too
+        n, h, d = x_norm.shape
+        cfg = self.train_config.replace(stride=h, val_fraction=0.0, seed=seed)
+        total = int(steps) if steps is not None else cfg.steps
+        if budget_seconds is not None:
+            step_s = _measure_step_seconds(self.model_config, x_norm, cfg.batch_size, seed)
+            left = budget_seconds - (time.perf_counter() - start)
+            fit_steps = max(1, int(_BUDGET_SAFETY * left / step_s))
+            total = min(total, fit_steps) if steps is not None else fit_steps
+            logger.info("%s: %.3f s/step measured, %d steps fit in %.1f s", self.name, step_s, total, budget_seconds)
+        cfg = cfg.replace(steps=total, warmup_steps=min(cfg.warmup_steps, total // 5),
+                          save_every=total, eval_every=total, log_every=min(cfg.log_every, total))
+        data = EpisodeData(actions=np.asarray(train_chunks, np.float32).reshape(-1, d),
+                           episode_ends=np.arange(1, n + 1, dtype=np.int64) * h, source="<training chunks>")
+        with tempfile.TemporaryDirectory(prefix="catok-fit-") as tmp:
+            result = train(data, self.model_config, cfg, tmp, progress=progress)
+        self.tokenizer = result.tokenizer
+        self.normalizer = result.tokenizer.normalizer
+        last = result.history[-1] if result.history else {}
+        self.fit_info = {"steps": result.steps, "seconds": time.perf_counter() - start,
+                         "train_loss": last.get("loss", float("nan"))}
+        if val_chunks is not None:
+            pred = self._normalized_chunks(self.decode(self.encode(val_chunks)))[0]
+            self.fit_info["val_mse"] = float(((pred - self._normalized_chunks(val_chunks)[0]) ** 2).mean())
+        logger.info("%s: %s", self.name, self.fit_info)
+        return self
+
+    # ---- encode / decode -----------------------------------------------------------------------
+    def encode(self, chunks: ArrayLike) -> np.ndarray:
+        tok = self._require_tokenizer()
+        x, batched = self._normalized_chunks(chunks)
+        ids = tok.encode_normalized(torch.from_numpy(x)).numpy()
+        return ids if batched else ids[0]
+
+    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> DecodeOutput:
+        check_mode(mode)
+        check_num_steps(num_steps)
+        tok = self._require_tokenizer()
+        ids, batched = self._fixed_tokens(tokens)
+        x = self._raw(tok.decode_normalized(ids, num_steps))
+        return self._finish(x, np.ones(x.shape[0], bool), batched)
+
+    @torch.inference_mode()
+    def decode_with_zeroed_tail(self, ids: torch.Tensor, k: int, num_steps: int = 1) -> torch.Tensor:
+        """(B, K) ids -> normalized (B, H, D), with the token embeddings at positions >= k set to zeros.
+
+        CATok has no mask token: a masked slot is an exact-zero embedding (``flow.apply_token_mask``,
+        the value conditional annealing and ablation C train with), so the dropped tail is zeroed
+        the same way before the decoder adds its slot positions. Note that annealing masks the
+        *leading* floor(tK) tokens, so a zeroed tail at t=0 is not a pattern the flow decoders
+        (catok, catok-b) saw in training; ablation C's random masking covers it.
+        """
+        model = self._require_tokenizer().model.eval()
+        dev = next(model.parameters()).device
+        ids = ids.to(dev)
+        emb = model.quantizer.lookup(ids)  # (B, K, W)
+        keep = torch.arange(self.num_tokens, device=dev)[None].expand(ids.shape[0], -1) < k  # (B, K)
+        emb = flow.apply_token_mask(emb, keep)
+        x0 = emb.new_zeros(ids.shape[0], self.horizon, self.action_dim)  # (B, H, D)
+        if self.model_config.decoder.objective == "direct":  # VQ-VAE ablations: one pass from zeros at t=0
+            return model.decoder(x0, emb.new_zeros(ids.shape[0]), emb).cpu()
+        return flow.euler(lambda x, t: model.decoder(x, t, emb), x0, num_steps).cpu()
+
+    def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
+        """Decode from the first k tokens, the rest zeroed (see ``decode_with_zeroed_tail``)."""
+        k = check_prefix_length(k, self.num_tokens)
+        check_num_steps(num_steps)
+        ids, batched = self._fixed_tokens(tokens)
+        x = self._raw(torch.cat([self.decode_with_zeroed_tail(p, k, num_steps) for p in ids.split(4096)]))
+        return x if batched else x[0]
+
+    # ---- persistence ---------------------------------------------------------------------------
+    def save_pretrained(self, path: str | Path) -> Path:
+        return self._require_tokenizer().save_pretrained(path)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> CATokAdapter:
+        cfg = read_config(path)
+        if cfg.get("model_type", "catok") != "catok":
+            raise ValueError(f"{Path(path)} is not a CATok tokenizer folder (model_type={cfg.get('model_type')!r})")
+        return cls.from_tokenizer(CATokTokenizer.from_pretrained(path))

@@ -1,0 +1,287 @@
+"""One interface for every action tokenizer (CATok, its ablations and the baselines) and a registry.
+
+Every tokenizer maps raw action chunks (B, H, D) to discrete ids and back, through the same
+per-dim quantile normalization (q01/q99 -> [-1, 1], clipped; ``catok.normalize``) fitted on the
+training chunks. Numpy in, numpy out; an unbatched chunk (H, D) gives unbatched tokens and back,
+as ``CATokTokenizer`` does.
+
+A tokenizer folder always holds ``config.json``; its ``"tokenizer_type"`` field names the class
+that reads it back (``load_tokenizer``). CATok folders are the plain ``CATokTokenizer`` format
+(``"model_type": "catok"``); their variant is read off the decoder config.
+"""
+
+from __future__ import annotations
+
+import abc
+import difflib
+import importlib
+import json
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+import torch
+
+from ..normalize import QuantileNormalizer
+from ..validation import ArrayLike, check_actions, check_tokens
+
+CONFIG_NAME = "config.json"
+NORMALIZER_NAME = "normalizer.json"
+DECODE_MODES = ("strict", "relaxed")
+
+Tokens = np.ndarray | list[np.ndarray]
+
+
+class DecodeOutput(NamedTuple):
+    """``actions`` (B, H, D) raw units (or (H, D)); ``valid`` (B,) bool (or a 0-d array).
+
+    ``valid`` is False where the decoder fell back to the all-zeros chunk in normalized units
+    (FAST strict on a sequence that is not H*D coefficients long), or where the output is not finite.
+    """
+
+    actions: np.ndarray
+    valid: np.ndarray
+
+
+class ActionTokenizer(abc.ABC):
+    """What every tokenizer offers.
+
+    Attributes:
+        name: registry name (``"bin"``, ``"fast"``, ``"oat"``, ``"catok"``, ``"catok-b"``, ...).
+        horizon, action_dim: H and D of the chunks it takes.
+        fixed_length: True if every chunk becomes exactly ``num_tokens`` ids.
+        supports_prefix: True if ``prefix_decode`` is meaningful (ordered tokens: OAT, CATok).
+        normalizer: the fitted quantile normalizer (None before ``fit``).
+    """
+
+    name: str
+    fixed_length: ClassVar[bool]
+    supports_prefix: ClassVar[bool] = False
+    horizon: int
+    action_dim: int
+    normalizer: QuantileNormalizer | None
+
+    @property
+    @abc.abstractmethod
+    def vocab_size(self) -> int:
+        """Ids lie in [0, vocab_size)."""
+
+    @property
+    @abc.abstractmethod
+    def num_tokens(self) -> int:
+        """Tokens per chunk (fixed length) or an upper bound on them (variable length)."""
+
+    @abc.abstractmethod
+    def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
+            budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
+            progress: bool = False) -> ActionTokenizer:
+        """Fit on raw training chunks (N, H, D): normalizer (+ BPE / network). Returns self."""
+
+    @abc.abstractmethod
+    def encode(self, chunks: ArrayLike) -> Tokens:
+        """Raw chunks (B, H, D) -> int64 ids (B, K), or a list of B 1-D arrays if variable length.
+
+        An unbatched chunk (H, D) gives (K,) ids.
+        """
+
+    @abc.abstractmethod
+    def decode_with_validity(self, tokens: Tokens | ArrayLike, *, mode: str = "strict",
+                             num_steps: int = 1) -> DecodeOutput:
+        """Ids -> (raw actions (B, H, D), valid (B,)); see ``DecodeOutput``."""
+
+    def decode(self, tokens: Tokens | ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> np.ndarray:
+        """Ids -> raw actions (B, H, D) (or (H, D) for one unbatched sequence).
+
+        Args:
+            mode: ``"strict"`` (a FAST sequence that is not H x D coefficients decodes to the
+                zeros fallback, as in the reference) or ``"relaxed"`` (pad/truncate, as lerobot).
+                Fixed-length tokenizers accept both and behave the same.
+            num_steps: flow ODE steps (CATok flow decoders only; ignored elsewhere).
+        """
+        return self.decode_with_validity(tokens, mode=mode, num_steps=num_steps).actions
+
+    def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
+        """Decode from the first ``k`` tokens only (ordered tokenizers)."""
+        raise NotImplementedError(f"{self.name} tokens are not ordered; prefix_decode is for oat and catok")
+
+    @abc.abstractmethod
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write the tokenizer folder atomically."""
+
+    @classmethod
+    @abc.abstractmethod
+    def from_pretrained(cls, path: str | Path) -> ActionTokenizer:
+        """Rebuild from a folder written by ``save_pretrained`` (bit-exact)."""
+
+    # ---- shared helpers ------------------------------------------------------------------------
+    def _require_fitted(self) -> QuantileNormalizer:
+        if self.normalizer is None:
+            raise RuntimeError(f"this {self.name} tokenizer is not fitted: call fit(train_chunks) first")
+        return self.normalizer
+
+    def _normalized_chunks(self, chunks: ArrayLike) -> tuple[np.ndarray, bool]:
+        """Raw chunks -> (normalized float32 (B, H, D) in [-1, 1], was_batched), checked."""
+        norm = self._require_fitted()
+        x, _, batched = check_actions(chunks, self.horizon, self.action_dim)
+        return norm.normalize(x).numpy(), batched
+
+    def _raw(self, x_norm: np.ndarray | torch.Tensor) -> np.ndarray:
+        """Normalized (B, H, D) -> raw units float32."""
+        x = torch.as_tensor(np.asarray(x_norm, dtype=np.float32))
+        return self._require_fitted().unnormalize(x).numpy()
+
+    def _fixed_tokens(self, tokens: ArrayLike) -> tuple[torch.Tensor, bool]:
+        ids, _, batched = check_tokens(tokens, self.num_tokens, self.vocab_size)
+        return ids, batched
+
+    def _fit_normalizer(self, train_chunks: np.ndarray) -> np.ndarray:
+        """Check the training chunks, fit the normalizer on all their rows; -> normalized (N, H, D)."""
+        x, _, _ = check_actions(train_chunks, self.horizon, self.action_dim)
+        self.normalizer = QuantileNormalizer.fit(x.numpy().reshape(-1, self.action_dim))
+        return self.normalizer.normalize(x).numpy()
+
+    @staticmethod
+    def _finish(actions: np.ndarray, valid: np.ndarray, batched: bool) -> DecodeOutput:
+        valid = valid & np.isfinite(actions).all(axis=(1, 2))
+        return DecodeOutput(actions, valid) if batched else DecodeOutput(actions[0], valid[0])
+
+    def _base_config(self) -> dict[str, Any]:
+        return {"tokenizer_type": self.name, "horizon": self.horizon, "action_dim": self.action_dim}
+
+    def __repr__(self) -> str:
+        kind = "fixed" if self.fixed_length else "variable, at most"
+        fitted = "" if self.normalizer is not None else ", not fitted"
+        return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, action_dim={self.action_dim}, "
+                f"vocab_size={self.vocab_size}, tokens={kind} {self.num_tokens}{fitted})")
+
+
+def check_mode(mode: str) -> str:
+    if mode not in DECODE_MODES:
+        raise ValueError(f"mode must be one of {DECODE_MODES}, got {mode!r}")
+    return mode
+
+
+def check_num_steps(num_steps: int) -> int:
+    if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    return num_steps
+
+
+def check_prefix_length(k: int, num_tokens: int) -> int:
+    if not isinstance(k, int | np.integer) or isinstance(k, bool) or not 0 <= k <= num_tokens:
+        raise ValueError(f"prefix length k must be an int in [0, {num_tokens}], got {k!r}")
+    return int(k)
+
+
+def check_variable_tokens(tokens: Any, vocab_size: int) -> tuple[list[np.ndarray], bool]:
+    """Variable-length ids -> (list of int64 1-D arrays, was_batched).
+
+    A batch is a list/tuple of sequences or a 2-D integer array; one sequence is a 1-D integer
+    array or a list of ints. Each id must lie in [0, vocab_size).
+    """
+    if isinstance(tokens, torch.Tensor):
+        tokens = tokens.detach().cpu().numpy()
+    if isinstance(tokens, np.ndarray):
+        if tokens.ndim == 1:
+            seqs, batched = [tokens], False
+        elif tokens.ndim == 2:
+            seqs, batched = list(tokens), True
+        else:
+            raise ValueError(f"tokens must be a 1-D sequence or a batch of sequences, got shape {tokens.shape}")
+    elif isinstance(tokens, list | tuple):
+        if len(tokens) and all(isinstance(t, int | np.integer) and not isinstance(t, bool) for t in tokens):
+            seqs, batched = [np.asarray(tokens)], False
+        else:
+            seqs, batched = list(tokens), True
+    else:
+        raise TypeError(f"tokens must be a list of id sequences or an integer array, got {type(tokens).__name__}")
+    if not seqs:
+        raise ValueError("tokens is an empty batch (B = 0); expected at least one sequence")
+    out = []
+    for b, seq in enumerate(seqs):
+        if isinstance(seq, torch.Tensor):
+            seq = seq.detach().cpu().numpy()
+        arr = np.asarray(seq)
+        if arr.size == 0:
+            out.append(np.zeros(0, np.int64))
+            continue
+        if arr.ndim != 1:
+            raise ValueError(f"token sequence {b} must be 1-D, got shape {arr.shape}")
+        if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+            raise TypeError(f"token sequence {b} must hold integer ids, got dtype {arr.dtype}")
+        arr = arr.astype(np.int64)
+        bad = np.flatnonzero((arr < 0) | (arr >= vocab_size))
+        if bad.size:
+            raise ValueError(
+                f"token id {int(arr[bad[0]])} at sequence {b}, position {int(bad[0])} is outside [0, {vocab_size})"
+            )
+        out.append(arr)
+    return out, batched
+
+
+# ---- registry ------------------------------------------------------------------------------------
+# name -> (module, class, constructor kwargs, description). Modules are imported on first use, so
+# the optional dependencies of one baseline (tokenizers, vector-quantize-pytorch) are needed only
+# when that baseline is used.
+_REGISTRY: dict[str, tuple[str, str, dict[str, Any], str]] = {
+    "bin": ("bin", "BinTokenizer", {}, "OpenVLA-style binning: 256 uniform bins per dim, H x D tokens"),
+    "fast": ("fast", "FASTTokenizer", {}, "FAST: DCT + scale + round + byte-level BPE (variable length)"),
+    "oat": ("oat", "OATTokenizer", {}, "OAT: register-token transformer + FSQ [8,5,5,5] + nested dropout"),
+    "catok": ("catok_adapter", "CATokAdapter", {"variant": "catok"}, "CATok (conditional annealing)"),
+    "catok-b": ("catok_adapter", "CATokAdapter", {"variant": "catok-b"},
+                "CATok ablation B: no conditional annealing"),
+    "catok-c": ("catok_adapter", "CATokAdapter", {"variant": "catok-c"},
+                "CATok ablation C: VQ-VAE + MMDiT decoder + random token masking"),
+    "catok-d": ("catok_adapter", "CATokAdapter", {"variant": "catok-d"},
+                "CATok ablation D: VQ-VAE + MMDiT decoder"),
+}
+
+TOKENIZERS: dict[str, str] = {name: entry[3] for name, entry in _REGISTRY.items()}
+
+
+def _unknown(name: str) -> ValueError:
+    close = difflib.get_close_matches(str(name), _REGISTRY, n=1, cutoff=0.0)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    return ValueError(f"unknown tokenizer {name!r}.{hint} Available: {', '.join(_REGISTRY)}")
+
+
+def tokenizer_class(name: str) -> type[ActionTokenizer]:
+    if name not in _REGISTRY:
+        raise _unknown(name)
+    module, cls_name, _, _ = _REGISTRY[name]
+    return getattr(importlib.import_module(f"{__package__}.{module}"), cls_name)
+
+
+def make_tokenizer(name: str, horizon: int, action_dim: int, **kwargs: Any) -> ActionTokenizer:
+    """An unfitted tokenizer by registry name, e.g. ``make_tokenizer("fast", 20, 4, scale=10)``."""
+    cls = tokenizer_class(name)
+    return cls(horizon, action_dim, **{**_REGISTRY[name][2], **kwargs})
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"tokenizer folder {str(path)!r} does not exist (or is not a folder)")
+    if not (path / CONFIG_NAME).is_file():
+        raise FileNotFoundError(f"tokenizer folder {str(path)!r} has no {CONFIG_NAME}")
+    try:
+        return json.loads((path / CONFIG_NAME).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path / CONFIG_NAME} is not valid JSON: {e}") from e
+
+
+def expect_type(config: dict[str, Any], name: str, path: str | Path) -> None:
+    if config.get("tokenizer_type") != name:
+        raise ValueError(f"{Path(path) / CONFIG_NAME} has tokenizer_type={config.get('tokenizer_type')!r}, "
+                         f"expected {name!r}")
+
+
+def load_tokenizer(path: str | Path) -> ActionTokenizer:
+    """Load any tokenizer folder, dispatching on ``tokenizer_type`` in its config.json."""
+    config = read_config(path)
+    name = config.get("tokenizer_type")
+    if name is None and config.get("model_type") == "catok":
+        name = "catok"  # a CATokTokenizer folder; the adapter reads the variant off the config
+    if name is None:
+        raise ValueError(f"{Path(path) / CONFIG_NAME} names no tokenizer_type (expected one of {list(_REGISTRY)})")
+    return tokenizer_class(name).from_pretrained(path)

@@ -1,0 +1,85 @@
+import json
+
+import numpy as np
+import pytest
+
+from catok.cli import main
+
+
+def test_train_then_eval_end_to_end(tmp_path, capsys):
+    out = tmp_path / "tok"
+    assert main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "30",
+                 "--no-progress", "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "VRR" in printed and "held-out episodes" in printed
+    assert {"config.json", "model.safetensors", "normalizer.json", "split.json", "eval.json"} <= \
+        {p.name for p in out.iterdir()}
+    report_path = tmp_path / "eval.json"
+    assert main(["eval", "--tokenizer", str(out), "--data", "metaworld-mt10", "--json", str(report_path),
+                 "--max-chunks", "128", "--no-speed"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["num_chunks"] == 128 and report["cr"] == pytest.approx(20 * 4 / 8)
+    assert set(report["vrr"]) == {"0.005", "0.01", "0.02", "0.05"}
+    assert 0 <= report["steps1"]["mse"] < 1.0 and report["codebook"]["codes_used"] >= 1
+    # resume continues the same run for more steps
+    assert main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "40",
+                 "--resume", "--no-progress", "--no-eval"]) == 0
+    steps = [json.loads(line)["step"] for line in (out / "log.jsonl").read_text().splitlines()]
+    assert steps[-1] == 40
+
+
+def test_eval_reports_throughput(tiny_trained, tmp_path):
+    path = tmp_path / "e.json"
+    assert main(["eval", "--tokenizer", str(tiny_trained.out_dir), "--data", "metaworld-mt10",
+                 "--max-chunks", "64", "--json", str(path)]) == 0
+    tp = json.loads(path.read_text())["throughput"]
+    for key in ("encode_batch1", "encode_batch256", "decode_batch1_steps1", "decode_batch256_steps1",
+                "decode_batch256_steps10", "threads"):
+        assert tp[key] > 0
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["train", "--data", "metaworld-mt10", "--preset", "smal", "--out", "x"], "Did you mean 'small'"),
+    (["train", "--data", "no/such/file.npz", "--preset", "tiny", "--out", "x"], "neither a bundled"),
+    (["train", "--data", "metaworld-mt1", "--preset", "tiny", "--out", "x"], "metaworld-mt10"),
+    (["eval", "--tokenizer", "no/such/dir", "--data", "metaworld-mt10"], "does not exist"),
+])
+def test_user_errors_exit_2(argv, match, capsys):
+    assert main(argv) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_bad_dataset_files(tmp_path, capsys):
+    trunc = tmp_path / "t.npz"
+    np.savez(trunc, actions=np.zeros((10, 4), np.float32), episode_ends=np.array([10]))
+    trunc.write_bytes(trunc.read_bytes()[:50])
+    assert main(["data", "info", str(trunc)]) == 2
+    assert "t.npz" in capsys.readouterr().err
+    ragged = tmp_path / "r.npz"
+    np.savez(ragged, actions=np.zeros((10, 4), np.float32), episode_ends=np.array([4, 12]))
+    assert main(["train", "--data", str(ragged), "--preset", "tiny", "--out", str(tmp_path / "o")]) == 2
+    assert "ragged" in capsys.readouterr().err
+    nan = tmp_path / "n.npz"
+    a = np.zeros((10, 4), np.float32)
+    a[6, 1] = np.nan
+    np.savez(nan, actions=a, episode_ends=np.array([5, 10]))
+    assert main(["train", "--data", str(nan), "--preset", "tiny", "--out", str(tmp_path / "o")]) == 2
+    assert "episode 1 at step 1" in capsys.readouterr().err
+    nokey = tmp_path / "k.npz"
+    np.savez(nokey, action=a, ends=np.array([10]))
+    assert main(["data", "info", str(nokey)]) == 2
+    err = capsys.readouterr().err
+    assert "missing key" in err and "'action'" in err
+
+
+def test_data_info(capsys):
+    assert main(["data", "info", "metaworld-mt10"]) == 0
+    out = capsys.readouterr().out
+    assert "200 episodes" in out and "action dim 4" in out
+
+
+def test_presets_listed(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    for name in ("libero", "bridge", "robotwin", "small", "tiny"):
+        assert name in out

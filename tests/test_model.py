@@ -1,0 +1,93 @@
+import dataclasses
+
+import pytest
+import torch
+
+from catok import get_preset
+from catok.config import CATokConfig, DecoderConfig, EncoderConfig, QuantizerConfig
+from catok.model import CATokModel
+from catok.presets import ablation_config
+
+
+def tiny_model(**decoder_kw) -> CATokModel:
+    cfg = get_preset("tiny").model
+    if decoder_kw:
+        cfg = cfg.replace(decoder=dataclasses.replace(cfg.decoder, **decoder_kw))
+    torch.manual_seed(0)
+    model = CATokModel(cfg).eval()
+    # adaLN-Zero starts with zero modulation/output: randomize so that the test is not vacuous.
+    with torch.no_grad():
+        for p in model.decoder.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    return model
+
+
+def test_masked_tokens_have_exactly_no_effect():
+    model = tiny_model()
+    k = model.config.num_tokens
+    x_t = torch.randn(5, 20, 4)
+    tokens = torch.randn(5, k, model.config.width)
+    for t_val in (0.0, 0.1, 0.3, 0.55, 0.99):
+        t = torch.full((5,), t_val)
+        n_masked = int(t_val * k)
+        other = tokens.clone()
+        other[:, :n_masked] = torch.randn(5, n_masked, model.config.width) * 100
+        v1, v2 = model.decoder(x_t, t, tokens), model.decoder(x_t, t, other)
+        assert torch.equal(v1, v2), f"masked tokens changed v at t={t_val}"
+        if n_masked < k:  # an active token does change v
+            changed = tokens.clone()
+            changed[:, n_masked] += 1.0
+            assert not torch.equal(v1, model.decoder(x_t, t, changed))
+
+
+def test_without_annealing_leading_tokens_act_late():
+    model = tiny_model(conditional_annealing=False)
+    x_t, tokens = torch.randn(3, 20, 4), torch.randn(3, model.config.num_tokens, model.config.width)
+    t = torch.full((3,), 0.9)
+    other = tokens.clone()
+    other[:, 0] += 5.0
+    assert not torch.equal(model.decoder(x_t, t, tokens), model.decoder(x_t, t, other))
+
+
+def test_loss_is_finite_and_backpropagates_into_encoder():
+    model = tiny_model().train()
+    out = model.loss(torch.rand(8, 20, 4) * 2 - 1)
+    assert torch.isfinite(out.loss)
+    out.loss.backward()
+    assert model.encoder.queries.grad is not None and model.encoder.queries.grad.abs().sum() > 0
+    assert set(out.metrics) >= {"l_fm", "l_smooth", "l_vq", "batch_codes_used"}
+
+
+@pytest.mark.parametrize("variant", ["a", "b", "c", "d"])
+def test_ablations_build_and_decode(variant):
+    cfg = ablation_config(get_preset("tiny").model, variant)
+    model = CATokModel(cfg)
+    loss = model.loss(torch.rand(4, 20, 4))
+    loss.loss.backward()
+    model.eval()
+    assert model.decode(model.encode(torch.rand(4, 20, 4)), num_steps=3).shape == (4, 20, 4)
+
+
+def test_full_grid_encoder_shapes():
+    cfg = CATokConfig(horizon=10, action_dim=7, num_tokens=4, width=32,
+                      encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=4, patch_time=1, patch_dims=1),
+                      quantizer=QuantizerConfig(codebook_size=32, code_dim=8), decoder=DecoderConfig(depth=1, num_heads=2))
+    assert cfg.num_action_patches == 70
+    model = CATokModel(cfg).eval()
+    assert model.encode(torch.rand(3, 10, 7)).shape == (3, 4)
+
+
+def test_config_validation_errors():
+    with pytest.raises(ValueError, match="code_dim < width"):
+        CATokConfig(width=16, quantizer=QuantizerConfig(code_dim=16))
+    with pytest.raises(ValueError, match="patch_time"):
+        CATokConfig(horizon=10, encoder=EncoderConfig(patch_time=3))
+    with pytest.raises(ValueError, match="conditional_annealing"):
+        DecoderConfig(objective="direct")
+
+
+def test_config_dict_round_trip():
+    cfg = get_preset("libero").model
+    assert CATokConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown fields"):
+        CATokConfig.from_dict({**cfg.to_dict(), "bogus": 1})

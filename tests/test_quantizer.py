@@ -1,0 +1,93 @@
+import torch
+
+from catok.config import QuantizerConfig
+from catok.quantizer import FactorizedVQ
+
+
+def make_vq(l2_normalize=False, **kw) -> FactorizedVQ:
+    cfg = QuantizerConfig(codebook_size=4, code_dim=2, ema_decay=0.9, dead_code_threshold=0.05,
+                          dead_code_reset_count=0.5, l2_normalize=l2_normalize, **kw)
+    vq = FactorizedVQ(width=3, config=cfg)
+    with torch.no_grad():
+        vq.codebook.copy_(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [5.0, 5.0]]))
+        vq.ema_count.copy_(torch.tensor([1.0, 1.0, 1.0, 0.055]))
+        vq.ema_sum.copy_(vq.codebook * vq.ema_count[:, None])
+    return vq
+
+
+def test_nearest_is_euclidean():
+    vq = make_vq()
+    z = torch.tensor([[0.1, 0.1], [0.9, 0.2], [0.2, 2.0], [4.0, 4.2]])
+    assert vq.nearest(z).tolist() == [0, 1, 2, 3]
+
+
+def test_one_ema_update_by_hand():
+    vq = make_vq()
+    z = torch.tensor([[0.2, 0.0], [0.0, 0.2], [1.2, 0.0], [1.0, 0.4]])  # codes 0, 0, 1, 1
+    idx = vq.nearest(z)
+    assert idx.tolist() == [0, 0, 1, 1]
+    vq.ema_update(z, idx)
+    # N <- 0.9 N + 0.1 n ; S <- 0.9 S + 0.1 s ; e = S / N
+    n0 = 0.9 * 1 + 0.1 * 2
+    s0 = 0.9 * torch.tensor([0.0, 0.0]) + 0.1 * torch.tensor([0.2, 0.2])
+    s1 = 0.9 * torch.tensor([1.0, 0.0]) + 0.1 * torch.tensor([2.2, 0.4])
+    torch.testing.assert_close(vq.ema_count[:3], torch.tensor([n0, n0, 0.9]))
+    torch.testing.assert_close(vq.codebook[0], s0 / n0)
+    torch.testing.assert_close(vq.codebook[1], s1 / n0)
+    torch.testing.assert_close(vq.codebook[2], torch.tensor([0.0, 1.0]))  # unassigned: S/N unchanged
+    # code 3: 0.9 * 0.055 = 0.0495 < 0.05 -> dead -> re-initialized from a batch vector
+    assert vq.last_num_restarts == 1
+    assert any(torch.equal(vq.codebook[3], row) for row in z)
+    assert vq.ema_count[3].item() == 0.5
+    torch.testing.assert_close(vq.ema_sum[3], vq.codebook[3] * 0.5)
+
+
+def test_dead_code_reinit_only_below_threshold():
+    vq = make_vq()
+    with torch.no_grad():
+        vq.ema_count[3] = 0.06  # 0.9 * 0.06 = 0.054 >= 0.05: survives
+        vq.ema_sum[3] = vq.codebook[3] * 0.06
+    z = torch.tensor([[0.2, 0.0]])
+    vq.ema_update(z, vq.nearest(z))
+    assert vq.last_num_restarts == 0
+    torch.testing.assert_close(vq.codebook[3], torch.tensor([5.0, 5.0]))
+
+
+def test_straight_through_and_commitment():
+    torch.manual_seed(0)
+    vq = make_vq().eval()
+    latent = torch.randn(2, 3, 3, requires_grad=True)
+    out = vq(latent)
+    codes = vq.codebook[out.indices]
+    torch.testing.assert_close(out.quantized, vq.proj_out(codes))  # forward value = phi(e_c)
+    torch.testing.assert_close(out.commit_loss, ((out.projected - codes) ** 2).mean())
+    out.quantized.sum().backward()
+    assert latent.grad is not None and latent.grad.abs().sum() > 0  # gradient passes straight through
+    torch.testing.assert_close(vq.lookup(out.indices), out.quantized)
+
+
+def test_fresh_codebook_initialized_from_first_batch():
+    # All EMA counts start at 0: after one update an entry survives only if it got at least
+    # threshold / (1 - decay) = 3 assignments; every other entry is re-initialized from the batch.
+    vq = FactorizedVQ(8, QuantizerConfig(codebook_size=16, code_dim=4)).train()
+    latent = torch.randn(4, 5, 8)
+    projected = vq.project(latent).detach().reshape(-1, 4)
+    torch.testing.assert_close(projected.norm(dim=-1), torch.ones(20))  # l2-normalized codes
+    first = vq.nearest(projected)
+    counts = torch.bincount(first, minlength=16)
+    vq(latent)
+    dead = counts < 3
+    assert vq.last_num_restarts == int(dead.sum())
+    for j in torch.nonzero(dead).flatten():
+        assert (projected - vq.codebook[j]).abs().sum(1).min() < 1e-6
+    for j in torch.nonzero(~dead).flatten():
+        mean = projected[first == j].mean(0)
+        torch.testing.assert_close(vq.codebook[j], mean / mean.norm())  # spherical k-means step
+
+
+def test_l2_ema_update_renormalizes():
+    vq = make_vq(l2_normalize=True)
+    z = torch.tensor([[0.6, 0.8], [1.0, 0.0]])  # both nearest to code 1 = (1, 0)
+    vq.ema_update(z, torch.tensor([1, 1]))
+    s1 = 0.9 * torch.tensor([1.0, 0.0]) + 0.1 * torch.tensor([1.6, 0.8])
+    torch.testing.assert_close(vq.codebook[1], s1 / s1.norm())

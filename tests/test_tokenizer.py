@@ -1,0 +1,160 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from catok import CATokTokenizer, QuantileNormalizer
+
+
+@pytest.fixture(scope="module")
+def tok(tiny_trained):
+    return tiny_trained.tokenizer
+
+
+@pytest.fixture(scope="module")
+def chunks(mt10):
+    from catok.data.episodes import ChunkDataset
+
+    return ChunkDataset(mt10, np.arange(5), 20).chunks(np.arange(0, 200, 7))
+
+
+def test_properties(tok):
+    assert (tok.vocab_size, tok.num_tokens, tok.horizon, tok.action_dim) == (256, 8, 20, 4)
+
+
+def test_encode_decode_types_and_shapes(tok, chunks):
+    ids = tok.encode(chunks)
+    assert isinstance(ids, np.ndarray) and ids.dtype == np.int64 and ids.shape == (len(chunks), 8)
+    assert ((ids >= 0) & (ids < tok.vocab_size)).all()
+    out = tok.decode(ids, num_steps=1)
+    assert isinstance(out, np.ndarray) and out.shape == chunks.shape and out.dtype == np.float32
+    single = tok.encode(torch.from_numpy(chunks[0]))
+    assert isinstance(single, torch.Tensor) and single.dtype == torch.int64 and single.shape == (8,)
+    assert torch.equal(single, torch.from_numpy(ids[0]))
+    dec = tok.decode(single)
+    assert isinstance(dec, torch.Tensor) and dec.shape == (20, 4)
+
+
+def test_decode_deterministic_and_seeded(tok, chunks):
+    ids = tok.encode(chunks)
+    a, b = tok.decode(ids, num_steps=4), tok.decode(ids, num_steps=4)
+    assert np.array_equal(a, b)
+    s1, s2, s3 = (tok.decode(ids, num_steps=4, seed=s) for s in (1, 1, 2))
+    assert np.array_equal(s1, s2) and not np.array_equal(s1, s3)
+
+
+def test_decode_output_inside_normalizer_range(tok, chunks):
+    # decoded raw actions are finite and unnormalized with the stored statistics
+    out = tok.decode(tok.encode(chunks))
+    assert np.isfinite(out).all()
+    norm = tok.normalizer.normalize(torch.from_numpy(out))
+    assert torch.allclose(tok.normalizer.unnormalize(norm), torch.from_numpy(out).clamp(
+        torch.from_numpy(tok.normalizer.q_low), torch.from_numpy(tok.normalizer.q_high)), atol=1e-5)
+
+
+def test_save_load_bit_exact(tok, chunks, tmp_path):
+    tok.save_pretrained(tmp_path / "t")
+    assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["config.json", "model.safetensors",
+                                                                  "normalizer.json"]
+    again = CATokTokenizer.from_pretrained(tmp_path / "t")
+    for (k, v), (k2, v2) in zip(tok.model.state_dict().items(), again.model.state_dict().items(), strict=True):
+        assert k == k2 and torch.equal(v, v2), k
+    ids = tok.encode(chunks)
+    assert np.array_equal(again.encode(chunks), ids)
+    assert np.array_equal(again.decode(ids, num_steps=3), tok.decode(ids, num_steps=3))
+    assert np.array_equal(again.normalizer.q_low, tok.normalizer.q_low)
+
+
+def test_normalizer_round_trip_and_constant_dims():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(1000, 3)).astype(np.float32)
+    a[:, 1] = 0.7  # constant dim
+    norm = QuantileNormalizer.fit(a)
+    assert norm.constant_dims == [1]
+    x = torch.from_numpy(a)
+    n = norm.normalize(x)
+    assert n.abs().max() <= 1 and torch.isfinite(n).all()
+    assert torch.all(n[:, 1] == 0)
+    inside = (x[:, 0] >= float(norm.q_low[0])) & (x[:, 0] <= float(norm.q_high[0]))
+    torch.testing.assert_close(norm.unnormalize(n)[inside, 0], x[inside, 0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(norm.unnormalize(n)[:, 1], x[:, 1])
+    assert norm.normalize(torch.tensor([[float(norm.q_low[0]), 0.7, float(norm.q_high[2])]])).tolist() == \
+        [[-1.0, 0.0, 1.0]]
+    assert QuantileNormalizer.from_dict(json.loads(json.dumps(norm.to_dict()))).q_low.tolist() == norm.q_low.tolist()
+
+
+# ---- bad input ----------------------------------------------------------------------------------
+def test_nan_actions_named(tok, chunks):
+    bad = chunks.copy()
+    bad[3, 7, 2] = np.nan
+    with pytest.raises(ValueError, match="chunk 3, timestep 7, dim 2"):
+        tok.encode(bad)
+    bad[3, 7, 2] = np.inf
+    with pytest.raises(ValueError, match="NaN/inf"):
+        tok.encode(bad)
+
+
+@pytest.mark.parametrize("shape,match", [((2, 10, 4), "horizon 10"), ((2, 20, 7), "action dim 7"),
+                                         ((0, 20, 4), "empty batch"), ((20,), r"\[B, H, D\]")])
+def test_bad_action_shapes(tok, shape, match):
+    with pytest.raises(ValueError, match=match):
+        tok.encode(np.zeros(shape, np.float32))
+
+
+def test_bad_action_type(tok):
+    with pytest.raises(TypeError, match="numpy array or a torch tensor"):
+        tok.encode("not an array")
+
+
+@pytest.mark.parametrize("tokens,match", [
+    (np.full((2, 8), 256), r"outside \[0, 256\)"), (np.full((1, 8), -1), "outside"),
+    (np.zeros((2, 7), np.int64), "expected 8 tokens"), (np.zeros((0, 8), np.int64), "empty batch"),
+    (np.zeros((2, 8), np.float32), "integer ids"), (np.zeros((1, 2, 8), np.int64), r"\[B, K\]"),
+])
+def test_bad_tokens(tok, tokens, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        tok.decode(tokens)
+
+
+def test_bad_num_steps(tok):
+    with pytest.raises(ValueError, match="num_steps"):
+        tok.decode(np.zeros(8, np.int64), num_steps=0)
+
+
+def test_missing_and_corrupted_folder(tok, tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        CATokTokenizer.from_pretrained(tmp_path / "nope")
+    path = tok.save_pretrained(tmp_path / "t")
+    (path / "normalizer.json").unlink()
+    with pytest.raises(FileNotFoundError, match="normalizer.json"):
+        CATokTokenizer.from_pretrained(path)
+    path = tok.save_pretrained(tmp_path / "t")
+    data = (path / "model.safetensors").read_bytes()
+    (path / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupted"):
+        CATokTokenizer.from_pretrained(path)
+    path = tok.save_pretrained(tmp_path / "t")
+    (path / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a valid CATok config"):
+        CATokTokenizer.from_pretrained(path)
+    path = tok.save_pretrained(tmp_path / "t")
+    cfg = json.loads((path / "config.json").read_text())
+    cfg["width"] = 64
+    (path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="does not match"):
+        CATokTokenizer.from_pretrained(path)
+
+
+def test_failed_save_leaves_old_folder_intact(tok, tmp_path, monkeypatch):
+    path = tok.save_pretrained(tmp_path / "t")
+    before = {p.name: p.read_bytes() for p in path.iterdir()}
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("catok.tokenizer.save_file", boom)
+    with pytest.raises(OSError, match="disk full"):
+        tok.save_pretrained(path)
+    assert {p.name: p.read_bytes() for p in path.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["t"]  # no temp folder left behind

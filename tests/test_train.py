@@ -1,0 +1,113 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from catok import CATokTokenizer, get_preset
+from catok.data import EpisodeData
+from catok.train import lr_lambda, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_lr_schedule():
+    cfg = get_preset("tiny").train.replace(steps=100, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_lambda(0, cfg) == pytest.approx(0.1)
+    assert lr_lambda(9, cfg) == pytest.approx(1.0)
+    assert lr_lambda(10, cfg) == pytest.approx(1.0)
+    assert lr_lambda(55, cfg) == pytest.approx(0.55)
+    assert lr_lambda(100, cfg) == pytest.approx(0.1)
+
+
+def test_tiny_preset_overfits_a_handful_of_chunks(tmp_path):
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 20)[:, None]
+    chunks = np.stack([np.sin(2 * np.pi * (f * t + p)) * 0.8 for f, p in rng.uniform(0.3, 1.5, (6, 2))])
+    chunks = np.repeat(chunks[..., :1], 4, axis=-1) * np.array([1.0, -0.5, 0.3, 0.9])  # (6, 20, 4)
+    data = EpisodeData(chunks.reshape(-1, 4).astype(np.float32), np.arange(1, 7) * 20, source="handful")
+    preset = get_preset("tiny")
+    cfg = preset.train.replace(steps=400, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20,
+                               save_every=400, log_every=100)
+    result = train(data, preset.model, cfg, tmp_path, progress=False)
+    tok = result.tokenizer
+    x = tok.normalizer.normalize(torch.from_numpy(chunks.astype(np.float32)))
+    rec = tok.decode_normalized(tok.encode_normalized(x), num_steps=1)
+    mse = float(((rec - x) ** 2).mean())
+    baseline = float((x**2).mean())  # the all-zeros prediction
+    assert mse < 0.05 * baseline, (mse, baseline)
+
+
+def test_resume_equals_uninterrupted(mt10, tmp_path):
+    preset = get_preset("tiny")
+    cfg = preset.train.replace(steps=24, eval_every=12, save_every=12, log_every=12)
+    full = train(mt10, preset.model, cfg, tmp_path / "full", progress=False)
+    part = train(mt10, preset.model, cfg, tmp_path / "part", progress=False, stop_after=12)
+    assert part.steps == 12
+    assert json.loads((tmp_path / "part/checkpoint/state.json").read_text())["step"] == 12
+    resumed = train(mt10, preset.model, cfg, tmp_path / "part", resume=True, progress=False)
+    assert resumed.steps == 24
+    a, b = full.tokenizer.model.state_dict(), resumed.tokenizer.model.state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    logged = [json.loads(line)["step"] for line in (tmp_path / "part/log.jsonl").read_text().splitlines()]
+    assert logged == [12, 24]
+    again = CATokTokenizer.from_pretrained(tmp_path / "part")
+    assert torch.equal(again.model.quantizer.codebook, full.tokenizer.model.quantizer.codebook)
+
+
+def test_resume_without_checkpoint_errors(mt10, tmp_path):
+    preset = get_preset("tiny")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(mt10, preset.model, preset.train, tmp_path, resume=True, progress=False)
+
+
+def test_action_dim_mismatch_errors(mt10, tmp_path):
+    preset = get_preset("tiny")
+    with pytest.raises(ValueError, match="action_dim=7"):
+        train(mt10, preset.model.replace(action_dim=7), preset.train, tmp_path, progress=False)
+
+
+def test_validation_metrics_logged(tiny_trained):
+    last = tiny_trained.history[-1]
+    for key in ("val_mse_steps1", "val_vrr_steps1", "val_vrr_steps10", "val_codes_used", "val_perplexity",
+                "chunks_per_s", "lr", "grad_norm"):
+        assert key in last
+    assert set(last["val_vrr_steps1"]) == {"0.005", "0.01", "0.02", "0.05"}
+    split = tiny_trained.split
+    assert not set(split["train"]) & set(split["val"])
+
+
+def test_two_process_data_parallel(tmp_path):
+    """torchrun with 2 CPU processes (gloo) through Accelerate: ranks stay identical."""
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import sys, torch\n"
+        "torch.set_num_threads(1)\n"
+        "import torch.distributed as dist\n"
+        "from catok import get_preset\n"
+        "from catok.data import load_data\n"
+        "from catok.train import train\n"
+        "p = get_preset('tiny')\n"
+        "r = train(load_data('metaworld-mt10'), p.model, p.train.replace(steps=6, eval_every=6, save_every=6,"
+        " log_every=3), sys.argv[1], progress=False)\n"
+        "m = r.tokenizer.model\n"
+        "vec = torch.cat([t.detach().flatten() for t in list(m.parameters()) + list(m.buffers())])\n"
+        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n"
+    )
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                           "--master_port", "29577", str(script), str(out)],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    v0, v1 = torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
+    assert torch.equal(v0, v1)
+    init = torch.cat([t.detach().flatten() for t in
+                      list(CATokTokenizer.from_pretrained(out).model.parameters())])
+    assert torch.equal(init, v0[: init.numel()])  # rank 0 saved what the ranks hold
+    assert len((out / "log.jsonl").read_text().splitlines()) == 2  # only rank 0 logs
