@@ -7,7 +7,7 @@ sigma, MSE, codebook usage, for 1 and 10 flow steps. Results are rewritten after
 
     benchmarks/results/core.json, benchmarks/results/core.md
 
-Usage: python benchmarks/core_curve.py [--minutes 120] [--milestones 10,30,60,120] [--threads 2]
+Usage: python benchmarks/core_curve.py [--minutes 120] [--milestones 10,30,60,120] [--threads 1]
 """
 
 from __future__ import annotations
@@ -31,18 +31,11 @@ from catok.train import train
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def measure_step_time(data, model_cfg, train_cfg, out: Path, steps: int = 60) -> float:
-    t0 = time.perf_counter()
-    train(data, model_cfg, train_cfg.replace(steps=steps, warmup_steps=1, eval_every=10**9, save_every=10**9),
-          out, progress=False)
-    return (time.perf_counter() - t0) / steps
-
-
 def write_results(path_json: Path, result: dict) -> None:
     path_json.write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"# CATok `{result['preset']}` on {result['data']} (held-out episodes, K={result['num_tokens']})", "",
              f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
-             f"{result['batch_size']}, cosine schedule over {result['scheduled_steps']} steps. "
+             f"{result['batch_size']}, warm-up then cosine decay laid over the wall-clock budget. "
              f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes.", "",
              "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -64,7 +57,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=120.0)
     ap.add_argument("--milestones", default="10,30,60,120")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="1 by default: on a shared 2-core machine two threads thrash when the other core is busy")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--out", default=str(RESULTS / "core.json"))
@@ -76,16 +70,17 @@ def main() -> None:
     data = load_data(args.data)
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     work = Path(args.work)
-    step_time = measure_step_time(data, model_cfg, preset.train, work / "probe")
     budget_s = args.minutes * 60
-    steps = int(budget_s / step_time * 0.95)
-    train_cfg = preset.train.replace(steps=steps, eval_every=max(steps // 20, 1), save_every=max(steps // 20, 1))
+    # The cosine schedule runs on wall-clock time (robust to a shared, noisy machine); `steps`
+    # only bounds the run.
+    steps = 10**9
+    train_cfg = preset.train.replace(steps=steps, schedule_seconds=budget_s, eval_every=2000, save_every=2000,
+                                     log_every=100)
     milestones = sorted(float(m) for m in args.milestones.split(",") if float(m) <= args.minutes)
     val_eps = None
     result: dict = {"preset": args.preset, "data": args.data, "num_tokens": model_cfg.num_tokens,
                     "budget_minutes": args.minutes, "threads": args.threads, "lr": train_cfg.lr,
-                    "batch_size": train_cfg.batch_size, "scheduled_steps": steps,
-                    "probe_step_seconds": step_time, "curve": [], "machine": machine_info()}
+                    "batch_size": train_cfg.batch_size, "curve": [], "machine": machine_info()}
     out_json = Path(args.out)
     out_json.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -120,8 +115,7 @@ def main() -> None:
         write_results(out_json, result)
         return not pending
 
-    res = train(data, model_cfg, train_cfg, work / "run", progress=False, max_seconds=budget_s + 60,
-                callback=callback)
+    res = train(data, model_cfg, train_cfg, work / "run", progress=False, callback=callback)
     x = res.tokenizer.normalizer.normalize(torch.from_numpy(state["val"][:256])).numpy()
     tp = measure_throughput(res.tokenizer, x)
     result["encode_chunks_per_s"] = {"batch1": tp["encode_batch1"], "batch256": tp["encode_batch256"]}

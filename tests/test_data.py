@@ -24,7 +24,8 @@ from catok.data.spec import SourceSpec, parse_spec
 
 def make(lengths, dim=3, seed=0, source="<memory>") -> EpisodeData:
     rng = np.random.default_rng(seed)
-    return EpisodeData(rng.normal(size=(sum(lengths), dim)).astype(np.float32), np.cumsum(lengths), source=source)
+    actions = rng.normal(size=(sum(lengths), dim)).astype(np.float32)
+    return EpisodeData(actions, np.cumsum(lengths), source=source)
 
 
 # ---- chunking and padding ----------------------------------------------------------------------------
@@ -50,7 +51,8 @@ def test_chunks_pad_with_last_action_and_never_cross_episodes():
 
 def test_lazy_and_in_memory_chunks_agree():
     data = make([5, 1, 40, 7, 3000, 2])
-    lazy = EpisodeData(ConcatRows([data.actions[:30], data.actions[30:31], data.actions[31:]]), data.episode_ends)
+    a = data.actions
+    lazy = EpisodeData(ConcatRows([a[:30], a[30:31], a[31:]]), data.episode_ends)
     cached = EpisodeData(BlockCache(data.actions, block_rows=16, max_bytes=16 * 3 * 4 * 3), data.episode_ends)
     for stride in (1, 4):
         ref = ChunkDataset(data, None, 10, stride).chunks()
@@ -70,7 +72,8 @@ def test_single_source_sampling_is_unchanged():
 
 def test_lazy_array_likes_index_like_numpy():
     a = np.random.default_rng(1).normal(size=(50, 4)).astype(np.float32)
-    views = [ConcatRows([a[:7], a[7:8], a[8:]]), BlockCache(a, block_rows=6, max_bytes=100), ColumnSelect(a, [0, 1, 2, 3])]
+    views = [ConcatRows([a[:7], a[7:8], a[8:]]), BlockCache(a, block_rows=6, max_bytes=100),
+             ColumnSelect(a, [0, 1, 2, 3])]
     idx = np.array([[49, 0, 3], [3, 7, 8]])
     for v in views:
         assert v.shape == a.shape and len(v) == 50
@@ -126,7 +129,8 @@ def test_parse_spec(tmp_path):
     assert parse_spec("metaworld-mt10") == [SourceSpec("metaworld-mt10")]
     assert parse_spec(f"{tmp_path}/a:b.npz") == [SourceSpec(f"{tmp_path}/a:b.npz")]  # existing path, literal
     assert parse_spec("x.h5:1.0,y_dir:5") == [SourceSpec("x.h5", 1.0), SourceSpec("y_dir", 5.0)]
-    assert parse_spec("x.h5:2@0-2,6,y:1e-1@1") == [SourceSpec("x.h5", 2.0, (0, 1, 2, 6)), SourceSpec("y", 0.1, (1,))]
+    assert parse_spec("x.h5:2@0-2,6,y:1e-1@1") == [SourceSpec("x.h5", 2.0, (0, 1, 2, 6)),
+                                                   SourceSpec("y", 0.1, (1,))]
     assert parse_spec("x.h5@3,1") == [SourceSpec("x.h5", None, (3, 1))]
     assert parse_spec("metaworld-mt10:3,metaworld-mt10") == [SourceSpec("metaworld-mt10", 3.0),
                                                              SourceSpec("metaworld-mt10")]
@@ -205,8 +209,8 @@ def test_mixture_split_and_sampling_respect_the_split(three_sources):
 
 def test_mixture_dims_must_match_unless_mapped(three_sources):
     tmp, a, _, c = three_sources
-    with pytest.raises(ValueError, match=r"different action dims: .*a\.npz \(3-D\), .*c\.npz \(4-D\); map them "
-                                         r"onto the same dims with PATH:WEIGHT@DIMS"):
+    with pytest.raises(ValueError, match=r"different action dims: .*a\.npz \(3-D\), .*c\.npz \(4-D\); map "
+                                         r"them onto the same dims with PATH:WEIGHT@DIMS"):
         load_data(f"{tmp}/a.npz:1,{tmp}/c.npz:2")
     mix = load_data(f"{tmp}/a.npz:1,{tmp}/c.npz:2@0,1,3")
     assert mix.action_dim == 3 and mix.source_names[1].endswith("c.npz@0,1,3")
@@ -223,7 +227,7 @@ def test_mixture_nan_names_the_source_file(three_sources):
     bad = EpisodeData(a.actions.copy(), a.episode_ends)
     bad.actions[9, 1] = np.nan
     write_npz(tmp / "bad.npz", bad)
-    with pytest.raises(ValueError, match=r"bad\.npz: NaN/inf action in episode 2 at step 1 \(row 9, dims \[1\]\)"):
+    with pytest.raises(ValueError, match=r"bad\.npz: NaN/inf action in episode 2 at step 1 \(row 9, dims"):
         load_data(f"{tmp}/a.npz:1,{tmp}/bad.npz:1")
 
 
@@ -256,7 +260,7 @@ def test_npz_bad_inputs(tmp_path):
         load_data(tmp_path / "nokey.npz")
     assert load_data(tmp_path / "nokey.npz", action_key="acts").num_steps == 4
     np.savez(tmp_path / "ragged.npz", actions=np.zeros((10, 2)), episode_ends=[4, 9])
-    with pytest.raises(ValueError, match=r"ragged\.npz: ragged episodes: episode_ends ends at 9 but there are 10"):
+    with pytest.raises(ValueError, match=r"ragged\.npz: ragged episodes: episode_ends ends at 9 but there a"):
         load_data(tmp_path / "ragged.npz")
     np.savez(tmp_path / "empty.npz", actions=np.zeros((10, 2)), episode_ends=[4, 4, 10])
     with pytest.raises(ValueError, match=r"empty\.npz: episode 1 is empty"):
@@ -264,8 +268,9 @@ def test_npz_bad_inputs(tmp_path):
     np.savez(tmp_path / "shape.npz", actions=np.zeros(10), episode_ends=[10])
     with pytest.raises(ValueError, match=r"shape\.npz: 'actions' must have shape \(N, D\), got \(10,\)"):
         load_data(tmp_path / "shape.npz")
-    np.savez(tmp_path / "obs.npz", actions=np.zeros((10, 2)), observations=np.zeros((9, 3)), episode_ends=[10])
-    with pytest.raises(ValueError, match=r"obs\.npz: observations have shape \(9, 3\) but actions have 10 rows"):
+    np.savez(tmp_path / "obs.npz", actions=np.zeros((10, 2)), observations=np.zeros((9, 3)),
+             episode_ends=[10])
+    with pytest.raises(ValueError, match=r"obs\.npz: observations have shape \(9, 3\) but actions have 10"):
         load_data(tmp_path / "obs.npz")
     acts = np.zeros((10, 2))
     acts[7, 1] = np.nan
@@ -277,7 +282,7 @@ def test_npz_bad_inputs(tmp_path):
     with pytest.raises(ValueError, match=r"trunc\.npz: not a readable \.npz file \(truncated"):
         load_data(tmp_path / "trunc.npz")
     (tmp_path / "fake.npz").write_text("actions,episode_ends\n")
-    with pytest.raises(ValueError, match=r"fake\.npz: the extension '\.npz' says npz but the file is not a recog"):
+    with pytest.raises(ValueError, match=r"fake\.npz: the extension '\.npz' says npz but the file is not"):
         load_data(tmp_path / "fake.npz")
     np.save(tmp_path / "single.npy", np.zeros((3, 2)))
     with pytest.raises(ValueError, match=r"single\.npy: a single \.npy array has no episode boundaries"):

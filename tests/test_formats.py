@@ -53,9 +53,10 @@ def assert_matches(data: EpisodeData, eps: list[np.ndarray]) -> None:
 # ---- writers (the real libraries) ------------------------------------------------------------------
 
 
-def write_robomimic(path: Path, eps: list[np.ndarray], obs_dim: int = 3, key: str = "actions") -> list[np.ndarray]:
+def write_robomimic(path: Path, eps: list[np.ndarray], obs_dim: int = 3, key: str = "actions"):
     h5py = pytest.importorskip("h5py")
-    obs = [np.arange(len(e) * obs_dim, dtype=np.float32).reshape(len(e), obs_dim) + i for i, e in enumerate(eps)]
+    obs = [np.arange(len(e) * obs_dim, dtype=np.float32).reshape(len(e), obs_dim) + i
+           for i, e in enumerate(eps)]
     with h5py.File(path, "w") as f:
         g = f.create_group("data")
         g.attrs["total"] = sum(len(e) for e in eps)
@@ -70,7 +71,8 @@ def write_robomimic(path: Path, eps: list[np.ndarray], obs_dim: int = 3, key: st
     return obs
 
 
-def write_zarr(path: Path, eps: list[np.ndarray], zarr_format: int = 2, chunk_rows: int = 7, zip_store=False):
+def write_zarr(path: Path, eps: list[np.ndarray], zarr_format: int = 2, chunk_rows: int = 7, zip_store=False,
+               shards: bool = False):
     zarr = pytest.importorskip("zarr")
     store = str(path)
     if zip_store:
@@ -79,7 +81,9 @@ def write_zarr(path: Path, eps: list[np.ndarray], zarr_format: int = 2, chunk_ro
         store = ZipStore(path, mode="w")
     root = zarr.open_group(store, mode="w", zarr_format=zarr_format)
     actions = np.concatenate(eps)
-    a = root.create_array("data/action", shape=actions.shape, chunks=(chunk_rows, D), dtype="float32")
+    extra = {"shards": (4 * chunk_rows, D)} if shards else {}
+    a = root.create_array("data/action", shape=actions.shape, chunks=(chunk_rows, D), dtype="float32",
+                          **extra)
     a[:] = actions
     s = root.create_array("data/state", shape=(len(actions), 2), chunks=(chunk_rows, 2), dtype="float32")
     s[:] = actions[:, :2] * 2
@@ -131,7 +135,8 @@ def write_lerobot_v21(root: Path, eps) -> None:
     (root / "meta" / "info.json").write_text(json.dumps(lerobot_info(
         "v2.1", eps, "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")))
     (root / "meta" / "episodes.jsonl").write_text("\n".join(
-        json.dumps({"episode_index": i, "tasks": [f"task {i % 2}"], "length": len(e)}) for i, e in enumerate(eps)))
+        json.dumps({"episode_index": i, "tasks": [f"task {i % 2}"], "length": len(e)})
+        for i, e in enumerate(eps)))
     (root / "meta" / "tasks.jsonl").write_text("\n".join(
         json.dumps({"task_index": t, "task": f"task {t}"}) for t in range(2)))
     offset = 0
@@ -159,7 +164,8 @@ def write_lerobot_v30(root: Path, eps) -> None:
                              "tasks": pa.array([[f"task {i % 2}"] for i in range(len(eps))]),
                              "length": pa.array([len(e) for e in eps], pa.int64())}),
                    root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
-    pq.write_table(pa.table({"task_index": [0, 1], "task": ["task 0", "task 1"]}), root / "meta" / "tasks.parquet")
+    pq.write_table(pa.table({"task_index": [0, 1], "task": ["task 0", "task 1"]}),
+                   root / "meta" / "tasks.parquet")
 
 
 # ---- round trips -------------------------------------------------------------------------------------
@@ -191,6 +197,8 @@ def test_hdf5_robomimic_roundtrip_lazy(tmp_path, episodes, monkeypatch):
     obs = write_robomimic(tmp_path / "demo.hdf5", episodes)
     data = load_data(tmp_path / "demo.hdf5", state_key="joint_states")
     assert isinstance(data.actions, formats.H5Rows)  # lazy: per-demo datasets, nothing loaded
+    offsets = data.actions.byte_offsets  # contiguous demos are memory-mapped, gzip ones read by h5py
+    assert (offsets[::2] >= 0).all() and (offsets[1::2] == -1).all()
     assert data.extra["episode_names"][:3] == ["demo_0", "demo_1", "demo_2"]
     assert data.extra["episode_names"][-2:] == ["demo_10", "demo_11"]  # numeric order, as robomimic
     assert_matches(data, episodes)
@@ -208,9 +216,9 @@ def test_hdf5_replay_buffer_layout(tmp_path, episodes):
     assert_matches(load_data(tmp_path / "rb.h5"), episodes)
 
 
-@pytest.mark.parametrize("zarr_format", [2, 3])
-def test_zarr_replay_buffer_roundtrip(tmp_path, episodes, zarr_format):
-    write_zarr(tmp_path / "rb.zarr", episodes, zarr_format=zarr_format)
+@pytest.mark.parametrize("zarr_format,shards", [(2, False), (3, False), (3, True)])
+def test_zarr_replay_buffer_roundtrip(tmp_path, episodes, zarr_format, shards):
+    write_zarr(tmp_path / "rb.zarr", episodes, zarr_format=zarr_format, shards=shards)
     data = formats.read_zarr(tmp_path / "rb.zarr", state_key="state", cache_bytes=3 * 7 * 4 * D)
     assert isinstance(data.actions, BlockCache)
     assert_matches(data, episodes)
@@ -301,7 +309,7 @@ def test_hdf5_bad_inputs(tmp_path, episodes):
     with h5py.File(tmp_path / "mis.h5", "w") as f:
         f.create_dataset("data/demo_0/actions", data=np.zeros((4, 7)))
         f.create_dataset("data/demo_1/actions", data=np.zeros((4, 6)))
-    with pytest.raises(ValueError, match=r"mis\.h5: mismatched shapes: data/demo_1/actions has shape \(4, 6\)"):
+    with pytest.raises(ValueError, match=r"mis\.h5: mismatched shapes: data/demo_1/actions has shape \(4, 6"):
         load_data(tmp_path / "mis.h5")
 
     with h5py.File(tmp_path / "empty.h5", "w") as f:
@@ -332,7 +340,7 @@ def test_hdf5_bad_inputs(tmp_path, episodes):
     with pytest.raises(ValueError, match=r"trunc\.hdf5: cannot open the HDF5 file \(truncated"):
         load_data(tmp_path / "trunc.hdf5")
     (tmp_path / "text.h5").write_text("not hdf5 at all")
-    with pytest.raises(ValueError, match=r"text\.h5: the extension '\.h5' says hdf5 but the file is not a recog"):
+    with pytest.raises(ValueError, match=r"text\.h5: the extension '\.h5' says hdf5 but the file is not a"):
         load_data(tmp_path / "text.h5")
 
 
@@ -341,7 +349,7 @@ def test_zarr_bad_inputs(tmp_path, episodes):
     root = zarr.open_group(str(tmp_path / "nokey.zarr"), mode="w", zarr_format=2)
     root.create_array("data/act", shape=(10, 2), dtype="float32")
     root.create_array("meta/episode_ends", shape=(1,), dtype="int64")[:] = [10]
-    with pytest.raises(ValueError, match=r"nokey\.zarr: no data/action array.*'data/act'.*'meta/episode_ends'"):
+    with pytest.raises(ValueError, match=r"nokey\.zarr: no data/action array.*'data/act'.*'meta/episode_"):
         load_data(tmp_path / "nokey.zarr")
 
     root = zarr.open_group(str(tmp_path / "noends.zarr"), mode="w", zarr_format=2)
@@ -352,13 +360,13 @@ def test_zarr_bad_inputs(tmp_path, episodes):
     root = zarr.open_group(str(tmp_path / "ragged.zarr"), mode="w", zarr_format=2)
     root.create_array("data/action", shape=(10, 2), dtype="float32")
     root.create_array("meta/episode_ends", shape=(2,), dtype="int64")[:] = [4, 12]
-    with pytest.raises(ValueError, match=r"ragged\.zarr: ragged episodes: episode_ends ends at 12 but there are 10"):
+    with pytest.raises(ValueError, match=r"ragged\.zarr: ragged episodes: episode_ends ends at 12 but there"):
         load_data(tmp_path / "ragged.zarr")
 
     write_zarr(tmp_path / "corrupt.zarr", episodes, chunk_rows=7)
     chunk = tmp_path / "corrupt.zarr" / "data" / "action" / "2.0"
     chunk.write_bytes(chunk.read_bytes()[:5])
-    with pytest.raises(ValueError, match=r"corrupt\.zarr:data/action: could not read rows .*truncated or corrupt"):
+    with pytest.raises(ValueError, match=r"corrupt\.zarr:data/action: could not read rows .*truncated or"):
         load_data(tmp_path / "corrupt.zarr")
 
     (tmp_path / "junk.zarr").mkdir()
@@ -371,7 +379,7 @@ def test_lerobot_bad_inputs(tmp_path, episodes):
     pa = pytest.importorskip("pyarrow")
     pq = pytest.importorskip("pyarrow.parquet")
     write_lerobot_v21(tmp_path / "ds", episodes)
-    with pytest.raises(ValueError, match=r"feature\(s\) \['actions'\] not in meta/info.json.*'action'.*'index'"):
+    with pytest.raises(ValueError, match=r"feature\(s\) \['actions'\] not in meta/info.json.*'action'.*'ind"):
         load_data(tmp_path / "ds", action_key="actions")
 
     f0 = tmp_path / "ds" / "data" / "chunk-000" / "episode_000003.parquet"
@@ -382,14 +390,14 @@ def test_lerobot_bad_inputs(tmp_path, episodes):
 
     pq.write_table(pa.table({"action": pa.array([[1.0, 2.0], [3.0]], type=pa.list_(pa.float32())),
                              "episode_index": pa.array([3, 3], pa.int64())}), f0)
-    with pytest.raises(ValueError, match=r"episode_000003\.parquet: ragged column 'action': row 0 has 2 values but "
-                                         r"row 1 has 1"):
+    with pytest.raises(ValueError, match=r"episode_000003\.parquet: ragged column 'action': row 0 has 2 "
+                                         r"values but row 1 has 1"):
         load_data(tmp_path / "ds")
 
     pq.write_table(pa.table({"act": pa.array([[1.0]], type=pa.list_(pa.float32())),
                              "episode_index": pa.array([3], pa.int64())}), f0)
-    with pytest.raises(ValueError, match=r"episode_000003\.parquet: missing column\(s\) \['action'\]; columns "
-                                         r"present: \['act', 'episode_index'\]"):
+    with pytest.raises(ValueError, match=r"episode_000003\.parquet: missing column\(s\) \['action'\]; "
+                                         r"columns present: \['act', 'episode_index'\]"):
         load_data(tmp_path / "ds")
 
     pq.write_table(lerobot_table(episodes, [3], 0, fixed=False).slice(0, 0), f0)
@@ -427,8 +435,8 @@ def test_memmap_bad_inputs(tmp_path, episodes):
     src = EpisodeData(np.concatenate(episodes), np.cumsum(LENGTHS))
     formats.write_memmap(tmp_path / "mm", src)
     (tmp_path / "mm" / "episode_ends.npy").rename(tmp_path / "mm" / "ends.npy")
-    with pytest.raises(ValueError, match=r"mm: missing \['episode_ends.npy'\]; files present: \['actions.npy', "
-                                         r"'ends.npy'\]"):
+    with pytest.raises(ValueError, match=r"mm: missing \['episode_ends.npy'\]; files present: "
+                                         r"\['actions.npy', 'ends.npy'\]"):
         formats.read_memmap(tmp_path / "mm")
     (tmp_path / "mm" / "ends.npy").rename(tmp_path / "mm" / "episode_ends.npy")
     a = tmp_path / "mm" / "actions.npy"

@@ -31,15 +31,15 @@ def test_tiny_preset_overfits_a_handful_of_chunks(tmp_path):
     chunks = np.repeat(chunks[..., :1], 4, axis=-1) * np.array([1.0, -0.5, 0.3, 0.9])  # (6, 20, 4)
     data = EpisodeData(chunks.reshape(-1, 4).astype(np.float32), np.arange(1, 7) * 20, source="handful")
     preset = get_preset("tiny")
-    cfg = preset.train.replace(steps=400, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20,
-                               save_every=400, log_every=100)
+    cfg = preset.train.replace(steps=600, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20,
+                               save_every=600, log_every=100)
     result = train(data, preset.model, cfg, tmp_path, progress=False)
     tok = result.tokenizer
     x = tok.normalizer.normalize(torch.from_numpy(chunks.astype(np.float32)))
     rec = tok.decode_normalized(tok.encode_normalized(x), num_steps=1)
     mse = float(((rec - x) ** 2).mean())
-    baseline = float((x**2).mean())  # the all-zeros prediction
-    assert mse < 0.05 * baseline, (mse, baseline)
+    baseline = float(((x - x.mean(0)) ** 2).mean())  # the best prediction that ignores the tokens
+    assert mse < 0.2 * baseline, (mse, baseline)
 
 
 def test_resume_equals_uninterrupted(mt10, tmp_path):

@@ -133,6 +133,22 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from .analysis import analyze
+    from .data import load_data
+
+    _set_threads(args.threads)
+    compare = [c for c in args.compare.split(",") if c] if args.compare else []
+    seeds = tuple(range(args.seeds))
+    result = analyze(args.tokenizer, load_data(args.data), args.out, compare=compare, seeds=seeds,
+                     entropy_steps=args.entropy_steps, max_chunks=args.max_chunks, num_steps=args.num_steps,
+                     budget_minutes=args.budget_minutes, progress=not args.no_progress)
+    for c in result["claims"]:
+        print(f"[{'supported' if c['supported'] else 'NOT supported'}] {c['claim']}: {c['measured']}")
+    print(f"wrote {args.out}/analysis.json, report.md and figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="catok", description="CATok: causal action tokenizer")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -179,6 +195,20 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("data")
     i.add_argument("--json")
     i.set_defaults(fn=cmd_data_info)
+
+    a = sub.add_parser("analyze", help="causality probes: entropy, t-SNE, prefixes, donor swap, removal")
+    a.add_argument("--tokenizer", required=True, help="a CATok tokenizer folder")
+    a.add_argument("--data", required=True)
+    a.add_argument("--out", required=True)
+    a.add_argument("--compare", default="", help="e.g. fast,bin,oat,catok-b or catok-b=FOLDER")
+    a.add_argument("--seeds", type=int, default=3, help="seeds of the entropy probe (for the CI)")
+    a.add_argument("--entropy-steps", type=int, default=400)
+    a.add_argument("--max-chunks", type=int, default=512, help="held-out chunks probed")
+    a.add_argument("--num-steps", type=int, default=10, help="flow steps for prefix/removal decoding")
+    a.add_argument("--budget-minutes", type=float, default=2.0, help="training budget of learned comparisons")
+    a.add_argument("--threads", type=int)
+    a.add_argument("--no-progress", action="store_true")
+    a.set_defaults(fn=cmd_analyze)
 
     pr = sub.add_parser("presets", help="list the named presets")
     pr.set_defaults(fn=cmd_presets)

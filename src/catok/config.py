@@ -193,6 +193,9 @@ class TrainConfig:
     log_every: int = 50
     eval_max_chunks: int = 2048
     seed: int = 0
+    # Lay the warm-up + cosine schedule over wall-clock seconds instead of steps (benchmarks with
+    # a time budget); training then stops when the time is up. Not exactly resumable.
+    schedule_seconds: float | None = None
 
     def __post_init__(self) -> None:
         if self.steps <= 0:

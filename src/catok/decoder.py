@@ -39,6 +39,17 @@ class FlowDecoder(nn.Module):
         for layer in (self.final_mod, self.out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
+        if dec.objective == "direct":
+            # A VQ-VAE decoder runs at the fixed t = 0 on the fixed input 0, so the timestep
+            # embedding is one constant: with adaLN-Zero's closed residual gates nothing varies
+            # across samples to open them, and training sits on a plateau. Open the gates at init.
+            width = config.width
+            for block in self.blocks:
+                for stream in (block.x_stream, block.c_stream):
+                    if stream.modulation is not None and not stream.pre_only:
+                        with torch.no_grad():
+                            stream.modulation.bias[2 * width:3 * width] = 1.0  # attention gate
+                            stream.modulation.bias[5 * width:6 * width] = 1.0  # MLP gate
 
     def active_tokens(self, t: torch.Tensor) -> torch.Tensor:
         """(B,) -> (B, K) bool: which token embeddings condition the velocity at time t."""

@@ -45,9 +45,16 @@ class CATokModel(nn.Module):
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
         return self.quantizer(self.encoder(x1)).indices
 
-    def decode(self, indices: torch.Tensor, num_steps: int = 1, x0: torch.Tensor | None = None) -> torch.Tensor:
-        """Token ids (B, K) -> normalized chunks (B, H, D) by an Euler solve from x_0 (zeros by default)."""
+    def decode(self, indices: torch.Tensor, num_steps: int = 1, x0: torch.Tensor | None = None,
+               keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Token ids (B, K) -> normalized chunks (B, H, D) by an Euler solve from x_0 (zeros by default).
+
+        ``keep`` (B, K) bool: token embeddings where it is False are replaced by zeros -- the
+        neutral value conditional annealing uses -- for prefix decoding and token removal.
+        """
         tokens = self.quantizer.lookup(indices)  # (B, K, W)
+        if keep is not None:
+            tokens = flow.apply_token_mask(tokens, keep)
         if self.config.decoder.objective == "direct":  # VQ-VAE ablations: one pass, no ODE
             return self._direct(tokens)
         if x0 is None:

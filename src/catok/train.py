@@ -224,12 +224,20 @@ def train(
         grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
         optimizer.step()
         scheduler.step()
+        if cfg.schedule_seconds:  # time-based schedule: progress = elapsed / schedule_seconds
+            frac = min((time.perf_counter() - t_start) / cfg.schedule_seconds, 1.0)
+            cosine = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+            factor = min((step + 1) / cfg.warmup_steps, cosine) if step < cfg.warmup_steps else cosine
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr * factor
+            if frac >= 1:
+                stop = True
         n_last += cfg.batch_size
         done = step + 1
         if acc.is_main_process and (done % cfg.log_every == 0 or done == end_step):
             dt = time.perf_counter() - t_last
             rec = {"step": done, **out_loss.metrics, "grad_norm": float(grad_norm),
-                   "lr": scheduler.get_last_lr()[0], "chunks_per_s": n_last / max(dt, 1e-9), "time": time.time()}
+                   "lr": optimizer.param_groups[0]["lr"], "chunks_per_s": n_last / max(dt, 1e-9), "time": time.time()}
             t_last, n_last = time.perf_counter(), 0
             bar.set_postfix(loss=f"{rec['loss']:.4f}", codes=int(rec["batch_codes_used"]),
                             cps=f"{rec['chunks_per_s']:.0f}")

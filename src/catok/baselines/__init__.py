@@ -20,5 +20,5 @@ from .protocol import (
     tokenizer_class,
 )
 
-__all__ = ["DECODE_MODES", "TOKENIZERS", "ActionTokenizer", "DecodeOutput", "load_tokenizer", "make_tokenizer",
-           "tokenizer_class"]
+__all__ = ["DECODE_MODES", "TOKENIZERS", "ActionTokenizer", "DecodeOutput", "load_tokenizer", 
+           "make_tokenizer", "tokenizer_class"]

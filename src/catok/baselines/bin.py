@@ -74,7 +74,8 @@ class BinTokenizer(ActionTokenizer):
         ids = np.clip(ids, 0, self.num_bins - 1).reshape(x.shape[0], -1)  # (B, H*D)
         return ids if batched else ids[0]
 
-    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> DecodeOutput:
+    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
+                             num_steps: int = 1) -> DecodeOutput:
         check_mode(mode)
         check_num_steps(num_steps)
         self._require_fitted()

@@ -22,10 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .. import flow
 from ..config import CATokConfig, TrainConfig
 from ..data.episodes import EpisodeData
-from ..model import CATokModel
 from ..presets import ablation_config, get_preset
 from ..tokenizer import CATokTokenizer
 from ..validation import ArrayLike
@@ -41,7 +39,9 @@ from .protocol import (
 logger = logging.getLogger(__name__)
 
 VARIANTS = {"catok": "a", "catok-b": "b", "catok-c": "c", "catok-d": "d"}
-_BUDGET_SAFETY = 0.85  # fraction of the remaining budget given to training steps (setup and saving take the rest)
+# Fraction of the budget left after setup that the time-based schedule gets (saving takes the rest).
+_BUDGET_SAFETY = 0.95
+_UNBOUNDED_STEPS = 10**9  # step cap when only a time budget bounds the run
 
 
 def variant_of(config: CATokConfig) -> str:
@@ -50,23 +50,6 @@ def variant_of(config: CATokConfig) -> str:
     if dec.objective == "direct":
         return "catok-c" if dec.random_token_mask_prob > 0 else "catok-d"
     return "catok" if dec.conditional_annealing else "catok-b"
-
-
-def _measure_step_seconds(config: CATokConfig, x: torch.Tensor, batch_size: int, seed: int) -> float:
-    """Seconds per training step of a throwaway model (second of two timed steps)."""
-    torch.manual_seed(seed)
-    model = CATokModel(config).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    gen = torch.Generator().manual_seed(seed)
-    times = []
-    for _ in range(2):
-        t0 = time.perf_counter()
-        out = model.loss(x[torch.randint(len(x), (batch_size,), generator=gen)])
-        opt.zero_grad(set_to_none=True)
-        out.loss.backward()
-        opt.step()
-        times.append(time.perf_counter() - t0)
-    return times[-1]
 
 
 class CATokAdapter(ActionTokenizer):
@@ -85,15 +68,17 @@ class CATokAdapter(ActionTokenizer):
     fixed_length = True
     supports_prefix = True
 
-    def __init__(self, horizon: int, action_dim: int, variant: str = "catok", model_config: CATokConfig | None = None,
-                 train_config: TrainConfig | None = None, mask_prob: float = 0.5) -> None:
+    def __init__(self, horizon: int, action_dim: int, variant: str = "catok",
+                 model_config: CATokConfig | None = None, train_config: TrainConfig | None = None,
+                 mask_prob: float = 0.5) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"unknown CATok variant {variant!r}; expected one of {list(VARIANTS)}")
         preset = get_preset("small")
         base = (model_config or preset.model).replace(horizon=int(horizon), action_dim=int(action_dim))
         self._setup(ablation_config(base, VARIANTS[variant], mask_prob), train_config or preset.train)
 
-    def _setup(self, config: CATokConfig, train_config: TrainConfig, tokenizer: CATokTokenizer | None = None) -> None:
+    def _setup(self, config: CATokConfig, train_config: TrainConfig,
+               tokenizer: CATokTokenizer | None = None) -> None:
         self.model_config, self.train_config = config, train_config
         self.name = variant_of(config)
         self.horizon, self.action_dim = config.horizon, config.action_dim
@@ -102,7 +87,8 @@ class CATokAdapter(ActionTokenizer):
         self.fit_info: dict[str, Any] = {}
 
     @classmethod
-    def from_tokenizer(cls, tokenizer: CATokTokenizer, train_config: TrainConfig | None = None) -> CATokAdapter:
+    def from_tokenizer(cls, tokenizer: CATokTokenizer,
+                       train_config: TrainConfig | None = None) -> CATokAdapter:
         """Wrap an existing (trained) ``CATokTokenizer``; the variant is read off its config."""
         self = cls.__new__(cls)
         self._setup(tokenizer.config, train_config or get_preset("small").train, tokenizer)
@@ -127,24 +113,30 @@ class CATokAdapter(ActionTokenizer):
             progress: bool = False) -> CATokAdapter:
         """Train with ``catok.train.train`` for ``steps`` or as many as fit in ``budget_seconds``.
 
-        With a budget, the step count is chosen up front from the measured time of one training
-        step (so the warm-up + cosine schedule runs to its end within the budget).
+        With a budget, the warm-up + cosine schedule is laid over wall-clock seconds
+        (``TrainConfig.schedule_seconds``) and training stops when the time is up (or at ``steps``,
+        whichever comes first), so the schedule ends with the budget whatever the machine's load.
         """
         from ..train import train
 
         start = time.perf_counter()
         x_norm = torch.from_numpy(self._fit_normalizer(train_chunks))  # checks the chunks too
-        n, h, d = x_norm.shape
+        n, h, d = x_norm.shape  # (N, H, D)
         cfg = self.train_config.replace(stride=h, val_fraction=0.0, seed=seed)
         total = int(steps) if steps is not None else cfg.steps
+        if steps is not None and total <= 0:
+            raise ValueError(f"steps must be positive, got {steps!r}")
         if budget_seconds is not None:
-            step_s = _measure_step_seconds(self.model_config, x_norm, cfg.batch_size, seed)
+            if not budget_seconds > 0:
+                raise ValueError(f"budget_seconds must be positive, got {budget_seconds!r}")
             left = budget_seconds - (time.perf_counter() - start)
-            fit_steps = max(1, int(_BUDGET_SAFETY * left / step_s))
-            total = min(total, fit_steps) if steps is not None else fit_steps
-            logger.info("%s: %.3f s/step measured, %d steps fit in %.1f s", self.name, step_s, total, budget_seconds)
-        cfg = cfg.replace(steps=total, warmup_steps=min(cfg.warmup_steps, total // 5),
-                          save_every=total, eval_every=total, log_every=min(cfg.log_every, total))
+            cfg = cfg.replace(schedule_seconds=max(_BUDGET_SAFETY * left, 1e-3))
+            total = total if steps is not None else _UNBOUNDED_STEPS
+            warmup = cfg.warmup_steps
+        else:
+            warmup = min(cfg.warmup_steps, total // 5)
+        cfg = cfg.replace(steps=total, warmup_steps=warmup, save_every=total, eval_every=total,
+                          log_every=min(cfg.log_every, total))
         data = EpisodeData(actions=np.asarray(train_chunks, np.float32).reshape(-1, d),
                            episode_ends=np.arange(1, n + 1, dtype=np.int64) * h, source="<training chunks>")
         with tempfile.TemporaryDirectory(prefix="catok-fit-") as tmp:
@@ -167,7 +159,8 @@ class CATokAdapter(ActionTokenizer):
         ids = tok.encode_normalized(torch.from_numpy(x)).numpy()
         return ids if batched else ids[0]
 
-    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> DecodeOutput:
+    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
+                             num_steps: int = 1) -> DecodeOutput:
         check_mode(mode)
         check_num_steps(num_steps)
         tok = self._require_tokenizer()
@@ -181,20 +174,14 @@ class CATokAdapter(ActionTokenizer):
 
         CATok has no mask token: a masked slot is an exact-zero embedding (``flow.apply_token_mask``,
         the value conditional annealing and ablation C train with), so the dropped tail is zeroed
-        the same way before the decoder adds its slot positions. Note that annealing masks the
-        *leading* floor(tK) tokens, so a zeroed tail at t=0 is not a pattern the flow decoders
-        (catok, catok-b) saw in training; ablation C's random masking covers it.
+        the same way (``CATokModel.decode(keep=...)``) before the decoder adds its slot positions.
+        Annealing masks the *leading* floor(tK) tokens, so a zeroed tail at t=0 is not a pattern
+        the flow decoders (catok, catok-b) saw in training; ablation C's random masking covers it.
         """
         model = self._require_tokenizer().model.eval()
-        dev = next(model.parameters()).device
-        ids = ids.to(dev)
-        emb = model.quantizer.lookup(ids)  # (B, K, W)
-        keep = torch.arange(self.num_tokens, device=dev)[None].expand(ids.shape[0], -1) < k  # (B, K)
-        emb = flow.apply_token_mask(emb, keep)
-        x0 = emb.new_zeros(ids.shape[0], self.horizon, self.action_dim)  # (B, H, D)
-        if self.model_config.decoder.objective == "direct":  # VQ-VAE ablations: one pass from zeros at t=0
-            return model.decoder(x0, emb.new_zeros(ids.shape[0]), emb).cpu()
-        return flow.euler(lambda x, t: model.decoder(x, t, emb), x0, num_steps).cpu()
+        ids = ids.to(next(model.parameters()).device)
+        keep = torch.arange(self.num_tokens, device=ids.device)[None].expand(ids.shape[0], -1) < k  # (B, K)
+        return model.decode(ids, num_steps, keep=keep).cpu()
 
     def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
         """Decode from the first k tokens, the rest zeroed (see ``decode_with_zeroed_tail``)."""
@@ -212,5 +199,7 @@ class CATokAdapter(ActionTokenizer):
     def from_pretrained(cls, path: str | Path) -> CATokAdapter:
         cfg = read_config(path)
         if cfg.get("model_type", "catok") != "catok":
-            raise ValueError(f"{Path(path)} is not a CATok tokenizer folder (model_type={cfg.get('model_type')!r})")
+            raise ValueError(
+                f"{Path(path)} is not a CATok tokenizer folder (model_type={cfg.get('model_type')!r})"
+            )
         return cls.from_tokenizer(CATokTokenizer.from_pretrained(path))

@@ -148,12 +148,13 @@ class FASTTokenizer(ActionTokenizer):
         span = max_token - min_token
         if span > self.requested_vocab_size:
             raise ValueError(
-                f"vocab_size {self.requested_vocab_size} is too small for the {span} distinct coefficient values "
-                f"at scale {self.scale} (the reference asserts the same); raise vocab_size or lower scale"
+                f"vocab_size {self.requested_vocab_size} is too small for the {span} distinct "
+                f"coefficient values at scale {self.scale} (the reference asserts the same); raise "
+                f"vocab_size or lower the scale"
             )
         if span + 100 > self.requested_vocab_size:
-            logger.warning("FAST: initial alphabet (%d) is almost as large as the vocab (%d); consider a larger "
-                           "vocab_size", span, self.requested_vocab_size)
+            logger.warning("FAST: initial alphabet (%d) is almost as large as the vocab (%d); consider a "
+                           "larger vocab_size", span, self.requested_vocab_size)
         strings = self._strings(coef - min_token)
         bpe = _build_bpe()
         trainer = trainers.BpeTrainer(
@@ -178,8 +179,9 @@ class FASTTokenizer(ActionTokenizer):
         ids = [np.asarray(e.ids, dtype=np.int64) for e in bpe.encode_batch(self._strings(values))]
         return ids if batched else ids[0]
 
-    def decode_coefficients(self, tokens, *, mode: str = "strict") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ids -> (coefficients (B, H, D) scaled integers, valid (B,), decoded lengths (B,)) -- no inverse DCT."""
+    def decode_coefficients(self, tokens, *, mode: str = "strict"
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ids -> (scaled integer coefficients (B, H, D), valid (B,), decoded lengths (B,)); no IDCT."""
         check_mode(mode)
         bpe = self._require_bpe()
         seqs, _ = check_variable_tokens(tokens, self.vocab_size)
@@ -192,7 +194,8 @@ class FASTTokenizer(ActionTokenizer):
         valid = np.zeros(len(seqs), bool)
         lengths = np.zeros(len(seqs), np.int64)
         for b, text in enumerate(texts):
-            values = np.frombuffer(text.encode("utf-32-le"), dtype=np.uint32).astype(np.int64) + self.min_token
+            codes = np.frombuffer(text.encode("utf-32-le"), dtype=np.uint32)  # ord() of every character
+            values = codes.astype(np.int64) + self.min_token
             lengths[b] = len(values)
             if len(values) == hd:
                 coef[b], valid[b] = values, True
@@ -218,7 +221,8 @@ class FASTTokenizer(ActionTokenizer):
 
         def write(tmp: Path) -> None:
             cfg = {**self._base_config(), "scale": self.scale, "vocab_size": self.requested_vocab_size,
-                   "min_frequency": self.min_frequency, "min_token": self.min_token, "max_token": self.max_token}
+                   "min_frequency": self.min_frequency, "min_token": self.min_token,
+                   "max_token": self.max_token}
             (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
             (tmp / BPE_NAME).write_text(bpe.to_str())
             norm.save(tmp / NORMALIZER_NAME)

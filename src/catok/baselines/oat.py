@@ -69,7 +69,8 @@ class OATConfig:
     levels: tuple[int, ...] = (8, 5, 5, 5)
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "action_dim", "num_tokens", "width", "encoder_depth", "decoder_depth", "num_heads"):
+        ints = ("horizon", "action_dim", "num_tokens", "width", "encoder_depth", "decoder_depth", "num_heads")
+        for name in ints:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"OATConfig.{name} must be a positive int, got {value!r}")
@@ -122,8 +123,8 @@ class OATTrainConfig:
         return dataclasses.replace(self, **changes)
 
 
-OAT_PAPER_MODEL = OATConfig(horizon=32, action_dim=7, num_tokens=8, width=256, encoder_depth=2, decoder_depth=4,
-                            num_heads=8)
+OAT_PAPER_MODEL = OATConfig(horizon=32, action_dim=7, num_tokens=8, width=256, encoder_depth=2,
+                            decoder_depth=4, num_heads=8)
 OAT_PAPER_TRAIN = OATTrainConfig(steps=100_000, batch_size=256, lr=5e-5, warmup_steps=1000)
 
 
@@ -152,7 +153,8 @@ class OATModel(nn.Module):
         ff = int(w * config.mlp_ratio)
 
         def layer(kind):
-            return kind(w, config.num_heads, ff, dropout=0.0, activation="gelu", batch_first=True, norm_first=True)
+            return kind(w, config.num_heads, ff, dropout=0.0, activation="gelu", batch_first=True,
+                        norm_first=True)
 
         self.action_in = nn.Linear(config.action_dim, w)
         self.action_pos = nn.Parameter(torch.randn(1, h, w) * 0.02)
@@ -202,7 +204,8 @@ class OATModel(nn.Module):
         codes = self.fsq.indices_to_codes(ids)  # (B, K, W)
         keep = None
         if k is not None:
-            keep = (torch.arange(self.config.num_tokens, device=ids.device) < k)[None].expand(ids.shape[0], -1)
+            keep = torch.arange(self.config.num_tokens, device=ids.device)[None] < k
+            keep = keep.expand(ids.shape[0], -1)  # (B, K)
         return self.decode_embeddings(codes, keep)
 
     def loss(self, x: torch.Tensor) -> torch.Tensor:
@@ -214,12 +217,10 @@ class OATModel(nn.Module):
         return F.mse_loss(self.decode_embeddings(codes, keep), x)
 
 
-def _lr_factor(step: int, total: int, warmup: int) -> float:
-    """Linear warm-up, then cosine decay to 0 at ``total``."""
-    if step < warmup:
-        return (step + 1) / warmup
-    progress = min((step - warmup) / max(total - warmup, 1), 1.0)
-    return 0.5 * (1 + math.cos(math.pi * progress))
+def _lr_factor(step: int, progress: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, cosine decay to 0 as ``progress`` goes 0 -> 1."""
+    cosine = 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+    return min((step + 1) / warmup, cosine) if step < warmup else cosine
 
 
 class OATTokenizer(ActionTokenizer):
@@ -257,27 +258,32 @@ class OATTokenizer(ActionTokenizer):
             progress: bool = False) -> OATTokenizer:
         """Train from scratch for ``steps`` (default ``train_config.steps``) or until ``budget_seconds``.
 
-        With a budget, the step count is fixed after 5 timed steps so that the cosine schedule ends
-        when the budget does; training also stops the moment the budget is spent.
+        With a budget (and no ``steps``), the cosine schedule is laid over wall-clock seconds, as
+        ``catok.train`` does with ``schedule_seconds``, and training stops when the time is up;
+        with both, progress is the larger of the two fractions.
         """
         from tqdm.auto import tqdm
 
+        start = time.perf_counter()  # the budget covers the whole fit, setup included
         cfg = self.train_config
         x = torch.from_numpy(self._fit_normalizer(train_chunks))  # (N, H, D) normalized
         total = int(steps) if steps is not None else cfg.steps
         if total <= 0:
             raise ValueError(f"steps must be positive, got {steps!r}")
+        if budget_seconds is not None and not budget_seconds > 0:
+            raise ValueError(f"budget_seconds must be positive, got {budget_seconds!r}")
+        by_steps = budget_seconds is None or steps is not None
+        warmup = min(cfg.warmup_steps, total // 5) if budget_seconds is None else cfg.warmup_steps
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
         self.model = model = OATModel(self.config)
         model.train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
-        start = time.perf_counter()
-        bar = tqdm(total=total, desc="oat", disable=not progress, dynamic_ncols=True)
-        step, loss = 0, float("nan")
-        while step < total:
+        bar = tqdm(total=total if by_steps else None, desc="oat", disable=not progress, dynamic_ncols=True)
+        step, loss, frac = 0, float("nan"), 0.0
+        while frac < 1.0:
             for group in opt.param_groups:
-                group["lr"] = cfg.lr * _lr_factor(step, total, min(cfg.warmup_steps, total // 5))
+                group["lr"] = cfg.lr * _lr_factor(step, frac, max(warmup, 1))
             batch = x[torch.randint(len(x), (cfg.batch_size,), generator=gen)]
             out = model.loss(batch)
             opt.zero_grad(set_to_none=True)
@@ -288,14 +294,9 @@ class OATTokenizer(ActionTokenizer):
             loss = float(out.detach())
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.4f}")
+            frac = step / total if by_steps else 0.0
             if budget_seconds is not None:
-                elapsed = time.perf_counter() - start
-                if elapsed >= budget_seconds:
-                    break
-                if step == 5:
-                    fit_steps = step + int((budget_seconds - elapsed) / (elapsed / step))
-                    total = min(total, fit_steps) if steps is not None else fit_steps
-                    bar.total = total
+                frac = max(frac, (time.perf_counter() - start) / budget_seconds)
         bar.close()
         model.eval()
         self.fit_info = {"steps": step, "seconds": time.perf_counter() - start, "train_loss": loss}
@@ -320,7 +321,8 @@ class OATTokenizer(ActionTokenizer):
         x = torch.cat([self.model.decode(p, k) for p in ids.split(4096)])  # (B, H, D)
         return self._raw(x.numpy()), batched
 
-    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> DecodeOutput:
+    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
+                             num_steps: int = 1) -> DecodeOutput:
         check_mode(mode)
         check_num_steps(num_steps)
         x, batched = self._decode(tokens, None)
@@ -359,6 +361,8 @@ class OATTokenizer(ActionTokenizer):
         try:
             tok.model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=True)
         except (SafetensorError, OSError, RuntimeError) as e:
-            raise ValueError(f"{path / WEIGHTS_NAME} is corrupted or does not match {path / CONFIG_NAME}: {e}") from e
+            raise ValueError(
+                f"{path / WEIGHTS_NAME} is corrupted or does not match {path / CONFIG_NAME}: {e}"
+            ) from e
         tok.model.eval()
         return tok

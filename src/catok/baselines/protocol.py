@@ -151,8 +151,9 @@ class ActionTokenizer(abc.ABC):
     def __repr__(self) -> str:
         kind = "fixed" if self.fixed_length else "variable, at most"
         fitted = "" if self.normalizer is not None else ", not fitted"
-        return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, action_dim={self.action_dim}, "
-                f"vocab_size={self.vocab_size}, tokens={kind} {self.num_tokens}{fitted})")
+        return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, "
+                f"action_dim={self.action_dim}, vocab_size={self.vocab_size}, "
+                f"tokens={kind} {self.num_tokens}{fitted})")
 
 
 def check_mode(mode: str) -> str:
@@ -187,14 +188,14 @@ def check_variable_tokens(tokens: Any, vocab_size: int) -> tuple[list[np.ndarray
         elif tokens.ndim == 2:
             seqs, batched = list(tokens), True
         else:
-            raise ValueError(f"tokens must be a 1-D sequence or a batch of sequences, got shape {tokens.shape}")
+            raise ValueError(f"tokens must be one sequence or a batch of sequences, got shape {tokens.shape}")
     elif isinstance(tokens, list | tuple):
         if len(tokens) and all(isinstance(t, int | np.integer) and not isinstance(t, bool) for t in tokens):
             seqs, batched = [np.asarray(tokens)], False
         else:
             seqs, batched = list(tokens), True
     else:
-        raise TypeError(f"tokens must be a list of id sequences or an integer array, got {type(tokens).__name__}")
+        raise TypeError(f"tokens must be a list of id sequences or an int array, got {type(tokens).__name__}")
     if not seqs:
         raise ValueError("tokens is an empty batch (B = 0); expected at least one sequence")
     out = []
@@ -213,7 +214,8 @@ def check_variable_tokens(tokens: Any, vocab_size: int) -> tuple[list[np.ndarray
         bad = np.flatnonzero((arr < 0) | (arr >= vocab_size))
         if bad.size:
             raise ValueError(
-                f"token id {int(arr[bad[0]])} at sequence {b}, position {int(bad[0])} is outside [0, {vocab_size})"
+                f"token id {int(arr[bad[0]])} at sequence {b}, position {int(bad[0])} is outside "
+                f"[0, {vocab_size})"
             )
         out.append(arr)
     return out, batched
@@ -283,5 +285,7 @@ def load_tokenizer(path: str | Path) -> ActionTokenizer:
     if name is None and config.get("model_type") == "catok":
         name = "catok"  # a CATokTokenizer folder; the adapter reads the variant off the config
     if name is None:
-        raise ValueError(f"{Path(path) / CONFIG_NAME} names no tokenizer_type (expected one of {list(_REGISTRY)})")
+        raise ValueError(
+            f"{Path(path) / CONFIG_NAME} names no tokenizer_type (expected one of {list(_REGISTRY)})"
+        )
     return tokenizer_class(name).from_pretrained(path)

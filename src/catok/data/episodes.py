@@ -137,6 +137,11 @@ class ConcatRows(LazyRows):
         """Rows lo:hi (local) of part k; subclasses may read differently (e.g. whole small parts)."""
         return np.asarray(self.parts[k][lo:hi])
 
+    def _fancy_part(self, k: int) -> Any | None:
+        """Part k if it takes numpy-style fancy row indices quickly, else None."""
+        p = self.parts[k]
+        return p if isinstance(p, np.ndarray) or getattr(p, "fancy_fast", False) else None
+
     def _slice(self, lo: int, hi: int) -> np.ndarray:
         if hi <= lo:
             return np.empty((0, self.shape[1]), self.dtype)
@@ -156,8 +161,8 @@ class ConcatRows(LazyRows):
         for k in np.unique(part):
             sel = part == k
             local = rows[sel] - self.offsets[k]
-            p = self.parts[int(k)]
-            if isinstance(p, np.ndarray) or getattr(p, "fancy_fast", False):
+            p = self._fancy_part(int(k))
+            if p is not None:
                 out[sel] = np.asarray(p[local])
             else:
                 breaks = np.flatnonzero(np.diff(local) > 64) + 1

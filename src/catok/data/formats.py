@@ -43,6 +43,7 @@ import json
 import logging
 import re
 import zipfile
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,7 @@ PARQUET_MAGIC = b"PAR1"
 HDF5_EXTS = {".h5", ".hdf5", ".hdf", ".he5"}
 ZARR_CACHE_BYTES = 256 << 20
 H5_WHOLE_READ_ROWS = 4096
+H5_OPEN_DATASETS = 256
 LEROBOT_VERSIONS = ("v2.0", "v2.1", "v3.0")
 
 _INSTALL = "pip install 'catok[formats]'"
@@ -108,7 +110,8 @@ def _sniff(path: Path) -> str:
 
 
 _SNIFF_WORDS = {"hdf5": "an HDF5 file", "zip": "a zip archive", "npy": "a single .npy array",
-                "parquet": "a parquet file", "empty": "empty (0 bytes)", "unknown": "not a recognised data file"}
+                "parquet": "a parquet file", "empty": "empty (0 bytes)",
+                "unknown": "not a recognised data file"}
 
 
 def _zip_is_zarr(path: Path) -> bool:
@@ -151,8 +154,8 @@ def detect_format(path: str | Path) -> str:
     if expected is not None:
         need = {"npz": "zip", "hdf5": "hdf5", "zarr": "zip"}[expected]
         if kind != need:
-            raise ValueError(f"{path}: the extension {ext!r} says {expected} but the file is {_SNIFF_WORDS[kind]} "
-                             f"(truncated, or not what its extension says)")
+            raise ValueError(f"{path}: the extension {ext!r} says {expected} but the file is "
+                             f"{_SNIFF_WORDS[kind]} (truncated, or not what its extension says)")
         return expected
     if kind == "hdf5":
         return "hdf5"
@@ -207,7 +210,8 @@ def _load_npy(path: Path, mmap: bool) -> np.ndarray:
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
-        raise ValueError(f"{path}: not a readable .npy file (truncated or not what its extension says): {e}") from e
+        raise ValueError(f"{path}: not a readable .npy file (truncated or not what its extension "
+                         f"says): {e}") from e
 
 
 def read_memmap(path: str | Path, action_key: str | None = None, state_key: str | None = None) -> EpisodeData:
@@ -270,21 +274,59 @@ def write_memmap(path: str | Path, data: EpisodeData, block_rows: int = 1 << 20)
 
 
 class H5Rows(ConcatRows):
-    """Per-demo h5py datasets seen as one (N, D) array; small demos are read whole then sliced
-    (one h5py call of ~7 us instead of ~20 us for a partial read)."""
+    """Per-demo HDF5 datasets (``data/demo_N/actions``) seen as one (N, D) array, with O(1) Python
+    objects: no h5py object is kept per demo (HDF5 holds ~20 KB of state per open dataset, 600 MB
+    for 30k demos).
 
-    def __init__(self, parts: list[Any], name: str, file: Any = None) -> None:
-        super().__init__(parts, name=name)
+    A demo stored contiguously without filters (what robomimic and LIBERO write) is read straight
+    from a read-only ``np.memmap`` of the file at the byte offset HDF5 reports; a chunked or
+    compressed demo is opened by name on demand (an LRU of ``H5_OPEN_DATASETS`` open datasets)
+    and read whole when it has at most ``H5_WHOLE_READ_ROWS`` rows (one h5py call), then sliced.
+    """
+
+    def __init__(self, file: Any, paths: list[str], lengths: list[int], dim: int, dtype: np.dtype,
+                 byte_offsets: list[int], name: str) -> None:
         self.file = file  # keeps the h5py.File open as long as the data is used
+        self.paths = paths
+        self.lengths = np.asarray(lengths, dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
+        self.byte_offsets = np.asarray(byte_offsets, dtype=np.int64)  # -1: not contiguous
+        self.shape = (int(self.offsets[-1]), int(dim))
+        self.dtype = np.dtype(dtype)
+        self.name = name
+        self.parts = []
+        self._row_bytes = int(dim) * self.dtype.itemsize
+        mapped = (self.byte_offsets >= 0).any()
+        self._mm = np.memmap(file.filename, mode="r", dtype=np.uint8) if mapped else None
+        self._open: OrderedDict[int, Any] = OrderedDict()
+
+    def _fancy_part(self, k: int) -> Any | None:
+        return None
+
+    def _dataset(self, k: int) -> Any:
+        ds = self._open.get(k)
+        if ds is None:
+            ds = self.file[self.paths[k]]
+            self._open[k] = ds
+            if len(self._open) > H5_OPEN_DATASETS:
+                self._open.popitem(last=False)
+        else:
+            self._open.move_to_end(k)
+        return ds
 
     def read_part(self, k: int, lo: int, hi: int) -> np.ndarray:
-        p = self.parts[k]
+        off = int(self.byte_offsets[k])
         try:
+            if off >= 0:
+                raw = self._mm[off + lo * self._row_bytes:off + hi * self._row_bytes]
+                return np.array(raw.view(self.dtype).reshape(hi - lo, self.shape[1]))
+            ds = self._dataset(k)
             if self.lengths[k] <= H5_WHOLE_READ_ROWS:
-                return np.asarray(p[()])[lo:hi]
-            return np.asarray(p[lo:hi])
-        except (OSError, RuntimeError) as e:
-            raise ValueError(f"{self.name}: could not read {p.name} ({e}); the file may be truncated") from e
+                return np.asarray(ds[()])[lo:hi]
+            return np.asarray(ds[lo:hi])
+        except (OSError, RuntimeError, ValueError) as e:
+            raise ValueError(f"{self.name}: could not read {self.paths[k]} ({e}); the file may be "
+                             f"truncated") from e
 
 
 def _h5_keys(group: Any, h5py: Any, prefix: str = "") -> list[str]:
@@ -317,16 +359,25 @@ def read_hdf5(path: str | Path, action_key: str | None = None, state_key: str | 
     except OSError as e:
         raise ValueError(f"{path}: cannot open the HDF5 file (truncated or corrupt): {e}") from e
     try:
-        return _read_hdf5_open(f, path, h5py, action_key, state_key)
+        data = _read_hdf5_open(f, path, h5py, action_key, state_key)
     except (OSError, RuntimeError, KeyError) as e:
         f.close()
         raise ValueError(f"{path}: cannot read the HDF5 file (truncated or corrupt): {e}") from e
     except BaseException:
         f.close()
         raise
+    # While a file is open HDF5 keeps the metadata of every object visited (~7 KB per demo, 200 MB for
+    # 30k demos); reopening releases it. Reads go through the memmap or open datasets by name anyway.
+    f.close()
+    f = h5py.File(path, "r")
+    for arr in (data.actions, data.observations):
+        if isinstance(arr, H5Rows):
+            arr.file = f
+    return data
 
 
-def _read_hdf5_open(f: Any, path: Path, h5py: Any, action_key: str | None, state_key: str | None) -> EpisodeData:
+def _read_hdf5_open(f: Any, path: Path, h5py: Any, action_key: str | None,
+                    state_key: str | None) -> EpisodeData:
     if "data" not in f:
         raise ValueError(f"{path}: no 'data' group (robomimic / LIBERO layout data/demo_N/actions); "
                          f"top-level keys: {_list_keys(list(f.keys()))}")
@@ -337,10 +388,10 @@ def _read_hdf5_open(f: Any, path: Path, h5py: Any, action_key: str | None, state
         return _read_h5_replay(f, path, action_key, state_key)
     demos = sorted((k for k, v in data.items() if isinstance(v, h5py.Group)), key=_natural_key)
     if not demos:
-        raise ValueError(f"{path}: the 'data' group has no demo groups; keys in data: {_list_keys(list(data.keys()))}")
+        raise ValueError(f"{path}: the 'data' group has no demo groups; keys in data: "
+                         f"{_list_keys(list(data.keys()))}")
     key = action_key or "actions"
-    parts, obs_parts, lengths = [], [], []
-    dim = None
+    acts, obs_parts = _H5Parts(), _H5Parts()
     for name in demos:
         grp = data[name]
         ds = _h5_lookup(grp, key, search_obs=False)
@@ -349,33 +400,26 @@ def _read_hdf5_open(f: Any, path: Path, h5py: Any, action_key: str | None, state
                              f"{_list_keys(_h5_keys(grp, h5py))}")
         if ds.ndim != 2:
             raise ValueError(f"{path}: data/{name}/{key} has shape {ds.shape}, expected (T, D)")
-        if ds.dtype.kind not in "fiu":
-            raise ValueError(f"{path}: data/{name}/{key} has non-numeric dtype {ds.dtype}")
         if ds.shape[0] == 0:
             raise ValueError(f"{path}: data/{name} is an empty episode (0 {key})")
-        if dim is None:
-            dim, first = ds.shape[1], name
-        elif ds.shape[1] != dim:
+        if acts.dim is not None and ds.shape[1] != acts.dim:
             raise ValueError(f"{path}: mismatched shapes: data/{name}/{key} has shape {ds.shape} but "
-                             f"data/{first}/{key} has {dim} dims")
+                             f"{acts.paths[0]} has {acts.dim} dims")
+        acts.add(ds, path)
         if state_key is not None:
             obs = _h5_lookup(grp, state_key, search_obs=True)
             if obs is None or not isinstance(obs, h5py.Dataset):
-                raise ValueError(f"{path}: data/{name} has no {state_key!r} (nor obs/{state_key}); keys present: "
-                                 f"{_list_keys(_h5_keys(grp, h5py))}")
-            if obs.shape[0] != ds.shape[0] or obs.ndim not in (1, 2):
+                raise ValueError(f"{path}: data/{name} has no {state_key!r} (nor obs/{state_key}); keys "
+                                 f"present: {_list_keys(_h5_keys(grp, h5py))}")
+            if obs.ndim != 2 or obs.shape[0] != ds.shape[0]:
                 raise ValueError(f"{path}: data/{name}: {obs.name} has shape {obs.shape} but {key} has "
-                                 f"{ds.shape[0]} rows")
-            if obs.ndim == 2 and obs_parts and obs.shape[1] != obs_parts[0].shape[1]:
+                                 f"{ds.shape[0]} rows (a state key must name (T, S) arrays)")
+            if obs_parts.dim is not None and obs.shape[1] != obs_parts.dim:
                 raise ValueError(f"{path}: mismatched shapes: {obs.name} has shape {obs.shape} but "
-                                 f"{obs_parts[0].name} has {obs_parts[0].shape[1]} dims")
-            if obs.ndim == 1:
-                raise ValueError(f"{path}: {obs.name} is 1-D; a state key must name (T, S) arrays")
-            obs_parts.append(obs)
-        parts.append(ds)
-        lengths.append(ds.shape[0])
-    actions = H5Rows(parts, name=f"{path}:data/*/{key}", file=f)
-    observations = H5Rows(obs_parts, name=f"{path}:data/*/{state_key}", file=f) if obs_parts else None
+                                 f"{obs_parts.paths[0]} has {obs_parts.dim} dims")
+            obs_parts.add(obs, path)
+    actions = acts.build(f, name=f"{path}:data/*/{key}")
+    observations = obs_parts.build(f, name=f"{path}:data/*/{state_key}") if obs_parts.paths else None
     instructions = None
     try:  # LIBERO stores the task's language instruction in data.attrs["problem_info"]
         info = json.loads(data.attrs["problem_info"]) if "problem_info" in data.attrs else None
@@ -383,9 +427,42 @@ def _read_hdf5_open(f: Any, path: Path, h5py: Any, action_key: str | None, state
             instructions = np.array([str(info["language_instruction"]).strip('"')] * len(demos))
     except (ValueError, TypeError, AttributeError):
         pass
-    return EpisodeData(actions=actions, episode_ends=np.cumsum(lengths), observations=observations,
+    return EpisodeData(actions=actions, episode_ends=np.cumsum(acts.lengths), observations=observations,
                        instructions=instructions, source=str(path),
                        extra={"format": "hdf5", "episode_names": demos})
+
+
+class _H5Parts:
+    """Collects what H5Rows needs about each demo dataset (name, length, dtype, file offset)."""
+
+    def __init__(self) -> None:
+        self.paths: list[str] = []
+        self.lengths: list[int] = []
+        self.dtypes: list[np.dtype] = []
+        self.byte_offsets: list[int] = []
+        self.dim: int | None = None
+
+    def add(self, ds: Any, path: Path) -> None:
+        if ds.dtype.kind not in "fiu" or ds.dtype.fields is not None:
+            raise ValueError(f"{path}: {ds.name} has non-numeric dtype {ds.dtype}")
+        off = -1
+        try:  # contiguous, unfiltered, stored in this file: readable through a memmap
+            if ds.chunks is None and ds.compression is None and not ds.external:
+                o = ds.id.get_offset()
+                off = -1 if o is None else int(o)
+        except (OSError, RuntimeError, TypeError, AttributeError):
+            off = -1
+        self.paths.append(ds.name)
+        self.lengths.append(int(ds.shape[0]))
+        self.dtypes.append(np.dtype(ds.dtype))
+        self.byte_offsets.append(off)
+        self.dim = int(ds.shape[1])
+
+    def build(self, f: Any, name: str) -> H5Rows:
+        dtype = np.result_type(*self.dtypes)
+        # a demo whose dtype differs from the common one goes through h5py (which converts it)
+        offsets = [o if dt == dtype else -1 for o, dt in zip(self.byte_offsets, self.dtypes, strict=True)]
+        return H5Rows(f, self.paths, self.lengths, self.dim, dtype, offsets, name=name)
 
 
 def _read_h5_replay(f: Any, path: Path, action_key: str | None, state_key: str | None) -> EpisodeData:
@@ -393,17 +470,25 @@ def _read_h5_replay(f: Any, path: Path, action_key: str | None, state_key: str |
     keys = [action_key] if action_key else ["action", "actions"]
     found = next((k for k in keys if k in data), None)
     if found is None:
-        raise ValueError(f"{path}: no action dataset {keys[0]!r} under data/; keys present: {_list_keys(list(data))}")
+        raise ValueError(f"{path}: no action dataset {keys[0]!r} under data/; keys present: "
+                         f"{_list_keys(list(data))}")
     ds = data[found]
     if ds.ndim != 2:
         raise ValueError(f"{path}: data/{found} has shape {ds.shape}, expected (N, D)")
+    acts = _H5Parts()
+    acts.add(ds, path)
     obs = None
     if state_key is not None:
         if state_key not in data:
             raise ValueError(f"{path}: no {state_key!r} under data/; keys present: {_list_keys(list(data))}")
-        obs = H5Rows([data[state_key]], name=f"{path}:data/{state_key}", file=f)
+        o = data[state_key]
+        if o.ndim != 2 or o.shape[0] != ds.shape[0]:
+            raise ValueError(f"{path}: data/{state_key} has shape {o.shape}, expected ({ds.shape[0]}, S)")
+        obs_parts = _H5Parts()
+        obs_parts.add(o, path)
+        obs = obs_parts.build(f, name=f"{path}:data/{state_key}")
     ends = np.asarray(f["meta"]["episode_ends"][()])
-    return EpisodeData(actions=H5Rows([ds], name=f"{path}:data/{found}", file=f), episode_ends=ends,
+    return EpisodeData(actions=acts.build(f, name=f"{path}:data/{found}"), episode_ends=ends,
                        observations=obs, source=str(path), extra={"format": "hdf5"})
 
 
@@ -460,7 +545,8 @@ def read_zarr(path: str | Path, action_key: str | None = None, state_key: str | 
     except ValueError:
         raise
     except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{path}: cannot read the zarr store (truncated or corrupt): {type(e).__name__}: {e}") from e
+        raise ValueError(f"{path}: cannot read the zarr store (truncated or corrupt): "
+                         f"{type(e).__name__}: {e}") from e
 
 
 def _zarr_get(group: Any, key: str) -> Any | None:
@@ -500,7 +586,15 @@ def _read_zarr_open(root: Any, path: Path, action_key: str | None, state_key: st
         raise ValueError(f"{path}: could not read meta/episode_ends (truncated or corrupt): {e}") from e
 
     def lazy(a: Any, key: str) -> BlockCache:
-        chunk_rows = int(a.chunks[0]) if getattr(a, "chunks", None) else 4096
+        chunk_rows = 4096
+        for attr in ("chunks", "shards"):  # inner chunks of a sharded array can be read alone
+            try:
+                v = getattr(a, attr, None)
+            except Exception:  # noqa: BLE001 - some zarr chunk grids have no regular chunk shape
+                v = None
+            if v:
+                chunk_rows = int(v[0])
+                break
         block = chunk_rows * max(1, 4096 // max(chunk_rows, 1))
         return BlockCache(a, block, max_bytes=cache_bytes, name=f"{path}:data/{key}")
 
@@ -551,7 +645,8 @@ def _arrow_to_matrix(col: Any, pa: Any, file: Path, key: str) -> np.ndarray:
         raise ValueError(f"{file}: column {key!r} has null values inside its rows")
     if width == 0 and len(arr):
         raise ValueError(f"{file}: column {key!r} has empty rows (0 values)")
-    return np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(len(arr), max(width, 1))
+    out = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32)
+    return out.reshape(len(arr), max(width, 1))
 
 
 def _lerobot_info(path: Path) -> dict:
@@ -573,7 +668,8 @@ def _lerobot_info(path: Path) -> dict:
     return info
 
 
-def read_lerobot(path: str | Path, action_key: str | None = None, state_key: str | None = None) -> EpisodeData:
+def read_lerobot(path: str | Path, action_key: str | None = None,
+                 state_key: str | None = None) -> EpisodeData:
     """Read a local LeRobot dataset folder (v2.0 / v2.1 / v3.0) with pyarrow; no hub access.
 
     Reads only the action column, ``episode_index`` and (if asked) the state column of every
@@ -612,8 +708,8 @@ def read_lerobot(path: str | Path, action_key: str | None = None, state_key: str
                 raise ValueError(f"{file}: missing column(s) {missing}; columns present: {_list_keys(names)}")
             table = pf.read(columns=cols)
         except (pa.ArrowException, OSError) as e:
-            raise ValueError(f"{file}: not a readable parquet file (truncated or not what its extension says): "
-                             f"{e}") from e
+            raise ValueError(f"{file}: not a readable parquet file (truncated or not what its extension "
+                             f"says): {e}") from e
         if table.num_rows == 0:
             raise ValueError(f"{file}: no rows (an empty episode)")
         actions.append(_arrow_to_matrix(table.column(key), pa, file, key))
@@ -640,7 +736,8 @@ def read_lerobot(path: str | Path, action_key: str | None = None, state_key: str
                          f"(each episode's frames must be stored together)")
     ends = np.concatenate([change, [len(ep)]])
     total_eps, total_frames = info.get("total_episodes"), info.get("total_frames")
-    if total_eps is not None and int(total_eps) != len(ids) or total_frames is not None and int(total_frames) != len(ep):
+    if (total_eps is not None and int(total_eps) != len(ids)) or \
+            (total_frames is not None and int(total_frames) != len(ep)):
         logger.warning("%s: meta/info.json says %s episodes / %s frames but data/ holds %d / %d "
                        "(partially downloaded?)", path, total_eps, total_frames, len(ids), len(ep))
     act = np.concatenate(actions) if len(actions) > 1 else actions[0]

@@ -92,7 +92,8 @@ def summarize(data: EpisodeData, max_rows: int = 2_000_000) -> dict:
                 if k:
                     where = " in the sampled rows" if scan["sampled"] else ""
                     warnings.append(f"dim {j}: {k} huge outliers{where} (> {OUTLIER_IQR:g} IQR from the "
-                                    f"median; range {q[0, j]:g}..{q[-1, j]:g}, q01..q99 {q[1, j]:g}..{q[5, j]:g})")
+                                    f"median; range {q[0, j]:g}..{q[-1, j]:g}, "
+                                    f"q01..q99 {q[1, j]:g}..{q[5, j]:g})")
     short = int((lengths < 2).sum())
     if short:
         warnings.append(f"{short} episodes have a single step")

@@ -172,7 +172,8 @@ def load_data(spec: str | Path, format: str | None = None, action_key: str | Non
     if len(datas) == 1:
         return datas[0]
     names = [s.path + ("" if s.dims is None else "@" + ",".join(map(str, s.dims))) for s in sources]
-    return concat_sources(datas, [1.0 if s.weight is None else s.weight for s in sources], names, spec=str(spec))
+    weights = [1.0 if s.weight is None else s.weight for s in sources]
+    return concat_sources(datas, weights, names, spec=str(spec))
 
 
 def concat_sources(datas: list[EpisodeData], weights: list[float], names: list[str],
