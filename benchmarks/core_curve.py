@@ -18,7 +18,6 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from catok import CATokTokenizer, get_preset
@@ -33,23 +32,38 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def write_results(path_json: Path, result: dict) -> None:
     path_json.write_text(json.dumps(result, indent=2) + "\n")
-    lines = [f"# CATok `{result['preset']}` on {result['data']} (held-out episodes, K={result['num_tokens']})", "",
-             f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
-             f"{result['batch_size']}, warm-up then cosine decay laid over the wall-clock budget. "
-             f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes.", "",
-             "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# CATok `{result['preset']}` on {result['data']} (held-out episodes, K={result['num_tokens']})",
+        "",
+        f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
+        f"{result['batch_size']}, warm-up then cosine decay laid over the wall-clock budget. "
+        f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes.",
+        "",
+        "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for c in result["curve"]:
         for s in ("1", "10"):
             b = c["by_decode_steps"][s]
-            lines.append(f"| {c['minutes']:.1f} | {c['step']} | {s} | {b['mse']:.5f} | "
-                         + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05"))
-                         + f" | {c['codes_used']} |")
+            lines.append(
+                f"| {c['minutes']:.1f} | {c['step']} | {s} | {b['mse']:.5f} | "
+                + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05"))
+                + f" | {c['codes_used']} |"
+            )
     if "decode_chunks_per_s" in result:
-        lines += ["", "Throughput (chunks/s): " + ", ".join(
-            f"{k} {v:,.0f}" for k, v in {**result["encode_chunks_per_s"], **result["decode_chunks_per_s"]}.items())]
+        lines += [
+            "",
+            "Throughput (chunks/s): "
+            + ", ".join(
+                f"{k} {v:,.0f}"
+                for k, v in {**result["encode_chunks_per_s"], **result["decode_chunks_per_s"]}.items()
+            ),
+        ]
     m = result["machine"]
-    lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}."]
+    lines += [
+        "",
+        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}.",
+    ]
     path_json.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
@@ -57,8 +71,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=120.0)
     ap.add_argument("--milestones", default="10,30,60,120")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="1 by default: on a shared 2-core machine two threads thrash when the other core is busy")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="1 by default: on a shared 2-core machine two threads thrash when the other core is busy",
+    )
     ap.add_argument("--preset", default="small")
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--out", default=str(RESULTS / "core.json"))
@@ -74,13 +92,22 @@ def main() -> None:
     # The cosine schedule runs on wall-clock time (robust to a shared, noisy machine); `steps`
     # only bounds the run.
     steps = 10**9
-    train_cfg = preset.train.replace(steps=steps, schedule_seconds=budget_s, eval_every=2000, save_every=2000,
-                                     log_every=100)
+    train_cfg = preset.train.replace(
+        steps=steps, schedule_seconds=budget_s, eval_every=2000, save_every=2000, log_every=100
+    )
     milestones = sorted(float(m) for m in args.milestones.split(",") if float(m) <= args.minutes)
     val_eps = None
-    result: dict = {"preset": args.preset, "data": args.data, "num_tokens": model_cfg.num_tokens,
-                    "budget_minutes": args.minutes, "threads": args.threads, "lr": train_cfg.lr,
-                    "batch_size": train_cfg.batch_size, "curve": [], "machine": machine_info()}
+    result: dict = {
+        "preset": args.preset,
+        "data": args.data,
+        "num_tokens": model_cfg.num_tokens,
+        "budget_minutes": args.minutes,
+        "threads": args.threads,
+        "lr": train_cfg.lr,
+        "batch_size": train_cfg.batch_size,
+        "curve": [],
+        "machine": machine_info(),
+    }
     out_json = Path(args.out)
     out_json.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -101,17 +128,34 @@ def main() -> None:
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
         model.train()
-        point = {"minutes": round(minutes, 2), "step": step, "mse": report["steps1"]["mse"],
-                 "vrr": report["steps1"]["vrr"], "codes_used": report["codebook"]["codes_used"],
-                 "perplexity": report["codebook"]["perplexity"],
-                 "by_decode_steps": {"1": report["steps1"], "10": report["steps10"]}}
+        point = {
+            "minutes": round(minutes, 2),
+            "step": step,
+            "mse": report["steps1"]["mse"],
+            "vrr": report["steps1"]["vrr"],
+            "codes_used": report["codebook"]["codes_used"],
+            "perplexity": report["codebook"]["perplexity"],
+            "by_decode_steps": {"1": report["steps1"], "10": report["steps10"]},
+        }
         result["curve"].append(point)
-        result.update(train_minutes=point["minutes"], mse=point["mse"], vrr=point["vrr"],
-                      mse_steps10=report["steps10"]["mse"], vrr_steps10=report["steps10"]["vrr"],
-                      val_chunks=len(state["val"]), val_episodes=len(val_eps))
-        logging.info("milestone %.1f min (step %d): MSE %.5f VRR@0.02 %.3f (1 step) %.3f (10 steps), %d codes",
-                     minutes, step, point["mse"], point["vrr"]["0.02"], report["steps10"]["vrr"]["0.02"],
-                     point["codes_used"])
+        result.update(
+            train_minutes=point["minutes"],
+            mse=point["mse"],
+            vrr=point["vrr"],
+            mse_steps10=report["steps10"]["mse"],
+            vrr_steps10=report["steps10"]["vrr"],
+            val_chunks=len(state["val"]),
+            val_episodes=len(val_eps),
+        )
+        logging.info(
+            "milestone %.1f min (step %d): MSE %.5f VRR@0.02 %.3f (1 step) %.3f (10 steps), %d codes",
+            minutes,
+            step,
+            point["mse"],
+            point["vrr"]["0.02"],
+            report["steps10"]["vrr"]["0.02"],
+            point["codes_used"],
+        )
         write_results(out_json, result)
         return not pending
 
@@ -119,10 +163,12 @@ def main() -> None:
     x = res.tokenizer.normalizer.normalize(torch.from_numpy(state["val"][:256])).numpy()
     tp = measure_throughput(res.tokenizer, x)
     result["encode_chunks_per_s"] = {"batch1": tp["encode_batch1"], "batch256": tp["encode_batch256"]}
-    result["decode_chunks_per_s"] = {"batch1_steps1": tp["decode_batch1_steps1"],
-                                     "batch256_steps1": tp["decode_batch256_steps1"],
-                                     "batch1_steps10": tp["decode_batch1_steps10"],
-                                     "batch256_steps10": tp["decode_batch256_steps10"]}
+    result["decode_chunks_per_s"] = {
+        "batch1_steps1": tp["decode_batch1_steps1"],
+        "batch256_steps1": tp["decode_batch256_steps1"],
+        "batch1_steps10": tp["decode_batch1_steps10"],
+        "batch256_steps10": tp["decode_batch256_steps10"],
+    }
     result["final_step"] = res.steps
     write_results(out_json, result)
     logging.info("wrote %s", out_json)

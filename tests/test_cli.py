@@ -8,42 +8,115 @@ from catok.cli import main
 
 def test_train_then_eval_end_to_end(tmp_path, capsys):
     out = tmp_path / "tok"
-    assert main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "30",
-                 "--no-progress", "--threads", "1"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                "metaworld-mt10",
+                "--preset",
+                "tiny",
+                "--out",
+                str(out),
+                "--steps",
+                "30",
+                "--no-progress",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "VRR" in printed and "held-out episodes" in printed
-    assert {"config.json", "model.safetensors", "normalizer.json", "split.json", "eval.json"} <= \
-        {p.name for p in out.iterdir()}
+    assert {"config.json", "model.safetensors", "normalizer.json", "split.json", "eval.json"} <= {
+        p.name for p in out.iterdir()
+    }
     report_path = tmp_path / "eval.json"
-    assert main(["eval", "--tokenizer", str(out), "--data", "metaworld-mt10", "--json", str(report_path),
-                 "--max-chunks", "128", "--no-speed"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--tokenizer",
+                str(out),
+                "--data",
+                "metaworld-mt10",
+                "--json",
+                str(report_path),
+                "--max-chunks",
+                "128",
+                "--no-speed",
+            ]
+        )
+        == 0
+    )
     report = json.loads(report_path.read_text())
     assert report["num_chunks"] == 128 and report["cr"] == pytest.approx(20 * 4 / 8)
     assert set(report["vrr"]) == {"0.005", "0.01", "0.02", "0.05"}
     assert 0 <= report["steps1"]["mse"] < 1.0 and report["codebook"]["codes_used"] >= 1
     # resume continues the same run for more steps
-    assert main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "40",
-                 "--resume", "--no-progress", "--no-eval"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                "metaworld-mt10",
+                "--preset",
+                "tiny",
+                "--out",
+                str(out),
+                "--steps",
+                "40",
+                "--resume",
+                "--no-progress",
+                "--no-eval",
+            ]
+        )
+        == 0
+    )
     steps = [json.loads(line)["step"] for line in (out / "log.jsonl").read_text().splitlines()]
     assert steps[-1] == 40
 
 
 def test_eval_reports_throughput(tiny_trained, tmp_path):
     path = tmp_path / "e.json"
-    assert main(["eval", "--tokenizer", str(tiny_trained.out_dir), "--data", "metaworld-mt10",
-                 "--max-chunks", "64", "--json", str(path)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--tokenizer",
+                str(tiny_trained.out_dir),
+                "--data",
+                "metaworld-mt10",
+                "--max-chunks",
+                "64",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     tp = json.loads(path.read_text())["throughput"]
-    for key in ("encode_batch1", "encode_batch256", "decode_batch1_steps1", "decode_batch256_steps1",
-                "decode_batch256_steps10", "threads"):
+    for key in (
+        "encode_batch1",
+        "encode_batch256",
+        "decode_batch1_steps1",
+        "decode_batch256_steps1",
+        "decode_batch256_steps10",
+        "threads",
+    ):
         assert tp[key] > 0
 
 
-@pytest.mark.parametrize("argv,match", [
-    (["train", "--data", "metaworld-mt10", "--preset", "smal", "--out", "x"], "Did you mean 'small'"),
-    (["train", "--data", "no/such/file.npz", "--preset", "tiny", "--out", "x"], "neither a bundled"),
-    (["train", "--data", "metaworld-mt1", "--preset", "tiny", "--out", "x"], "metaworld-mt10"),
-    (["eval", "--tokenizer", "no/such/dir", "--data", "metaworld-mt10"], "does not exist"),
-])
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["train", "--data", "metaworld-mt10", "--preset", "smal", "--out", "x"], "Did you mean 'small'"),
+        (["train", "--data", "no/such/file.npz", "--preset", "tiny", "--out", "x"], "neither a bundled"),
+        (["train", "--data", "metaworld-mt1", "--preset", "tiny", "--out", "x"], "metaworld-mt10"),
+        (["eval", "--tokenizer", "no/such/dir", "--data", "metaworld-mt10"], "does not exist"),
+    ],
+)
 def test_user_errors_exit_2(argv, match, capsys):
     assert main(argv) == 2
     assert match in capsys.readouterr().err

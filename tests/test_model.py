@@ -69,9 +69,15 @@ def test_ablations_build_and_decode(variant):
 
 
 def test_full_grid_encoder_shapes():
-    cfg = CATokConfig(horizon=10, action_dim=7, num_tokens=4, width=32,
-                      encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=4, patch_time=1, patch_dims=1),
-                      quantizer=QuantizerConfig(codebook_size=32, code_dim=8), decoder=DecoderConfig(depth=1, num_heads=2))
+    cfg = CATokConfig(
+        horizon=10,
+        action_dim=7,
+        num_tokens=4,
+        width=32,
+        encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=4, patch_time=1, patch_dims=1),
+        quantizer=QuantizerConfig(codebook_size=32, code_dim=8),
+        decoder=DecoderConfig(depth=1, num_heads=2),
+    )
     assert cfg.num_action_patches == 70
     model = CATokModel(cfg).eval()
     assert model.encode(torch.rand(3, 10, 7)).shape == (3, 4)

@@ -5,8 +5,15 @@ from catok.quantizer import FactorizedVQ
 
 
 def make_vq(l2_normalize=False, **kw) -> FactorizedVQ:
-    cfg = QuantizerConfig(codebook_size=4, code_dim=2, ema_decay=0.9, dead_code_threshold=0.05,
-                          dead_code_reset_count=0.5, l2_normalize=l2_normalize, **kw)
+    cfg = QuantizerConfig(
+        codebook_size=4,
+        code_dim=2,
+        ema_decay=0.9,
+        dead_code_threshold=0.05,
+        dead_code_reset_count=0.5,
+        l2_normalize=l2_normalize,
+        **kw,
+    )
     vq = FactorizedVQ(width=3, config=cfg)
     with torch.no_grad():
         vq.codebook.copy_(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [5.0, 5.0]]))

@@ -49,16 +49,26 @@ def test_decode_output_inside_normalizer_range(tok, chunks):
     out = tok.decode(tok.encode(chunks))
     assert np.isfinite(out).all()
     norm = tok.normalizer.normalize(torch.from_numpy(out))
-    assert torch.allclose(tok.normalizer.unnormalize(norm), torch.from_numpy(out).clamp(
-        torch.from_numpy(tok.normalizer.q_low), torch.from_numpy(tok.normalizer.q_high)), atol=1e-5)
+    assert torch.allclose(
+        tok.normalizer.unnormalize(norm),
+        torch.from_numpy(out).clamp(
+            torch.from_numpy(tok.normalizer.q_low), torch.from_numpy(tok.normalizer.q_high)
+        ),
+        atol=1e-5,
+    )
 
 
 def test_save_load_bit_exact(tok, chunks, tmp_path):
     tok.save_pretrained(tmp_path / "t")
-    assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["config.json", "model.safetensors",
-                                                                  "normalizer.json"]
+    assert sorted(p.name for p in (tmp_path / "t").iterdir()) == [
+        "config.json",
+        "model.safetensors",
+        "normalizer.json",
+    ]
     again = CATokTokenizer.from_pretrained(tmp_path / "t")
-    for (k, v), (k2, v2) in zip(tok.model.state_dict().items(), again.model.state_dict().items(), strict=True):
+    for (k, v), (k2, v2) in zip(
+        tok.model.state_dict().items(), again.model.state_dict().items(), strict=True
+    ):
         assert k == k2 and torch.equal(v, v2), k
     ids = tok.encode(chunks)
     assert np.array_equal(again.encode(chunks), ids)
@@ -79,9 +89,13 @@ def test_normalizer_round_trip_and_constant_dims():
     inside = (x[:, 0] >= float(norm.q_low[0])) & (x[:, 0] <= float(norm.q_high[0]))
     torch.testing.assert_close(norm.unnormalize(n)[inside, 0], x[inside, 0], atol=1e-5, rtol=0)
     torch.testing.assert_close(norm.unnormalize(n)[:, 1], x[:, 1])
-    assert norm.normalize(torch.tensor([[float(norm.q_low[0]), 0.7, float(norm.q_high[2])]])).tolist() == \
-        [[-1.0, 0.0, 1.0]]
-    assert QuantileNormalizer.from_dict(json.loads(json.dumps(norm.to_dict()))).q_low.tolist() == norm.q_low.tolist()
+    assert norm.normalize(torch.tensor([[float(norm.q_low[0]), 0.7, float(norm.q_high[2])]])).tolist() == [
+        [-1.0, 0.0, 1.0]
+    ]
+    assert (
+        QuantileNormalizer.from_dict(json.loads(json.dumps(norm.to_dict()))).q_low.tolist()
+        == norm.q_low.tolist()
+    )
 
 
 # ---- bad input ----------------------------------------------------------------------------------
@@ -95,8 +109,15 @@ def test_nan_actions_named(tok, chunks):
         tok.encode(bad)
 
 
-@pytest.mark.parametrize("shape,match", [((2, 10, 4), "horizon 10"), ((2, 20, 7), "action dim 7"),
-                                         ((0, 20, 4), "empty batch"), ((20,), r"\[B, H, D\]")])
+@pytest.mark.parametrize(
+    "shape,match",
+    [
+        ((2, 10, 4), "horizon 10"),
+        ((2, 20, 7), "action dim 7"),
+        ((0, 20, 4), "empty batch"),
+        ((20,), r"\[B, H, D\]"),
+    ],
+)
 def test_bad_action_shapes(tok, shape, match):
     with pytest.raises(ValueError, match=match):
         tok.encode(np.zeros(shape, np.float32))
@@ -107,11 +128,17 @@ def test_bad_action_type(tok):
         tok.encode("not an array")
 
 
-@pytest.mark.parametrize("tokens,match", [
-    (np.full((2, 8), 256), r"outside \[0, 256\)"), (np.full((1, 8), -1), "outside"),
-    (np.zeros((2, 7), np.int64), "expected 8 tokens"), (np.zeros((0, 8), np.int64), "empty batch"),
-    (np.zeros((2, 8), np.float32), "integer ids"), (np.zeros((1, 2, 8), np.int64), r"\[B, K\]"),
-])
+@pytest.mark.parametrize(
+    "tokens,match",
+    [
+        (np.full((2, 8), 256), r"outside \[0, 256\)"),
+        (np.full((1, 8), -1), "outside"),
+        (np.zeros((2, 7), np.int64), "expected 8 tokens"),
+        (np.zeros((0, 8), np.int64), "empty batch"),
+        (np.zeros((2, 8), np.float32), "integer ids"),
+        (np.zeros((1, 2, 8), np.int64), r"\[B, K\]"),
+    ],
+)
 def test_bad_tokens(tok, tokens, match):
     with pytest.raises((ValueError, TypeError), match=match):
         tok.decode(tokens)

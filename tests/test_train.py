@@ -31,8 +31,9 @@ def test_tiny_preset_overfits_a_handful_of_chunks(tmp_path):
     chunks = np.repeat(chunks[..., :1], 4, axis=-1) * np.array([1.0, -0.5, 0.3, 0.9])  # (6, 20, 4)
     data = EpisodeData(chunks.reshape(-1, 4).astype(np.float32), np.arange(1, 7) * 20, source="handful")
     preset = get_preset("tiny")
-    cfg = preset.train.replace(steps=600, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20,
-                               save_every=600, log_every=100)
+    cfg = preset.train.replace(
+        steps=600, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20, save_every=600, log_every=100
+    )
     result = train(data, preset.model, cfg, tmp_path, progress=False)
     tok = result.tokenizer
     x = tok.normalizer.normalize(torch.from_numpy(chunks.astype(np.float32)))
@@ -74,8 +75,16 @@ def test_action_dim_mismatch_errors(mt10, tmp_path):
 
 def test_validation_metrics_logged(tiny_trained):
     last = tiny_trained.history[-1]
-    for key in ("val_mse_steps1", "val_vrr_steps1", "val_vrr_steps10", "val_codes_used", "val_perplexity",
-                "chunks_per_s", "lr", "grad_norm"):
+    for key in (
+        "val_mse_steps1",
+        "val_vrr_steps1",
+        "val_vrr_steps10",
+        "val_codes_used",
+        "val_perplexity",
+        "chunks_per_s",
+        "lr",
+        "grad_norm",
+    ):
         assert key in last
     assert set(last["val_vrr_steps1"]) == {"0.005", "0.01", "0.02", "0.05"}
     split = tiny_trained.split
@@ -101,13 +110,28 @@ def test_two_process_data_parallel(tmp_path):
     )
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                           "--master_port", "29577", str(script), str(out)],
-                          env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29577",
+            str(script),
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     v0, v1 = torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
     assert torch.equal(v0, v1)
-    init = torch.cat([t.detach().flatten() for t in
-                      list(CATokTokenizer.from_pretrained(out).model.parameters())])
+    init = torch.cat(
+        [t.detach().flatten() for t in list(CATokTokenizer.from_pretrained(out).model.parameters())]
+    )
     assert torch.equal(init, v0[: init.numel()])  # rank 0 saved what the ranks hold
     assert len((out / "log.jsonl").read_text().splitlines()) == 2  # only rank 0 logs

@@ -8,6 +8,15 @@ from .tokenizer import CATokTokenizer
 __version__ = "0.1.0"
 
 __all__ = [
-    "CATokConfig", "CATokTokenizer", "DecoderConfig", "EncoderConfig", "LossConfig", "PRESETS",
-    "QuantileNormalizer", "QuantizerConfig", "TrainConfig", "get_preset", "__version__",
+    "CATokConfig",
+    "CATokTokenizer",
+    "DecoderConfig",
+    "EncoderConfig",
+    "LossConfig",
+    "PRESETS",
+    "QuantileNormalizer",
+    "QuantizerConfig",
+    "TrainConfig",
+    "get_preset",
+    "__version__",
 ]

@@ -36,7 +36,9 @@ class TinyGPT(nn.Module):
         super().__init__()
         self.embed = nn.Embedding(vocab, width)
         self.pos = nn.Parameter(torch.randn(1, max_len, width) * 0.02)
-        layer = nn.TransformerEncoderLayer(width, heads, 4 * width, dropout=0.0, batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            width, heads, 4 * width, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(width)
         self.head = nn.Linear(width, vocab)
@@ -62,9 +64,17 @@ def pad_sequences(seqs: Sequence[np.ndarray] | np.ndarray, pad: int) -> tuple[np
     return out, mask
 
 
-def next_token_entropy(train_ids: np.ndarray, train_mask: np.ndarray, test_ids: np.ndarray,
-                       test_mask: np.ndarray, vocab_size: int, seed: int, steps: int = 400,
-                       batch: int = 256, lr: float = 3e-3) -> dict[str, list[float]]:
+def next_token_entropy(
+    train_ids: np.ndarray,
+    train_mask: np.ndarray,
+    test_ids: np.ndarray,
+    test_mask: np.ndarray,
+    vocab_size: int,
+    seed: int,
+    steps: int = 400,
+    batch: int = 256,
+    lr: float = 3e-3,
+) -> dict[str, list[float]]:
     """Train a TinyGPT on (N, L) ids; per-position entropy and NLL of the next token on held-out ids.
 
     Position k's distribution is predicted from tokens < k (position 0 from BOS alone).
@@ -96,7 +106,7 @@ def next_token_entropy(train_ids: np.ndarray, train_mask: np.ndarray, test_ids: 
     ent_sum, nll_sum, count = np.zeros(length), np.zeros(length), np.zeros(length)
     with torch.no_grad():
         for lo in range(0, len(test_ids), 1024):
-            inp, tgt, m = inputs(test_ids[lo:lo + 1024], test_mask[lo:lo + 1024])
+            inp, tgt, m = inputs(test_ids[lo : lo + 1024], test_mask[lo : lo + 1024])
             logp = F.log_softmax(model(inp)[..., :vocab_size], dim=-1)  # (B, L, V)
             ent = -(logp.exp() * logp).sum(-1)  # (B, L)
             nll = -logp.gather(-1, tgt.clamp_max(vocab_size - 1)[..., None])[..., 0]
@@ -129,8 +139,7 @@ def slope_ci(curves: Sequence[Sequence[float]]) -> dict[str, float]:
 
 # ---- CATok-internal probes -----------------------------------------------------------------------
 @torch.no_grad()
-def donor_swap_matrix(tok: CATokTokenizer, x_norm: torch.Tensor, num_times: int = 32, seed: int = 0
-                      ) -> dict:
+def donor_swap_matrix(tok: CATokTokenizer, x_norm: torch.Tensor, num_times: int = 32, seed: int = 0) -> dict:
     """K x T matrix: mean over chunks of ||v(x_t, t, Q~ with token k from a donor) - v(x_t, t, Q~)||_2.
 
     x_t = (1 - t) x_0 + t x_1 on the real path (x_0 seeded noise, x_1 the chunk); donors are a
@@ -161,10 +170,13 @@ def donor_swap_matrix(tok: CATokTokenizer, x_norm: torch.Tensor, num_times: int 
     # token k (0-indexed) is masked for t >= (k + 1) / K under conditional annealing
     masked = times.numpy()[None, :] >= (np.arange(k_tokens)[:, None] + 1) / k_tokens
     outside = mat[masked]
-    return {"matrix": mat.tolist(), "times": times.tolist(),
-            "max_outside_support": float(outside.max()) if outside.size else 0.0,
-            "mean_inside_support": float(mat[~masked].mean()) if (~masked).any() else 0.0,
-            "triangular": bool(outside.size == 0 or outside.max() == 0.0)}
+    return {
+        "matrix": mat.tolist(),
+        "times": times.tolist(),
+        "max_outside_support": float(outside.max()) if outside.size else 0.0,
+        "mean_inside_support": float(mat[~masked].mean()) if (~masked).any() else 0.0,
+        "triangular": bool(outside.size == 0 or outside.max() == 0.0),
+    }
 
 
 @torch.no_grad()
@@ -179,7 +191,9 @@ def removal_matrix(tok: CATokTokenizer, x_norm: torch.Tensor, num_steps: int) ->
         keep[:, k] = False
         mat[k] = (model.decode(ids, num_steps, keep=keep) - full).abs().mean(dim=(0, 1)).numpy()
     per_token = mat.mean(1)
-    slope = float(np.polyfit(np.linspace(0, 1, len(per_token)), per_token, 1)[0]) if len(per_token) > 1 else 0.0
+    slope = (
+        float(np.polyfit(np.linspace(0, 1, len(per_token)), per_token, 1)[0]) if len(per_token) > 1 else 0.0
+    )
     return {"matrix": mat.tolist(), "per_token": per_token.tolist(), "slope": slope}
 
 
@@ -195,13 +209,16 @@ def prefix_curve(tok: CATokTokenizer, x_norm: torch.Tensor, num_steps: int, exam
         rec = model.decode(ids, num_steps, keep=keep)
         errors[str(n)] = float(((rec - x_norm) ** 2).mean())
         examples[str(n)] = rec[example].numpy().round(5).tolist()
-    return {"error": errors, "example": {"target": x_norm[example].numpy().round(5).tolist(),
-                                          "reconstruction": examples}}
+    return {
+        "error": errors,
+        "example": {"target": x_norm[example].numpy().round(5).tolist(), "reconstruction": examples},
+    }
 
 
 @torch.no_grad()
-def token_embeddings_tsne(tok: CATokTokenizer, x_norm: torch.Tensor, seed: int = 0, max_chunks: int = 400
-                          ) -> dict:
+def token_embeddings_tsne(
+    tok: CATokTokenizer, x_norm: torch.Tensor, seed: int = 0, max_chunks: int = 400
+) -> dict:
     """2-D t-SNE (scikit-learn) of phi(e_c) for every token of up to ``max_chunks`` chunks."""
     from sklearn.manifold import TSNE
     from sklearn.metrics import silhouette_score
@@ -218,25 +235,36 @@ def token_embeddings_tsne(tok: CATokTokenizer, x_norm: torch.Tensor, seed: int =
 
 
 # ---- the whole analysis --------------------------------------------------------------------------
-def _split_chunks(data, horizon: int, split: dict | None, val_fraction: float = 0.1, seed: int = 0,
-                  stride: int = 1):
+def _split_chunks(
+    data, horizon: int, split: dict | None, val_fraction: float = 0.1, seed: int = 0, stride: int = 1
+):
     from .data.episodes import ChunkDataset, split_episodes
 
     if split is not None and max(split["train"] + split["val"]) < data.num_episodes:
         train_eps, val_eps = np.asarray(split["train"]), np.asarray(split["val"])
     else:
         train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed)
-    return (ChunkDataset(data, train_eps, horizon, stride).chunks(),
-            ChunkDataset(data, val_eps, horizon, stride).chunks())
+    return (
+        ChunkDataset(data, train_eps, horizon, stride).chunks(),
+        ChunkDataset(data, val_eps, horizon, stride).chunks(),
+    )
 
 
 def _subsample(x: np.ndarray, n: int) -> np.ndarray:
     return x if len(x) <= n else x[np.linspace(0, len(x) - 1, n).astype(np.int64)]
 
 
-def entropy_probe(encode, vocab_size: int, train_chunks: np.ndarray, test_chunks: np.ndarray,
-                  seeds: Sequence[int], steps: int, reverse: bool) -> dict:
+def entropy_probe(
+    encode,
+    vocab_size: int,
+    train_chunks: np.ndarray,
+    test_chunks: np.ndarray,
+    seeds: Sequence[int],
+    steps: int,
+    reverse: bool,
+) -> dict:
     """Forward (and reversed) next-token entropy curves of one tokenizer, with slopes and CIs."""
+
     def ids_of(chunks):
         toks = encode(chunks)
         return pad_sequences(toks if isinstance(toks, np.ndarray) else list(toks), pad=0)
@@ -244,7 +272,7 @@ def entropy_probe(encode, vocab_size: int, train_chunks: np.ndarray, test_chunks
     tr, trm = ids_of(train_chunks)
     te, tem = ids_of(test_chunks)
     out: dict = {}
-    for direction in (("forward", "reverse") if reverse else ("forward",)):
+    for direction in ("forward", "reverse") if reverse else ("forward",):
         if direction == "reverse":  # reverse each sequence's real tokens (padding stays at the end)
             tr, te = _reverse(tr, trm), _reverse(te, tem)
         runs = [next_token_entropy(tr, trm, te, tem, vocab_size, seed=s, steps=steps) for s in seeds]
@@ -266,14 +294,26 @@ def _reverse(ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def catok_probes(tok: CATokTokenizer, x_val: torch.Tensor, num_steps: int, num_times: int, seed: int) -> dict:
-    return {"donor_swap": donor_swap_matrix(tok, x_val, num_times=num_times, seed=seed),
-            "removal": removal_matrix(tok, x_val, num_steps=num_steps),
-            "prefix": prefix_curve(tok, x_val, num_steps=num_steps)}
+    return {
+        "donor_swap": donor_swap_matrix(tok, x_val, num_times=num_times, seed=seed),
+        "removal": removal_matrix(tok, x_val, num_steps=num_steps),
+        "prefix": prefix_curve(tok, x_val, num_steps=num_steps),
+    }
 
 
-def analyze(tokenizer_dir: str, data, out_dir: str, compare: Sequence[str] = (), seeds: Sequence[int] = (0, 1, 2),
-            entropy_steps: int = 400, max_chunks: int = 512, num_steps: int = 10, num_times: int = 32,
-            budget_minutes: float = 2.0, progress: bool = True) -> dict:
+def analyze(
+    tokenizer_dir: str,
+    data,
+    out_dir: str,
+    compare: Sequence[str] = (),
+    seeds: Sequence[int] = (0, 1, 2),
+    entropy_steps: int = 400,
+    max_chunks: int = 512,
+    num_steps: int = 10,
+    num_times: int = 32,
+    budget_minutes: float = 2.0,
+    progress: bool = True,
+) -> dict:
     """Run every probe on a CATok tokenizer folder (and the entropy probe on ``compare``).
 
     ``compare`` entries are registry names fitted here on the same training episodes (``bin``,
@@ -293,15 +333,24 @@ def analyze(tokenizer_dir: str, data, out_dir: str, compare: Sequence[str] = (),
     out.mkdir(parents=True, exist_ok=True)
     tok = CATokTokenizer.from_pretrained(tokenizer_dir)
     if data.action_dim != tok.action_dim:
-        raise ValueError(f"{data.source} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}")
+        raise ValueError(
+            f"{data.source} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}"
+        )
     split_path = Path(tokenizer_dir) / "split.json"
     split = json.loads(split_path.read_text()) if split_path.is_file() else None
     train_chunks, val_chunks = _split_chunks(data, tok.horizon, split)
     train_sub, val_sub = _subsample(train_chunks, 8192), _subsample(val_chunks, max_chunks)
     x_val = tok.normalizer.normalize(torch.from_numpy(val_sub))
-    result: dict = {"tokenizer": str(tokenizer_dir), "data": data.source, "seeds": list(seeds),
-                    "num_tokens": tok.num_tokens, "num_steps": num_steps, "val_chunks": len(val_sub),
-                    "annealing": tok.config.decoder.conditional_annealing, "compare": {}}
+    result: dict = {
+        "tokenizer": str(tokenizer_dir),
+        "data": data.source,
+        "seeds": list(seeds),
+        "num_tokens": tok.num_tokens,
+        "num_steps": num_steps,
+        "val_chunks": len(val_sub),
+        "annealing": tok.config.decoder.conditional_annealing,
+        "compare": {},
+    }
     steps = tqdm(total=5 + len(compare), desc="analyze", disable=not progress)
     ent = entropy_probe(tok.encode, tok.vocab_size, train_sub, val_sub, seeds, entropy_steps, reverse=True)
     result["entropy"] = ent
@@ -313,8 +362,11 @@ def analyze(tokenizer_dir: str, data, out_dir: str, compare: Sequence[str] = (),
     for spec in compare:
         name, _, folder = spec.partition("=")
         other = _load_or_fit(name, folder, tok, train_chunks, val_chunks, budget_minutes)
-        entry: dict = {"entropy": entropy_probe(other.encode, other.vocab_size, train_sub, val_sub, seeds,
-                                                entropy_steps, reverse=True)}
+        entry: dict = {
+            "entropy": entropy_probe(
+                other.encode, other.vocab_size, train_sub, val_sub, seeds, entropy_steps, reverse=True
+            )
+        }
         inner = getattr(other, "tokenizer", other)
         if isinstance(inner, CATokTokenizer):
             xv = inner.normalizer.normalize(torch.from_numpy(val_sub))
@@ -325,8 +377,15 @@ def analyze(tokenizer_dir: str, data, out_dir: str, compare: Sequence[str] = (),
             ids = other.encode(xv)
             for n in range(other.num_tokens + 1):
                 rec = other.prefix_decode(ids, n)
-                errs[str(n)] = float(((other.normalizer.normalize(torch.from_numpy(rec)) -
-                                       other.normalizer.normalize(torch.from_numpy(xv))) ** 2).mean())
+                errs[str(n)] = float(
+                    (
+                        (
+                            other.normalizer.normalize(torch.from_numpy(rec))
+                            - other.normalizer.normalize(torch.from_numpy(xv))
+                        )
+                        ** 2
+                    ).mean()
+                )
             entry["prefix"] = {"error": errs}
         result["compare"][name] = entry
         steps.update()
@@ -338,7 +397,9 @@ def analyze(tokenizer_dir: str, data, out_dir: str, compare: Sequence[str] = (),
     return result
 
 
-def _load_or_fit(name: str, folder: str, tok: CATokTokenizer, train_chunks, val_chunks, budget_minutes: float):
+def _load_or_fit(
+    name: str, folder: str, tok: CATokTokenizer, train_chunks, val_chunks, budget_minutes: float
+):
     from .baselines import load_tokenizer, make_tokenizer
 
     if folder:
@@ -352,58 +413,106 @@ def claims(result: dict) -> list[dict]:
     """Per claim of the paper: what was measured and whether this data supports it."""
     out = []
     fwd, rev = result["entropy"]["forward_slope"], result["entropy"]["reverse_slope"]
-    out.append({"claim": "CATok next-token entropy decreases along the sequence (Fig. 5a)",
-                "measured": f"forward slope {fwd['slope']:.3f} nats, 95% CI [{fwd['ci95'][0]:.3f}, {fwd['ci95'][1]:.3f}]",
-                "supported": bool(fwd["ci95"][1] < 0)})
-    out.append({"claim": "reversed, it increases (Fig. 5a)",
-                "measured": f"reverse slope {rev['slope']:.3f}, 95% CI [{rev['ci95'][0]:.3f}, {rev['ci95'][1]:.3f}]",
-                "supported": bool(rev["ci95"][0] > 0)})
+    out.append(
+        {
+            "claim": "CATok next-token entropy decreases along the sequence (Fig. 5a)",
+            "measured": f"forward slope {fwd['slope']:.3f} nats, 95% CI "
+            f"[{fwd['ci95'][0]:.3f}, {fwd['ci95'][1]:.3f}]",
+            "supported": bool(fwd["ci95"][1] < 0),
+        }
+    )
+    out.append(
+        {
+            "claim": "reversed, it increases (Fig. 5a)",
+            "measured": f"reverse slope {rev['slope']:.3f}, 95% CI "
+            f"[{rev['ci95'][0]:.3f}, {rev['ci95'][1]:.3f}]",
+            "supported": bool(rev["ci95"][0] > 0),
+        }
+    )
     for name in ("fast", "bin"):
         if name in result["compare"]:
             other = result["compare"][name]["entropy"]["forward_slope"]
-            out.append({"claim": f"{name.upper()}'s entropy curve is flatter than CATok's (Fig. 5a)",
-                        "measured": f"{name} slope {other['slope']:.3f} vs CATok {fwd['slope']:.3f}",
-                        "supported": bool(fwd["slope"] < other["slope"])})
+            out.append(
+                {
+                    "claim": f"{name.upper()}'s entropy curve is flatter than CATok's (Fig. 5a)",
+                    "measured": f"{name} slope {other['slope']:.3f} vs CATok {fwd['slope']:.3f}",
+                    "supported": bool(fwd["slope"] < other["slope"]),
+                }
+            )
     errs = [result["prefix"]["error"][str(n)] for n in range(result["num_tokens"] + 1)]
     mono = float(np.mean(np.diff(errs) <= 1e-9))
-    out.append({"claim": "more tokens, lower error: coarse-to-fine prefixes (Fig. 5c)",
-                "measured": f"MSE {errs[0]:.4f} (0 tokens) -> {errs[len(errs) // 2]:.4f} (K/2) -> {errs[-1]:.4f} (K); "
-                            f"{mono:.0%} of steps non-increasing",
-                "supported": bool(errs[-1] < errs[0] and mono >= 0.8)})
+    out.append(
+        {
+            "claim": "more tokens, lower error: coarse-to-fine prefixes (Fig. 5c)",
+            "measured": f"MSE {errs[0]:.4f} (0 tokens) -> {errs[len(errs) // 2]:.4f} (K/2) -> "
+            f"{errs[-1]:.4f} (K); "
+            f"{mono:.0%} of steps non-increasing",
+            "supported": bool(errs[-1] < errs[0] and mono >= 0.8),
+        }
+    )
     ds = result["donor_swap"]
-    out.append({"claim": "token k acts only before t = k/K: triangular support of Delta(t) (Fig. 8a)",
-                "measured": f"max outside the support {ds['max_outside_support']:.3g}, mean inside "
-                            f"{ds['mean_inside_support']:.3g}",
-                "supported": bool(ds["triangular"] and ds["mean_inside_support"] > 0)})
+    out.append(
+        {
+            "claim": "token k acts only before t = k/K: triangular support of Delta(t) (Fig. 8a)",
+            "measured": f"max outside the support {ds['max_outside_support']:.3g}, mean inside "
+            f"{ds['mean_inside_support']:.3g}",
+            "supported": bool(ds["triangular"] and ds["mean_inside_support"] > 0),
+        }
+    )
     rm = result["removal"]
-    out.append({"claim": "early tokens carry more of the chunk than late ones (Fig. 8b)",
-                "measured": f"mean removal effect per token, slope over position {rm['slope']:.4f} "
-                            f"(first {rm['per_token'][0]:.4f}, last {rm['per_token'][-1]:.4f})",
-                "supported": bool(rm["slope"] < 0)})
+    out.append(
+        {
+            "claim": "early tokens carry more of the chunk than late ones (Fig. 8b)",
+            "measured": f"mean removal effect per token, slope over position {rm['slope']:.4f} "
+            f"(first {rm['per_token'][0]:.4f}, last {rm['per_token'][-1]:.4f})",
+            "supported": bool(rm["slope"] < 0),
+        }
+    )
     return out
 
 
 def report_markdown(result: dict, figures: dict[str, str]) -> str:
-    lines = [f"# Causality analysis of `{result['tokenizer']}`", "",
-             f"Data: {result['data']}; {result['val_chunks']} held-out chunks; K = {result['num_tokens']}; "
-             f"conditional annealing: {result['annealing']}; decoding with {result['num_steps']} flow steps; "
-             f"entropy seeds {result['seeds']}.", "", "| claim | measured | supported here |", "|---|---|---|"]
+    lines = [
+        f"# Causality analysis of `{result['tokenizer']}`",
+        "",
+        f"Data: {result['data']}; {result['val_chunks']} held-out chunks; K = {result['num_tokens']}; "
+        f"conditional annealing: {result['annealing']}; decoding with {result['num_steps']} flow steps; "
+        f"entropy seeds {result['seeds']}.",
+        "",
+        "| claim | measured | supported here |",
+        "|---|---|---|",
+    ]
     for c in result["claims"]:
         lines.append(f"| {c['claim']} | {c['measured']} | {'yes' if c['supported'] else 'no'} |")
     if result["compare"]:
-        lines += ["", "| tokenizer | forward entropy slope (95% CI) | reverse slope (95% CI) |", "|---|---|---|"]
-        rows = [("catok (this)", result["entropy"])] + [(k, v["entropy"]) for k, v in result["compare"].items()]
+        lines += [
+            "",
+            "| tokenizer | forward entropy slope (95% CI) | reverse slope (95% CI) |",
+            "|---|---|---|",
+        ]
+        rows = [("catok (this)", result["entropy"])] + [
+            (k, v["entropy"]) for k, v in result["compare"].items()
+        ]
         for name, e in rows:
             f, r = e["forward_slope"], e["reverse_slope"]
-            lines.append(f"| {name} | {f['slope']:.3f} [{f['ci95'][0]:.3f}, {f['ci95'][1]:.3f}] | "
-                         f"{r['slope']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |")
+            lines.append(
+                f"| {name} | {f['slope']:.3f} [{f['ci95'][0]:.3f}, {f['ci95'][1]:.3f}] | "
+                f"{r['slope']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |"
+            )
         for name, v in result["compare"].items():
             if "donor_swap" in v:
                 ds = v["donor_swap"]
-                lines.append(f"\n`{name}`: donor-swap max outside the annealing support {ds['max_outside_support']:.3g} "
-                             f"(triangular: {ds['triangular']}); removal slope {v['removal']['slope']:.4f}.")
-    lines += ["", "Slopes are least-squares fits of H_k over the relative position k/(L-1) in [0, 1] (nats), "
-              "the interval a 95% t-interval over the seeds of the autoregressive probe.", ""]
+                lines.append(
+                    f"\n`{name}`: donor-swap max outside the annealing support "
+                    f"{ds['max_outside_support']:.3g} "
+                    f"(triangular: {ds['triangular']}); removal slope {v['removal']['slope']:.4f}."
+                )
+    lines += [
+        "",
+        "Slopes are least-squares fits of H_k over the relative position k/(L-1) in [0, 1] (nats), "
+        "the interval a 95% t-interval over the seeds of the autoregressive probe.",
+        "",
+    ]
     for title, path in figures.items():
         lines += [f"## {title}", "", f"![{title}]({path})", ""]
     return "\n".join(lines)

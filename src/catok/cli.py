@@ -25,14 +25,18 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
     for p in PRESETS.values():
         m, t = p.model, p.train
-        print(f"{p.name:9s} H={m.horizon:<3d} K={m.num_tokens:<3d} |C|={m.vocab_size:<5d} width={m.width:<4d} "
-              f"layers={m.encoder.depth}+{m.decoder.depth} batch={t.batch_size:<4d} lr={t.lr:g} "
-              f"steps={t.steps:<7d} {p.description}")
+        print(
+            f"{p.name:9s} H={m.horizon:<3d} K={m.num_tokens:<3d} |C|={m.vocab_size:<5d} width={m.width:<4d} "
+            f"layers={m.encoder.depth}+{m.decoder.depth} batch={t.batch_size:<4d} lr={t.lr:g} "
+            f"steps={t.steps:<7d} {p.description}"
+        )
     return 0
 
 
 def _overrides(args: argparse.Namespace, train_cfg):
-    changes = {k: getattr(args, k) for k in ("steps", "batch_size", "lr", "seed") if getattr(args, k) is not None}
+    changes = {
+        k: getattr(args, k) for k in ("steps", "batch_size", "lr", "seed") if getattr(args, k) is not None
+    }
     if changes.get("steps") is not None:
         changes.setdefault("eval_every", min(train_cfg.eval_every, changes["steps"]))
         changes.setdefault("save_every", min(train_cfg.save_every, changes["steps"]))
@@ -82,7 +86,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     tok = CATokTokenizer.from_pretrained(args.tokenizer)
     data = load_data(args.data)
     if data.action_dim != tok.action_dim:
-        raise ValueError(f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}")
+        raise ValueError(
+            f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}"
+        )
     episodes = None
     split_file = Path(args.tokenizer) / "split.json"
     if args.episodes == "val":
@@ -109,9 +115,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_data_metaworld(args: argparse.Namespace) -> int:
     from .data.metaworld import generate_metaworld, save_npz
 
-    arrays, summary = generate_metaworld(args.tasks, args.episodes_per_task, seed=args.seed,
-                                         noise_std=args.noise_std, workers=args.workers,
-                                         progress=not args.no_progress)
+    arrays, summary = generate_metaworld(
+        args.tasks,
+        args.episodes_per_task,
+        seed=args.seed,
+        noise_std=args.noise_std,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
     save_npz(args.out, arrays)
     print(f"{'task':28s} {'success':>8s} {'kept':>5s} {'mean len':>9s}")
     for task, s in summary.items():
@@ -140,9 +151,18 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     compare = [c for c in args.compare.split(",") if c] if args.compare else []
     seeds = tuple(range(args.seeds))
-    result = analyze(args.tokenizer, load_data(args.data), args.out, compare=compare, seeds=seeds,
-                     entropy_steps=args.entropy_steps, max_chunks=args.max_chunks, num_steps=args.num_steps,
-                     budget_minutes=args.budget_minutes, progress=not args.no_progress)
+    result = analyze(
+        args.tokenizer,
+        load_data(args.data),
+        args.out,
+        compare=compare,
+        seeds=seeds,
+        entropy_steps=args.entropy_steps,
+        max_chunks=args.max_chunks,
+        num_steps=args.num_steps,
+        budget_minutes=args.budget_minutes,
+        progress=not args.no_progress,
+    )
     for c in result["claims"]:
         print(f"[{'supported' if c['supported'] else 'NOT supported'}] {c['claim']}: {c['measured']}")
     print(f"wrote {args.out}/analysis.json, report.md and figures")
@@ -172,8 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate a tokenizer on held-out chunks")
     e.add_argument("--tokenizer", required=True)
     e.add_argument("--data", required=True)
-    e.add_argument("--episodes", choices=("val", "all"), default="val",
-                   help="val: the held-out episodes recorded in TOKENIZER/split.json; all: every episode")
+    e.add_argument(
+        "--episodes",
+        choices=("val", "all"),
+        default="val",
+        help="val: the held-out episodes recorded in TOKENIZER/split.json; all: every episode",
+    )
     e.add_argument("--stride", type=int, default=1)
     e.add_argument("--max-chunks", type=int, default=0)
     e.add_argument("--json")
@@ -217,8 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
     try:
         return args.fn(args)
     except USER_ERRORS as e:

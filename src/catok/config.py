@@ -72,7 +72,9 @@ class DecoderConfig:
         if self.objective not in ("flow", "direct"):
             raise ValueError(f"decoder.objective must be 'flow' or 'direct', got {self.objective!r}")
         if self.objective == "direct" and self.conditional_annealing:
-            raise ValueError("decoder.objective='direct' (VQ-VAE) has no flow time: set conditional_annealing=False")
+            raise ValueError(
+                "decoder.objective='direct' (VQ-VAE) has no flow time: set conditional_annealing=False"
+            )
         if not 0.0 <= self.random_token_mask_prob < 1.0:
             raise ValueError(f"random_token_mask_prob must be in [0, 1), got {self.random_token_mask_prob}")
 
@@ -154,8 +156,12 @@ class CATokConfig:
         model_type = data.pop("model_type", "catok")
         if model_type != "catok":
             raise ValueError(f"config.json has model_type={model_type!r}, expected 'catok'")
-        nested = {"encoder": EncoderConfig, "quantizer": QuantizerConfig, "decoder": DecoderConfig,
-                  "loss": LossConfig}
+        nested = {
+            "encoder": EncoderConfig,
+            "quantizer": QuantizerConfig,
+            "decoder": DecoderConfig,
+            "loss": LossConfig,
+        }
         kwargs: dict[str, Any] = {}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known

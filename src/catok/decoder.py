@@ -29,8 +29,13 @@ class FlowDecoder(nn.Module):
         self.token_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.t_embed = TimestepEmbedding(config.width)
         self.blocks = nn.ModuleList(
-            JointBlock(config.width, dec.num_heads, dec.mlp_ratio, conditioned=True,
-                       discard="c" if i == dec.depth - 1 else None)
+            JointBlock(
+                config.width,
+                dec.num_heads,
+                dec.mlp_ratio,
+                conditioned=True,
+                discard="c" if i == dec.depth - 1 else None,
+            )
             for i in range(dec.depth)
         )
         self.final_norm = nn.LayerNorm(config.width, elementwise_affine=False, eps=1e-6)
@@ -48,8 +53,8 @@ class FlowDecoder(nn.Module):
                 for stream in (block.x_stream, block.c_stream):
                     if stream.modulation is not None and not stream.pre_only:
                         with torch.no_grad():
-                            stream.modulation.bias[2 * width:3 * width] = 1.0  # attention gate
-                            stream.modulation.bias[5 * width:6 * width] = 1.0  # MLP gate
+                            stream.modulation.bias[2 * width : 3 * width] = 1.0  # attention gate
+                            stream.modulation.bias[5 * width : 6 * width] = 1.0  # MLP gate
 
     def active_tokens(self, t: torch.Tensor) -> torch.Tensor:
         """(B,) -> (B, K) bool: which token embeddings condition the velocity at time t."""

@@ -46,15 +46,22 @@ class DualStreamEncoder(nn.Module):
         self.queries = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.query_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.blocks = nn.ModuleList(
-            JointBlock(config.width, enc.num_heads, enc.mlp_ratio, conditioned=False,
-                       discard="x" if i == enc.depth - 1 else None)
+            JointBlock(
+                config.width,
+                enc.num_heads,
+                enc.mlp_ratio,
+                conditioned=False,
+                discard="x" if i == enc.depth - 1 else None,
+            )
             for i in range(enc.depth)
         )
         self.out_norm = nn.LayerNorm(config.width)
 
     def forward(self, actions: torch.Tensor) -> torch.Tensor:
         feats = self.cnn(actions)  # (B, C, H, D)
-        patches = rearrange(feats, "b c (h ph) (d pd) -> b h d (ph pd c)", ph=self.patch_time, pd=self.patch_dims)
+        patches = rearrange(
+            feats, "b c (h ph) (d pd) -> b h d (ph pd c)", ph=self.patch_time, pd=self.patch_dims
+        )
         x = self.patch_proj(patches) + self.action_pos  # (B, H/ph, D/pd, W)
         x = rearrange(x, "b h d w -> b (h d) w")  # (B, N_patches, W)
         q = (self.queries + self.query_pos).expand(actions.shape[0], -1, -1)  # (B, K, W)

@@ -23,8 +23,11 @@ def evaluate_tokenizer(
     gt_norm = x.numpy()
     ids = tok.encode_normalized(x)
     report: dict = {
-        "num_chunks": int(len(chunks)), "horizon": tok.horizon, "action_dim": tok.action_dim,
-        "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
+        "num_chunks": int(len(chunks)),
+        "horizon": tok.horizon,
+        "action_dim": tok.action_dim,
+        "num_tokens": tok.num_tokens,
+        "vocab_size": tok.vocab_size,
         "cr": metrics.compression_rate(tok.horizon, tok.action_dim, tok.num_tokens),
         "codebook": metrics.codebook_stats(ids.numpy(), tok.vocab_size),
     }
@@ -36,8 +39,12 @@ def evaluate_tokenizer(
         block["mae_raw"] = float(np.abs(raw_diff).mean())
         report[f"steps{steps}"] = block
     first = report[f"steps{decode_steps[0]}"]
-    report.update(mse=first["mse"], mae=first["mae"], vrr=first["vrr"],
-                  vrr_x_cr=first["vrr"].get("0.02", float("nan")) * report["cr"])
+    report.update(
+        mse=first["mse"],
+        mae=first["mae"],
+        vrr=first["vrr"],
+        vrr_x_cr=first["vrr"].get("0.02", float("nan")) * report["cr"],
+    )
     if measure_speed:
         report["throughput"] = measure_throughput(tok, gt_norm)
     report["machine"] = metrics.machine_info()
@@ -56,26 +63,34 @@ def measure_throughput(tok: CATokTokenizer, x_norm: np.ndarray, batches: Sequenc
         out[f"encode_batch{b}"] = metrics.throughput(lambda c=chunk: tok.encode(c), b)
         for steps in (1, 10):
             out[f"decode_batch{b}_steps{steps}"] = metrics.throughput(
-                lambda i=ids, s=steps: tok.decode(i, num_steps=s), b)
+                lambda i=ids, s=steps: tok.decode(i, num_steps=s), b
+            )
     return out
 
 
 def format_report(report: dict) -> str:
     """A human-readable table of an ``evaluate_tokenizer`` report."""
-    lines = [f"chunks: {report['num_chunks']}  H={report['horizon']} D={report['action_dim']} "
-             f"K={report['num_tokens']} |C|={report['vocab_size']}  CR={report['cr']:.2f}",
-             f"codebook: {report['codebook']['codes_used']} codes used, "
-             f"perplexity {report['codebook']['perplexity']:.1f}"]
+    lines = [
+        f"chunks: {report['num_chunks']}  H={report['horizon']} D={report['action_dim']} "
+        f"K={report['num_tokens']} |C|={report['vocab_size']}  CR={report['cr']:.2f}",
+        f"codebook: {report['codebook']['codes_used']} codes used, "
+        f"perplexity {report['codebook']['perplexity']:.1f}",
+    ]
     sig = list(report["vrr"])
     lines.append("decode   " + "  ".join(["MSE(norm)", "MAE(norm)", "MSE(raw)"] + [f"VRR@{s}" for s in sig]))
     for key in [k for k in report if k.startswith("steps")]:
         b = report[key]
-        vals = [f"{b['mse']:.5f}", f"{b['mae']:.5f}", f"{b['mse_raw']:.5f}"] + [f"{b['vrr'][s]:.3f}" for s in sig]
+        vals = [f"{b['mse']:.5f}", f"{b['mae']:.5f}", f"{b['mse_raw']:.5f}"] + [
+            f"{b['vrr'][s]:.3f}" for s in sig
+        ]
         lines.append(f"{key:8s} " + "  ".join(f"{v:>9s}" for v in vals))
-    lines.append(f"VRR x CR (sigma=0.02, {next(k for k in report if k.startswith('steps'))}): "
-                 f"{report['vrr_x_cr']:.2f}")
+    lines.append(
+        f"VRR x CR (sigma=0.02, {next(k for k in report if k.startswith('steps'))}): {report['vrr_x_cr']:.2f}"
+    )
     if "throughput" in report:
         t = report["throughput"]
-        lines.append(f"throughput (chunks/s, {t['threads']} threads): "
-                     + ", ".join(f"{k} {v:,.0f}" for k, v in t.items() if k != "threads"))
+        lines.append(
+            f"throughput (chunks/s, {t['threads']} threads): "
+            + ", ".join(f"{k} {v:,.0f}" for k, v in t.items() if k != "threads")
+        )
     return "\n".join(lines)

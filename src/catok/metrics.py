@@ -44,11 +44,16 @@ def codebook_stats(indices: np.ndarray, codebook_size: int) -> dict[str, float]:
     counts = np.bincount(np.asarray(indices).reshape(-1), minlength=codebook_size).astype(np.float64)
     p = counts / counts.sum()
     nz = p[p > 0]
-    return {"codes_used": int((counts > 0).sum()), "usage": float((counts > 0).mean()),
-            "perplexity": float(np.exp(-(nz * np.log(nz)).sum()))}
+    return {
+        "codes_used": int((counts > 0).sum()),
+        "usage": float((counts > 0).mean()),
+        "perplexity": float(np.exp(-(nz * np.log(nz)).sum())),
+    }
 
 
-def throughput(fn: Callable[[], object], batch: int, min_seconds: float = 0.5, max_repeats: int = 200) -> float:
+def throughput(
+    fn: Callable[[], object], batch: int, min_seconds: float = 0.5, max_repeats: int = 200
+) -> float:
     """Items/s of ``fn`` (which processes ``batch`` items), after one warm-up call."""
     fn()
     n, start = 0, time.perf_counter()
@@ -64,9 +69,15 @@ def machine_info() -> dict:
     import os
     import platform
 
-    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    info = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+    }
     try:
         import catok
 

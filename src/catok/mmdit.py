@@ -30,7 +30,9 @@ class Mlp(nn.Sequential):
 class StreamParams(nn.Module):
     """Everything one stream owns inside a joint block."""
 
-    def __init__(self, width: int, num_heads: int, mlp_ratio: float, conditioned: bool, pre_only: bool) -> None:
+    def __init__(
+        self, width: int, num_heads: int, mlp_ratio: float, conditioned: bool, pre_only: bool
+    ) -> None:
         super().__init__()
         affine = not conditioned
         self.pre_only = pre_only
@@ -58,8 +60,14 @@ class JointBlock(nn.Module):
     ``context_pre_only``): that stream only supplies keys and values and is returned unchanged.
     """
 
-    def __init__(self, width: int, num_heads: int, mlp_ratio: float = 4.0, conditioned: bool = False,
-                 discard: str | None = None) -> None:
+    def __init__(
+        self,
+        width: int,
+        num_heads: int,
+        mlp_ratio: float = 4.0,
+        conditioned: bool = False,
+        discard: str | None = None,
+    ) -> None:
         super().__init__()
         assert discard in (None, "x", "c")
         self.num_heads = num_heads
@@ -73,7 +81,9 @@ class JointBlock(nn.Module):
         q, k, v = rearrange(s.qkv(y), "b n (three h d) -> three b h n d", three=3, h=self.num_heads)
         return s.q_norm(q), s.k_norm(k), v
 
-    def _post_attention(self, s: StreamParams, h: torch.Tensor, attn: torch.Tensor, mod: list[torch.Tensor] | None):
+    def _post_attention(
+        self, s: StreamParams, h: torch.Tensor, attn: torch.Tensor, mod: list[torch.Tensor] | None
+    ):
         if s.pre_only:
             return h
         out = s.proj(rearrange(attn, "b h n d -> b n (h d)"))
@@ -88,16 +98,22 @@ class JointBlock(nn.Module):
         x_mod = c_mod = None
         if self.x_stream.modulation is not None:
             assert temb is not None, "a conditioned block needs a timestep embedding"
-            x_mod = list(self.x_stream.modulation(F.silu(temb)).chunk(2 if self.x_stream.pre_only else 6, dim=-1))
-            c_mod = list(self.c_stream.modulation(F.silu(temb)).chunk(2 if self.c_stream.pre_only else 6, dim=-1))
+            x_mod = list(
+                self.x_stream.modulation(F.silu(temb)).chunk(2 if self.x_stream.pre_only else 6, dim=-1)
+            )
+            c_mod = list(
+                self.c_stream.modulation(F.silu(temb)).chunk(2 if self.c_stream.pre_only else 6, dim=-1)
+            )
         xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
         cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
         attn = F.scaled_dot_product_attention(
             torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
         )  # (B, heads, Nx + Nc, W / heads)
         x_attn, c_attn = attn.split([x.shape[1], c.shape[1]], dim=2)
-        return (self._post_attention(self.x_stream, x, x_attn, x_mod),
-                self._post_attention(self.c_stream, c, c_attn, c_mod))
+        return (
+            self._post_attention(self.x_stream, x, x_attn, x_mod),
+            self._post_attention(self.c_stream, c, c_attn, c_mod),
+        )
 
 
 class TimestepEmbedding(nn.Module):

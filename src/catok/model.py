@@ -45,8 +45,13 @@ class CATokModel(nn.Module):
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
         return self.quantizer(self.encoder(x1)).indices
 
-    def decode(self, indices: torch.Tensor, num_steps: int = 1, x0: torch.Tensor | None = None,
-               keep: torch.Tensor | None = None) -> torch.Tensor:
+    def decode(
+        self,
+        indices: torch.Tensor,
+        num_steps: int = 1,
+        x0: torch.Tensor | None = None,
+        keep: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Token ids (B, K) -> normalized chunks (B, H, D) by an Euler solve from x_0 (zeros by default).
 
         ``keep`` (B, K) bool: token embeddings where it is False are replaced by zeros -- the
@@ -99,8 +104,12 @@ class CATokModel(nn.Module):
             p = counts / counts.sum()
             perplexity = torch.exp(-(p[p > 0] * p[p > 0].log()).sum())
         metrics = {
-            "loss": float(loss.detach()), "l_fm": float(l_fm.detach()), "l_smooth": float(l_smooth.detach()),
-            "l_vq": float(vq.commit_loss.detach()), "batch_codes_used": float((counts > 0).sum()),
-            "batch_perplexity": float(perplexity), "restarts": float(self.quantizer.last_num_restarts),
+            "loss": float(loss.detach()),
+            "l_fm": float(l_fm.detach()),
+            "l_smooth": float(l_smooth.detach()),
+            "l_vq": float(vq.commit_loss.detach()),
+            "batch_codes_used": float((counts > 0).sum()),
+            "batch_perplexity": float(perplexity),
+            "restarts": float(self.quantizer.last_num_restarts),
         }
         return LossOutput(loss, metrics)

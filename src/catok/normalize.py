@@ -64,8 +64,12 @@ class QuantileNormalizer:
         return x * half + center
 
     def to_dict(self) -> dict:
-        return {"type": "quantile", "q_low": self.q_low.tolist(), "q_high": self.q_high.tolist(),
-                "eps": self.eps}
+        return {
+            "type": "quantile",
+            "q_low": self.q_low.tolist(),
+            "q_high": self.q_high.tolist(),
+            "eps": self.eps,
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> QuantileNormalizer:
@@ -74,7 +78,9 @@ class QuantileNormalizer:
         q_low = np.asarray(data["q_low"], dtype=np.float32)
         q_high = np.asarray(data["q_high"], dtype=np.float32)
         if q_low.shape != q_high.shape or q_low.ndim != 1:
-            raise ValueError(f"normalizer q_low/q_high shapes differ or are not 1-D: {q_low.shape}, {q_high.shape}")
+            raise ValueError(
+                f"normalizer q_low/q_high shapes differ or are not 1-D: {q_low.shape}, {q_high.shape}"
+            )
         return cls(q_low, q_high, float(data.get("eps", 1e-6)))
 
     def save(self, path: str | Path) -> None:

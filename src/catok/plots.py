@@ -29,10 +29,17 @@ def analysis_figures(result: dict, out: Path) -> dict[str, str]:
     for name, e in entries:
         for ax, key in zip(axes, ("forward", "reverse"), strict=True):
             y = np.asarray(e[key])
-            ax.plot(np.linspace(0, 1, len(y)), y, marker="o", ms=3,
-                    label=f"{name} (slope {e[f'{key}_slope']['slope']:.2f})")
+            ax.plot(
+                np.linspace(0, 1, len(y)),
+                y,
+                marker="o",
+                ms=3,
+                label=f"{name} (slope {e[f'{key}_slope']['slope']:.2f})",
+            )
     for ax, title in zip(axes, ("forward order", "reversed order"), strict=True):
-        ax.set(title=f"next-token entropy, {title}", xlabel="relative position k / (L-1)", ylabel="H_k (nats)")
+        ax.set(
+            title=f"next-token entropy, {title}", xlabel="relative position k / (L-1)", ylabel="H_k (nats)"
+        )
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "entropy.png", dpi=120)
@@ -45,8 +52,11 @@ def analysis_figures(result: dict, out: Path) -> dict[str, str]:
     fig, ax = plt.subplots(figsize=(5.5, 4.8))
     sc = ax.scatter(xy[:, 0], xy[:, 1], c=slot, cmap="viridis", s=4)
     fig.colorbar(sc, ax=ax, label="token slot k")
-    ax.set(title=f"t-SNE of token embeddings (silhouette by slot {ts['silhouette_by_slot']:.2f})",
-           xticks=[], yticks=[])
+    ax.set(
+        title=f"t-SNE of token embeddings (silhouette by slot {ts['silhouette_by_slot']:.2f})",
+        xticks=[],
+        yticks=[],
+    )
     fig.tight_layout()
     fig.savefig(out / "tsne.png", dpi=120)
     plt.close(fig)
@@ -59,8 +69,11 @@ def analysis_figures(result: dict, out: Path) -> dict[str, str]:
     d = target.shape[1]
     ns = sorted({1, 2, 4, 8, k} & set(range(1, k + 1)))
     fig, axes = plt.subplots(2, d + 1, figsize=(3.2 * (d + 1), 6))
-    errs = [(name, v["prefix"]["error"]) for name, v in
-            [("catok", result)] + list(result["compare"].items()) if "prefix" in v]
+    errs = [
+        (name, v["prefix"]["error"])
+        for name, v in [("catok", result)] + list(result["compare"].items())
+        if "prefix" in v
+    ]
     for name, e in errs:
         axes[0, 0].plot([int(n) for n in e], list(e.values()), marker="o", ms=3, label=name)
     axes[0, 0].set(title="error vs tokens kept", xlabel="n", ylabel="MSE (normalized)", yscale="log")
@@ -91,7 +104,9 @@ def analysis_figures(result: dict, out: Path) -> dict[str, str]:
         ds = v["donor_swap"]
         mat = np.asarray(ds["matrix"])
         kk, tt = mat.shape
-        im = axes[0, c].imshow(mat, aspect="auto", origin="upper", cmap="magma", extent=(0, 1, kk - 0.5, -0.5))
+        im = axes[0, c].imshow(
+            mat, aspect="auto", origin="upper", cmap="magma", extent=(0, 1, kk - 0.5, -0.5)
+        )
         axes[0, c].plot((np.arange(kk) + 1) / kk, np.arange(kk), "c--", lw=1, label="t = (k+1)/K")
         axes[0, c].set(title=f"{name}: donor-swap influence Delta(t)", xlabel="flow time t", ylabel="token k")
         axes[0, c].legend(fontsize=7, loc="lower left")

@@ -24,18 +24,32 @@ class Preset:
 
 def _paper(name: str, horizon: int, action_dim: int, num_tokens: int, steps: int, what: str) -> Preset:
     model = CATokConfig(
-        horizon=horizon, action_dim=action_dim, num_tokens=num_tokens, width=256,
+        horizon=horizon,
+        action_dim=action_dim,
+        num_tokens=num_tokens,
+        width=256,
         encoder=EncoderConfig(depth=4, num_heads=8, cnn_channels=64, patch_time=1, patch_dims=1),
         quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
         decoder=DecoderConfig(depth=4, num_heads=8),
     )
-    train = TrainConfig(steps=steps, batch_size=512, lr=1e-4, weight_decay=1e-2, warmup_steps=1000,
-                        eval_every=5000, save_every=5000, log_every=100)
+    train = TrainConfig(
+        steps=steps,
+        batch_size=512,
+        lr=1e-4,
+        weight_decay=1e-2,
+        warmup_steps=1000,
+        eval_every=5000,
+        save_every=5000,
+        log_every=100,
+    )
     return Preset(name, model, train, what)
 
 
 _CPU_SMALL_MODEL = CATokConfig(
-    horizon=20, action_dim=4, num_tokens=16, width=64,
+    horizon=20,
+    action_dim=4,
+    num_tokens=16,
+    width=64,
     encoder=EncoderConfig(depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None),
     quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
     decoder=DecoderConfig(depth=2, num_heads=4),
@@ -48,21 +62,40 @@ PRESETS: dict[str, Preset] = {
         _paper("bridge", 10, 7, 16, 300_000, "paper, Bridge: H=10, K=16, 7-D actions"),
         _paper("robotwin", 20, 14, 32, 200_000, "paper, RoboTwin 2.0: H=20, K=32, 14-D actions"),
         Preset(
-            "small", _CPU_SMALL_MODEL,
-            TrainConfig(steps=6000, batch_size=64, lr=1e-3, weight_decay=1e-2, warmup_steps=200,
-                        eval_every=1000, save_every=1000),
+            "small",
+            _CPU_SMALL_MODEL,
+            TrainConfig(
+                steps=6000,
+                batch_size=64,
+                lr=1e-3,
+                weight_decay=1e-2,
+                warmup_steps=200,
+                eval_every=1000,
+                save_every=1000,
+            ),
             "CPU main job: width 64, 2+2 layers, one encoder token per timestep, K=16, |C|=4096",
         ),
         Preset(
             "tiny",
             CATokConfig(
-                horizon=20, action_dim=4, num_tokens=8, width=32,
+                horizon=20,
+                action_dim=4,
+                num_tokens=8,
+                width=32,
                 encoder=EncoderConfig(depth=1, num_heads=2, cnn_channels=8, cnn_layers=2, patch_dims=None),
                 quantizer=QuantizerConfig(codebook_size=256, code_dim=8),
                 decoder=DecoderConfig(depth=1, num_heads=2),
             ),
-            TrainConfig(steps=200, batch_size=32, lr=2e-3, warmup_steps=10, eval_every=100, save_every=100,
-                        log_every=20, eval_max_chunks=256),
+            TrainConfig(
+                steps=200,
+                batch_size=32,
+                lr=2e-3,
+                warmup_steps=10,
+                eval_every=100,
+                save_every=100,
+                log_every=20,
+                eval_max_chunks=256,
+            ),
             "tests: seconds on one core",
         ),
     )
@@ -86,8 +119,11 @@ def ablation_config(base: CATokConfig, variant: str, mask_prob: float = 0.5) -> 
     if variant == "b":
         return base.replace(decoder=dataclasses.replace(dec, conditional_annealing=False))
     if variant == "c":
-        return base.replace(decoder=dataclasses.replace(
-            dec, conditional_annealing=False, objective="direct", random_token_mask_prob=mask_prob))
+        return base.replace(
+            decoder=dataclasses.replace(
+                dec, conditional_annealing=False, objective="direct", random_token_mask_prob=mask_prob
+            )
+        )
     if variant == "d":
         return base.replace(decoder=dataclasses.replace(dec, conditional_annealing=False, objective="direct"))
     raise ValueError(f"unknown ablation {variant!r}; expected one of {sorted(ABLATIONS)}")

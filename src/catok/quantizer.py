@@ -56,8 +56,9 @@ class FactorizedVQ(nn.Module):
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """(N, D') -> (N,) index of the nearest codebook entry (Euclidean)."""
-        dist2 = (z.pow(2).sum(-1, keepdim=True) - 2 * z @ self.codebook.t()
-                 + self.codebook.pow(2).sum(-1)[None])  # (N, C)
+        dist2 = (
+            z.pow(2).sum(-1, keepdim=True) - 2 * z @ self.codebook.t() + self.codebook.pow(2).sum(-1)[None]
+        )  # (N, C)
         return dist2.argmin(dim=-1)
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:

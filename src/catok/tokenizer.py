@@ -41,7 +41,8 @@ class CATokTokenizer:
     def __init__(self, config: CATokConfig, normalizer: QuantileNormalizer, model: CATokModel | None = None):
         if normalizer.action_dim != config.action_dim:
             raise ValueError(
-                f"normalizer has {normalizer.action_dim} dims but the config has action_dim={config.action_dim}"
+                f"normalizer has {normalizer.action_dim} dims but the config has "
+                f"action_dim={config.action_dim}"
             )
         self.config = config
         self.normalizer = normalizer
@@ -82,7 +83,9 @@ class CATokTokenizer:
         return torch.cat(out).cpu()
 
     @torch.inference_mode()
-    def decode_normalized(self, ids: torch.Tensor, num_steps: int = 1, seed: int | None = None) -> torch.Tensor:
+    def decode_normalized(
+        self, ids: torch.Tensor, num_steps: int = 1, seed: int | None = None
+    ) -> torch.Tensor:
         """(B, K) int64 -> normalized chunks (B, H, D), no checks."""
         self.model.eval()
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -157,8 +160,10 @@ class CATokTokenizer:
 
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.model.parameters())
-        return (f"CATokTokenizer(horizon={self.horizon}, action_dim={self.action_dim}, "
-                f"num_tokens={self.num_tokens}, vocab_size={self.vocab_size}, params={n / 1e6:.2f}M)")
+        return (
+            f"CATokTokenizer(horizon={self.horizon}, action_dim={self.action_dim}, "
+            f"num_tokens={self.num_tokens}, vocab_size={self.vocab_size}, params={n / 1e6:.2f}M)"
+        )
 
 
 def to_numpy(x: ArrayLike) -> np.ndarray:

@@ -72,7 +72,9 @@ def fit_normalizer(data: EpisodeData, episodes: np.ndarray, seed: int) -> Quanti
     return QuantileNormalizer.fit(rows)
 
 
-def validation_metrics(model: CATokModel, x_val: torch.Tensor, decode_steps: tuple[int, ...] = (1, 10)) -> dict:
+def validation_metrics(
+    model: CATokModel, x_val: torch.Tensor, decode_steps: tuple[int, ...] = (1, 10)
+) -> dict:
     """Held-out loss (fixed seed), MSE/VRR (normalized units) and codebook usage."""
     model.eval()
     with torch.no_grad():
@@ -81,23 +83,42 @@ def validation_metrics(model: CATokModel, x_val: torch.Tensor, decode_steps: tup
         val_loss = float(model.loss(x_val).loss)
         torch.set_rng_state(state)
         ids = model.encode(x_val)
-        out: dict = {"val_loss": val_loss, **{f"val_{k}": v for k, v in
-                     metrics.codebook_stats(ids.numpy(), model.config.vocab_size).items()}}
+        out: dict = {
+            "val_loss": val_loss,
+            **{
+                f"val_{k}": v for k, v in metrics.codebook_stats(ids.numpy(), model.config.vocab_size).items()
+            },
+        }
         for steps in decode_steps:
             rec = metrics.reconstruction_metrics(model.decode(ids, steps).numpy(), x_val.numpy())
             out[f"val_mse_steps{steps}"] = rec["mse"]
             out[f"val_vrr_steps{steps}"] = rec["vrr"]
-        out["live_codes"] = int((model.quantizer.ema_count >= model.config.quantizer.dead_code_threshold).sum())
+        out["live_codes"] = int(
+            (model.quantizer.ema_count >= model.config.quantizer.dead_code_threshold).sum()
+        )
     model.train()
     return out
 
 
-def _save_checkpoint(out: Path, step: int, model: CATokModel, optimizer, scheduler, normalizer: QuantileNormalizer,
-                     model_cfg: CATokConfig, train_cfg: TrainConfig, split: dict) -> None:
+def _save_checkpoint(
+    out: Path,
+    step: int,
+    model: CATokModel,
+    optimizer,
+    scheduler,
+    normalizer: QuantileNormalizer,
+    model_cfg: CATokConfig,
+    train_cfg: TrainConfig,
+    split: dict,
+) -> None:
     def write(tmp: Path) -> None:
-        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-                  str(tmp / "model.safetensors"))
-        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optimizer.pt")
+        save_file(
+            {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+            str(tmp / "model.safetensors"),
+        )
+        torch.save(
+            {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optimizer.pt"
+        )
         (tmp / "config.json").write_text(json.dumps(model_cfg.to_dict(), indent=2))
         (tmp / "train_config.json").write_text(json.dumps(dataclasses.asdict(train_cfg), indent=2))
         normalizer.save(tmp / "normalizer.json")
@@ -181,8 +202,14 @@ def train(
     if len(train_ds) == 0:
         raise ValueError(f"{data.source}: no training chunks")
     if acc.is_main_process:
-        logger.info("split (seed %d): %d train episodes (%d chunks), %d val episodes (%d chunks)", cfg.seed,
-                    len(train_eps), len(train_ds), len(val_eps), len(val_ds) if val_ds else 0)
+        logger.info(
+            "split (seed %d): %d train episodes (%d chunks), %d val episodes (%d chunks)",
+            cfg.seed,
+            len(train_eps),
+            len(train_ds),
+            len(val_eps),
+            len(val_ds) if val_ds else 0,
+        )
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
@@ -208,8 +235,14 @@ def train(
             log_path.write_text("")
     local_batch = cfg.batch_size // world
     end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
-    bar = tqdm(range(start_step, end_step), initial=start_step, total=cfg.steps, desc="train",
-               disable=not (progress and acc.is_main_process), dynamic_ncols=True)
+    bar = tqdm(
+        range(start_step, end_step),
+        initial=start_step,
+        total=cfg.steps,
+        desc="train",
+        disable=not (progress and acc.is_main_process),
+        dynamic_ncols=True,
+    )
     t_last, n_last = time.perf_counter(), 0
     t_start = time.perf_counter()
     step = start_step
@@ -236,16 +269,30 @@ def train(
         done = step + 1
         if acc.is_main_process and (done % cfg.log_every == 0 or done == end_step):
             dt = time.perf_counter() - t_last
-            rec = {"step": done, **out_loss.metrics, "grad_norm": float(grad_norm),
-                   "lr": optimizer.param_groups[0]["lr"], "chunks_per_s": n_last / max(dt, 1e-9), "time": time.time()}
+            rec = {
+                "step": done,
+                **out_loss.metrics,
+                "grad_norm": float(grad_norm),
+                "lr": optimizer.param_groups[0]["lr"],
+                "chunks_per_s": n_last / max(dt, 1e-9),
+                "time": time.time(),
+            }
             t_last, n_last = time.perf_counter(), 0
-            bar.set_postfix(loss=f"{rec['loss']:.4f}", codes=int(rec["batch_codes_used"]),
-                            cps=f"{rec['chunks_per_s']:.0f}")
+            bar.set_postfix(
+                loss=f"{rec['loss']:.4f}",
+                codes=int(rec["batch_codes_used"]),
+                cps=f"{rec['chunks_per_s']:.0f}",
+            )
             if x_val is not None and (done % cfg.eval_every == 0 or done == cfg.steps):
                 rec.update(validation_metrics(model, x_val))
-                logger.info("step %d: val mse %.5f (1 step) VRR@0.02 %.3f (1 step) / %.3f (10 steps), %d codes",
-                            done, rec["val_mse_steps1"], rec["val_vrr_steps1"]["0.02"],
-                            rec["val_vrr_steps10"]["0.02"], rec["val_codes_used"])
+                logger.info(
+                    "step %d: val mse %.5f (1 step) VRR@0.02 %.3f (1 step) / %.3f (10 steps), %d codes",
+                    done,
+                    rec["val_mse_steps1"],
+                    rec["val_vrr_steps1"]["0.02"],
+                    rec["val_vrr_steps10"]["0.02"],
+                    rec["val_codes_used"],
+                )
             history.append(rec)
             with log_path.open("a") as f:
                 f.write(json.dumps(rec) + "\n")

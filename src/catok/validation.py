@@ -58,7 +58,9 @@ def check_tokens(tokens: ArrayLike, num_tokens: int, vocab_size: int) -> tuple[t
     if ids.shape[0] == 0:
         raise ValueError("tokens is an empty batch (B = 0); expected at least one sequence")
     if ids.shape[1] != num_tokens:
-        raise ValueError(f"expected {num_tokens} tokens per chunk, got {ids.shape[1]} (shape {tuple(ids.shape)})")
+        raise ValueError(
+            f"expected {num_tokens} tokens per chunk, got {ids.shape[1]} (shape {tuple(ids.shape)})"
+        )
     ids = ids.long()
     out = (ids < 0) | (ids >= vocab_size)
     if out.any():
