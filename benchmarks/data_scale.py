@@ -300,9 +300,12 @@ def write_markdown(res: dict, path: Path) -> None:
         "(the NaN scan touches all of them) — those pages are the kernel's page cache and are dropped under "
         "memory pressure, so they do not have to fit in RAM. *Peak anonymous RSS* is the memory the process "
         "really owns (interpreter, torch, the model, index arrays, the normalizer's 2M-row sample, the zarr "
-        "block cache); it does not grow with the dataset, which is why a dataset many times larger than RAM "
-        "can be trained on. *loader / training* = loader batches/s over compute-only training steps/s: how "
-        "many times faster the loader is than the model consumes batches.",
+        "block cache); apart from O(episodes) index arrays it does not depend on the number of steps, which "
+        "is why a dataset many times larger than RAM can be trained on. *loader / training* = loader "
+        "batches/s over compute-only training steps/s: how many times faster the loader is than the model "
+        "consumes batches. Training was timed in each format's own process, in the same loop as the "
+        "loader; on a shared machine its speed varies between rows, so the *loader share of a step* "
+        "(loader time / (loader + compute) time in that loop) is the robust figure.",
         "",
         "Per format: *memmap* reads pages on demand (numpy fancy indexing on the mapped file). *hdf5* "
         "(robomimic layout, one dataset per demo) memory-maps each contiguous demo at its file offset; "

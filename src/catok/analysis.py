@@ -236,14 +236,20 @@ def token_embeddings_tsne(
 
 # ---- the whole analysis --------------------------------------------------------------------------
 def _split_chunks(
-    data, horizon: int, split: dict | None, val_fraction: float = 0.1, seed: int = 0, stride: int = 1
+    data,
+    horizon: int,
+    split: dict | None,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    stride: int = 1,
+    groups=None,
 ):
     from .data.episodes import ChunkDataset, split_episodes
 
     if split is not None and max(split["train"] + split["val"]) < data.num_episodes:
         train_eps, val_eps = np.asarray(split["train"]), np.asarray(split["val"])
     else:
-        train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed)
+        train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed, groups=groups)
     return (
         ChunkDataset(data, train_eps, horizon, stride).chunks(),
         ChunkDataset(data, val_eps, horizon, stride).chunks(),
@@ -262,6 +268,7 @@ def entropy_probe(
     seeds: Sequence[int],
     steps: int,
     reverse: bool,
+    batch: int = 128,
 ) -> dict:
     """Forward (and reversed) next-token entropy curves of one tokenizer, with slopes and CIs."""
 
@@ -275,7 +282,9 @@ def entropy_probe(
     for direction in ("forward", "reverse") if reverse else ("forward",):
         if direction == "reverse":  # reverse each sequence's real tokens (padding stays at the end)
             tr, te = _reverse(tr, trm), _reverse(te, tem)
-        runs = [next_token_entropy(tr, trm, te, tem, vocab_size, seed=s, steps=steps) for s in seeds]
+        runs = [
+            next_token_entropy(tr, trm, te, tem, vocab_size, seed=s, steps=steps, batch=batch) for s in seeds
+        ]
         ent = np.mean([r["entropy"] for r in runs], axis=0)
         out[direction] = ent.tolist()
         out[f"{direction}_nll"] = np.mean([r["nll"] for r in runs], axis=0).tolist()
@@ -307,7 +316,8 @@ def analyze(
     out_dir: str,
     compare: Sequence[str] = (),
     seeds: Sequence[int] = (0, 1, 2),
-    entropy_steps: int = 400,
+    entropy_steps: int = 300,
+    entropy_batch: int = 128,
     max_chunks: int = 512,
     num_steps: int = 10,
     num_times: int = 32,
@@ -338,7 +348,7 @@ def analyze(
         )
     split_path = Path(tokenizer_dir) / "split.json"
     split = json.loads(split_path.read_text()) if split_path.is_file() else None
-    train_chunks, val_chunks = _split_chunks(data, tok.horizon, split)
+    train_chunks, val_chunks = _split_chunks(data, tok.horizon, split, groups=data.episode_source)
     train_sub, val_sub = _subsample(train_chunks, 8192), _subsample(val_chunks, max_chunks)
     x_val = tok.normalizer.normalize(torch.from_numpy(val_sub))
     result: dict = {
@@ -352,7 +362,16 @@ def analyze(
         "compare": {},
     }
     steps = tqdm(total=5 + len(compare), desc="analyze", disable=not progress)
-    ent = entropy_probe(tok.encode, tok.vocab_size, train_sub, val_sub, seeds, entropy_steps, reverse=True)
+    ent = entropy_probe(
+        tok.encode,
+        tok.vocab_size,
+        train_sub,
+        val_sub,
+        seeds,
+        entropy_steps,
+        reverse=True,
+        batch=entropy_batch,
+    )
     result["entropy"] = ent
     steps.update()
     result.update(catok_probes(tok, x_val, num_steps, num_times, seed=seeds[0]))
@@ -364,7 +383,14 @@ def analyze(
         other = _load_or_fit(name, folder, tok, train_chunks, val_chunks, budget_minutes)
         entry: dict = {
             "entropy": entropy_probe(
-                other.encode, other.vocab_size, train_sub, val_sub, seeds, entropy_steps, reverse=True
+                other.encode,
+                other.vocab_size,
+                train_sub,
+                val_sub,
+                seeds,
+                entropy_steps,
+                reverse=True,
+                batch=entropy_batch,
             )
         }
         inner = getattr(other, "tokenizer", other)

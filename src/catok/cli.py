@@ -13,6 +13,26 @@ import numpy as np
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, ImportError, KeyError)
 
 
+DATA_HELP = (
+    "a path (LeRobot folder, .hdf5, .zarr, .npz, memmap folder), a bundled name (metaworld-mt10), "
+    "or a mixture PATH:WEIGHT,PATH:WEIGHT; PATH@DIMS keeps only those action dims"
+)
+
+
+def _data_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--format", default=None, help="npz, memmap, hdf5, zarr or lerobot (default: detected)")
+    p.add_argument("--action-key", help="action array/column (default: the format's usual name)")
+    p.add_argument("--state-key", help="optional state array/column, e.g. observation.state")
+
+
+def _load_data(args: argparse.Namespace, check: bool = True):
+    from .data import load_data
+
+    return load_data(
+        args.data, format=args.format, action_key=args.action_key, state_key=args.state_key, check=check
+    )
+
+
 def _set_threads(n: int | None) -> None:
     if n:
         import torch
@@ -44,14 +64,13 @@ def _overrides(args: argparse.Namespace, train_cfg):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .data import load_data
     from .evaluate import evaluate_tokenizer, format_report
     from .presets import get_preset
     from .train import train
 
     _set_threads(args.threads)
     preset = get_preset(args.preset)
-    data = load_data(args.data)
+    data = _load_data(args)
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     if args.horizon:
         model_cfg = model_cfg.replace(horizon=args.horizon)
@@ -77,14 +96,13 @@ def _is_main() -> bool:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .data import load_data
     from .data.episodes import ChunkDataset
     from .evaluate import evaluate_tokenizer, format_report
     from .tokenizer import CATokTokenizer
 
     _set_threads(args.threads)
     tok = CATokTokenizer.from_pretrained(args.tokenizer)
-    data = load_data(args.data)
+    data = _load_data(args)
     if data.action_dim != tok.action_dim:
         raise ValueError(
             f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}"
@@ -133,10 +151,9 @@ def cmd_data_metaworld(args: argparse.Namespace) -> int:
 
 
 def cmd_data_info(args: argparse.Namespace) -> int:
-    from .data import load_data
     from .data.info import format_info, summarize
 
-    data = load_data(args.data, check=False)
+    data = _load_data(args, check=False)
     info = summarize(data)
     print(format_info(info))
     if args.json:
@@ -146,14 +163,13 @@ def cmd_data_info(args: argparse.Namespace) -> int:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     from .analysis import analyze
-    from .data import load_data
 
     _set_threads(args.threads)
     compare = [c for c in args.compare.split(",") if c] if args.compare else []
     seeds = tuple(range(args.seeds))
     result = analyze(
         args.tokenizer,
-        load_data(args.data),
+        _load_data(args),
         args.out,
         compare=compare,
         seeds=seeds,
@@ -175,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train a tokenizer")
-    t.add_argument("--data", required=True, help="a path or a bundled name (metaworld-mt10)")
+    t.add_argument("--data", required=True, help=DATA_HELP)
+    _data_options(t)
     t.add_argument("--preset", default="small")
     t.add_argument("--out", required=True)
     t.add_argument("--steps", type=int)
@@ -191,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate a tokenizer on held-out chunks")
     e.add_argument("--tokenizer", required=True)
-    e.add_argument("--data", required=True)
+    e.add_argument("--data", required=True, help=DATA_HELP)
+    _data_options(e)
     e.add_argument(
         "--episodes",
         choices=("val", "all"),
@@ -216,13 +234,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-progress", action="store_true")
     m.set_defaults(fn=cmd_data_metaworld)
     i = d.add_parser("info", help="summarize a dataset")
-    i.add_argument("data")
+    i.add_argument("data", help=DATA_HELP)
+    _data_options(i)
     i.add_argument("--json")
     i.set_defaults(fn=cmd_data_info)
 
     a = sub.add_parser("analyze", help="causality probes: entropy, t-SNE, prefixes, donor swap, removal")
     a.add_argument("--tokenizer", required=True, help="a CATok tokenizer folder")
-    a.add_argument("--data", required=True)
+    a.add_argument("--data", required=True, help=DATA_HELP)
+    _data_options(a)
     a.add_argument("--out", required=True)
     a.add_argument("--compare", default="", help="e.g. fast,bin,oat,catok-b or catok-b=FOLDER")
     a.add_argument("--seeds", type=int, default=3, help="seeds of the entropy probe (for the CI)")

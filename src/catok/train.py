@@ -192,7 +192,9 @@ def train(
         train_eps, val_eps = np.asarray(split["train"], np.int64), np.asarray(split["val"], np.int64)
         normalizer = QuantileNormalizer.load(ckpt / "normalizer.json")
     else:
-        train_eps, val_eps = split_episodes(data.num_episodes, cfg.val_fraction, cfg.seed)
+        train_eps, val_eps = split_episodes(
+            data.num_episodes, cfg.val_fraction, cfg.seed, groups=data.episode_source
+        )
         split = {"train": train_eps.tolist(), "val": val_eps.tolist(), "seed": cfg.seed}
         normalizer = fit_normalizer(data, train_eps, cfg.seed)
     if normalizer.constant_dims and acc.is_main_process:
@@ -210,6 +212,9 @@ def train(
             len(val_eps),
             len(val_ds) if val_ds else 0,
         )
+        if data.source_names:
+            per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
+            logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)

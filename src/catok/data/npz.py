@@ -71,6 +71,7 @@ def read_npz(path: str | Path, action_key: str = "actions", state_key: str | Non
         task_names=arrays.get("task_names"),
         instructions=arrays.get("instructions"),
         source=str(path),
+        extra={"format": "npz"},
     )
 
 

@@ -1,0 +1,127 @@
+"""Closed-loop VLA comparison of the tokenizers on Meta-World MT10 at CPU scale.
+
+    PYTHONPATH=src python benchmarks/policy_compare.py [--steps 1000] [--out benchmarks/results/policy_mt10]
+
+Same backbone (a random tiny Llama: hidden 128, 4 layers, 4 heads, intermediate 256), same bundled
+MT10 data, same steps, batch and seed for every tokenizer (``catok.policy.compare.run_compare``).
+CATok: the folder of the lead's 2-hour core run if it is finished (``runs/core_curve/run``), else a
+snapshot of that run's latest checkpoint, else a small-preset CATok fitted here for 5 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from catok.data import load_data  # noqa: E402
+from catok.policy.compare import add_interleaved_latency, run_compare, write_results  # noqa: E402
+from catok.policy.train import PolicyTrainConfig  # noqa: E402
+
+
+def catok_tokenizer(out: Path) -> tuple[str, str]:
+    """(spec, note) of the CATok tokenizer to use."""
+    run = ROOT / "runs" / "core_curve" / "run"
+    core = ROOT / "benchmarks" / "results" / "core.json"
+    if (run / "model.safetensors").is_file() and core.is_file() and "decode_chunks_per_s" in core.read_text():
+        return str(run), "CATok: the finished 2-hour small-preset core run (runs/core_curve/run)"
+    ckpt = run / "checkpoint"
+    if (ckpt / "model.safetensors").is_file():
+        snap = out / "catok_snapshot"
+        if snap.exists():
+            shutil.rmtree(snap)
+        snap.mkdir(parents=True)
+        for name in ("config.json", "model.safetensors", "normalizer.json"):
+            shutil.copy2(ckpt / name, snap / name)
+        state = json.loads((ckpt / "state.json").read_text())
+        return str(snap), (
+            f"CATok: a snapshot of the still-running small-preset core run at step {state['step']} "
+            f"(batch 64, same MT10 data), not the finished 2-hour tokenizer"
+        )
+    return "catok", "CATok: a small-preset CATok fitted here for the tokenizer budget"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--episodes", type=int, default=3, help="episodes per task at the curve points")
+    p.add_argument("--final-episodes", type=int, default=5)
+    p.add_argument("--tokenizers", default="catok,fast,bin,oat")
+    p.add_argument("--tokenizer-budget-s", type=float, default=150.0)
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "policy_mt10"))
+    p.add_argument("--work", default=str(ROOT / "runs" / "policy_mt10"))
+    p.add_argument(
+        "--latency-only",
+        action="store_true",
+        help="re-measure the round-robin latency of the finished policies in WORK/policies and "
+        "update OUT/results.json",
+    )
+    p.add_argument("--latency-chunks", type=int, default=30)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    work = Path(args.work)
+    if args.latency_only:
+        results = json.loads((Path(args.out) / "results.json").read_text())
+        folders = {k: work / "policies" / k for k in results["tokenizers"]}
+        add_interleaved_latency(results, folders, load_data(results["setup"]["data"]), args.latency_chunks)
+        write_results(results, Path(args.out))
+        print(json.dumps(results["latency_interleaved"], indent=2))
+        return 0
+    notes = [
+        "CPU scale: a randomly initialised 0.9-1.5 M-parameter Llama trained from scratch for a few "
+        "minutes per tokenizer, vs the paper's pretrained multi-billion-parameter VLMs trained for 10^4-10^5 "
+        "GPU steps; absolute success is not comparable to the paper's."
+    ]
+    specs = {}
+    for name in args.tokenizers.split(","):
+        if name == "catok":
+            spec, note = catok_tokenizer(work)
+            specs[name] = spec
+            notes.append(note)
+        else:
+            specs[name] = name
+    if "oat" in specs:
+        notes.append(f"OAT: CPU-sized config fitted here for {args.tokenizer_budget_s:.0f} s")
+    cfg = PolicyTrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        warmup_steps=min(100, args.steps // 10),
+        log_every=50,
+        save_every=args.steps,
+    )
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    res = run_compare(
+        specs,
+        "metaworld-mt10",
+        args.out,
+        train_config=cfg,
+        episodes=args.episodes,
+        final_episodes=args.final_episodes,
+        tokenizer_budget_s=args.tokenizer_budget_s,
+        notes=notes,
+    )
+    # Move the bulky per-tokenizer folders out of the results folder into the scratch one.
+    for sub in ("policies", "tokenizers"):
+        src = Path(args.out) / sub
+        if src.exists():
+            dst = work / sub
+            if dst.exists():
+                shutil.rmtree(dst)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(src), str(dst))
+    print(json.dumps(res.get("targets", {}), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,443 @@
+"""Same backbone, same data, same steps and seed for every tokenizer: the paper-style comparison.
+
+For each tokenizer: fit it (or load a folder), freeze it, train a policy, evaluate it in closed loop
+at a few training steps (the training-efficiency curve, Figure 4a) and at the end (per-task
+success, Table 1 style), and measure the end-to-end latency per chunk (generation + decoding,
+Figure 4b). Results are written after every tokenizer (``results.json``, ``results.md``, PNGs), so
+an interrupted run keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._io import atomic_write_json
+from ..baselines import load_tokenizer, make_tokenizer
+from ..data import load_data
+from ..data.metaworld import resolve_tasks
+from .model import VLAPolicy
+from .rollout import evaluate_policy
+from .train import PolicyTrainConfig, build_training_set, train_policy, training_chunks
+
+logger = logging.getLogger(__name__)
+
+
+def get_tokenizer(
+    spec: str, horizon: int, action_dim: int, train_chunks: np.ndarray, out: Path, budget_s: float, seed: int
+):
+    """A registry name (fitted here on ``train_chunks``, saved under ``out``) or a tokenizer folder."""
+    if Path(spec).is_dir():
+        return load_tokenizer(spec), {"source": str(spec)}
+    t = time.perf_counter()
+    tok = make_tokenizer(spec, horizon, action_dim)
+    learned = spec not in ("bin", "fast")
+    tok.fit(train_chunks, budget_seconds=budget_s if learned else None, seed=seed)
+    tok.save_pretrained(out)
+    info = {
+        "source": f"fitted here ({budget_s:.0f} s budget)" if learned else "fitted here",
+        "fit_seconds": time.perf_counter() - t,
+        **getattr(tok, "fit_info", {}),
+    }
+    return tok, info
+
+
+def run_compare(
+    tokenizers: Mapping[str, str],
+    data: str,
+    out_dir: str | Path,
+    *,
+    backbone: str | dict = "llama-tiny",
+    train_config: PolicyTrainConfig | None = None,
+    eval_fractions: Sequence[float] = (0.25, 0.5, 1.0),
+    episodes: int = 3,
+    final_episodes: int = 5,
+    tasks: str = "mt10",
+    horizon: int = 20,
+    n_execute: int = 10,
+    tokenizer_budget_s: float = 180.0,
+    latency_chunks: int = 30,
+    seed: int = 0,
+    progress: bool = False,
+    notes: Sequence[str] = (),
+) -> dict:
+    """Train and evaluate one policy per tokenizer; -> the results dict (also written to ``out_dir``).
+
+    Args:
+        tokenizers: label -> registry name or tokenizer folder, e.g. ``{"catok": "runs/tok", "bin": "bin"}``.
+        eval_fractions: fractions of the training steps at which the policy is evaluated (closed
+            loop, ``episodes`` per task); the last point uses ``final_episodes`` and is the table.
+    """
+    cfg = train_config or PolicyTrainConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    task_names = resolve_tasks(tasks)
+    ds = load_data(data)
+    chunks = training_chunks(ds, horizon).chunks()
+    obs = np.asarray(ds.observations, np.float32)
+    eval_steps = sorted({max(1, round(f * cfg.steps)) for f in eval_fractions} | {cfg.steps})
+    results: dict[str, Any] = {
+        "setup": {
+            "data": data,
+            "tasks": task_names,
+            "backbone": backbone,
+            "horizon": horizon,
+            "n_execute": n_execute,
+            "train": {k: getattr(cfg, k) for k in ("steps", "batch_size", "lr", "seed")},
+            "eval_steps": eval_steps,
+            "episodes_per_task_curve": episodes,
+            "episodes_per_task_final": final_episodes,
+            "tokenizer_budget_s": tokenizer_budget_s,
+            "notes": list(notes),
+        },
+        "tokenizers": {},
+    }
+    for label, spec in tokenizers.items():
+        logger.info("=== %s (%s)", label, spec)
+        tok, tok_info = get_tokenizer(
+            spec, horizon, ds.action_dim, chunks, out / "tokenizers" / label, tokenizer_budget_s, seed
+        )
+        policy = VLAPolicy.build(
+            backbone, tok, state_mean=obs.mean(0), state_std=obs.std(0), n_execute=n_execute, seed=seed
+        )
+        train_set = build_training_set(policy, ds)
+        curve: list[dict] = []
+        final: dict = {}
+        eval_seconds = [0.0]
+
+        def callback(
+            step: int, pol: VLAPolicy, curve=curve, final=final, eval_seconds=eval_seconds, label=label
+        ) -> None:
+            if step not in eval_steps:
+                return
+            t = time.perf_counter()
+            last = step == cfg.steps
+            r = evaluate_policy(
+                pol,
+                task_names,
+                final_episodes if last else episodes,
+                seed=seed,
+                latency_chunks=latency_chunks if last else 0,
+            )
+            eval_seconds[0] += time.perf_counter() - t
+            curve.append(
+                {
+                    "step": step,
+                    "success": r["success"]["mean"],
+                    "ci95": r["success"]["ci95"],
+                    "episodes_per_task": r["success"]["episodes_per_task"],
+                    "undecodable_fraction": r["robustness"]["undecodable_fraction"],
+                }
+            )
+            logger.info("%s step %d: success %.3f", label, step, r["success"]["mean"])
+            if last:
+                final.update(r)
+
+        t0 = time.perf_counter()
+        res = train_policy(
+            policy, train_set, cfg, out / "policies" / label, progress=progress, callback=callback
+        )
+        wall = time.perf_counter() - t0
+        lengths = train_set.lengths - (0 if policy.config.fixed_length else 1)
+        results["tokenizers"][label] = {
+            "spec": spec,
+            "tokenizer": tok_info,
+            "name": tok.name,
+            "vocab_size": tok.vocab_size,
+            "tokens_per_chunk_train": float(lengths.mean()),
+            "fixed_length": tok.fixed_length,
+            "policy_params": sum(p.numel() for p in policy.model.parameters()),
+            "train_seconds": wall - eval_seconds[0],
+            "eval_seconds": eval_seconds[0],
+            "final_loss": res.history[-1]["loss"] if res.history else None,
+            "curve": curve,
+            "final": final,
+        }
+        results["targets"] = check_targets(results["tokenizers"], cfg.steps)
+        write_results(results, out)
+    if latency_chunks > 0 and len(results["tokenizers"]) > 1:
+        add_interleaved_latency(
+            results, {k: out / "policies" / k for k in results["tokenizers"]}, ds, latency_chunks
+        )
+        write_results(results, out)
+    return results
+
+
+def latency_samples(data, n: int) -> list[tuple[str, np.ndarray]]:
+    """``n`` (instruction, state) pairs spread evenly over the dataset's chunk start states."""
+    from .train import episode_instructions
+
+    instr = episode_instructions(data)
+    rows = np.linspace(0, data.num_steps - 1, n).astype(np.int64)
+    episode = np.searchsorted(data.episode_ends, rows, side="right")
+    return [
+        (str(instr[e]), np.asarray(data.observations[r], np.float32))
+        for r, e in zip(rows, episode, strict=True)
+    ]
+
+
+def interleaved_latency(
+    policies: Mapping[str, VLAPolicy], samples: Sequence[tuple[str, np.ndarray]], num_steps: int = 1
+) -> dict[str, dict]:
+    """Per-chunk latency at batch 1 of several policies on the same states, measured round-robin
+    (sample by sample, every policy in turn), so load changes on a shared machine hit all alike."""
+    times = {k: {"generate": [], "decode": [], "total": [], "tokens": []} for k in policies}
+    for pol in policies.values():  # warm-up
+        pol.generate_actions([samples[0][0]], samples[0][1][None], num_steps=num_steps)
+    for instruction, state in samples:
+        for k, pol in policies.items():
+            t = time.perf_counter()
+            o = pol.generate_actions([instruction], state[None], num_steps=num_steps)
+            times[k]["total"].append((time.perf_counter() - t) * 1e3)
+            times[k]["generate"].append(o.generate_s * 1e3)
+            times[k]["decode"].append(o.decode_s * 1e3)
+            times[k]["tokens"].append(len(o.tokens[0]))
+    return {
+        k: {
+            "generate": float(np.median(v["generate"])),
+            "decode": float(np.median(v["decode"])),
+            "total": float(np.median(v["total"])),
+            "total_mean": float(np.mean(v["total"])),
+            "tokens_per_chunk": float(np.mean(v["tokens"])),
+            "chunks_timed": len(v["total"]),
+            "statistic": "median over chunks, batch 1, round-robin over tokenizers",
+        }
+        for k, v in times.items()
+    }
+
+
+def add_interleaved_latency(results: dict, folders: Mapping[str, Path], data, n: int) -> None:
+    """Load each final policy folder; add ``latency_interleaved`` (and the latency target) to ``results``."""
+    policies = {
+        k: VLAPolicy.from_pretrained(f) for k, f in folders.items() if Path(f, "config.json").is_file()
+    }
+    results["latency_interleaved"] = interleaved_latency(policies, latency_samples(data, n))
+    results["targets"] = check_targets(
+        results["tokenizers"], results["setup"]["train"]["steps"], results["latency_interleaved"]
+    )
+
+
+def _steps_to_reach(curve: list[dict], level: float) -> int | None:
+    for p in curve:
+        if p["success"] >= level:
+            return p["step"]
+    return None
+
+
+def check_targets(
+    tok_results: Mapping[str, dict], total_steps: int, interleaved: Mapping[str, dict] | None = None
+) -> dict:
+    """The issue's three targets, measured: best mean success, steps to the best baseline, latency vs FAST."""
+    done = {k: v for k, v in tok_results.items() if v.get("final")}
+    if not done:
+        return {}
+    catok = next((k for k in done if done[k]["name"] == "catok"), None)
+    succ = {k: v["final"]["success"]["mean"] for k, v in done.items()}
+    out: dict[str, Any] = {"final_success": succ}
+    if catok is None:
+        return out
+    baselines = {k: s for k, s in succ.items() if k != catok}
+    out["catok_highest_mean_success"] = {
+        "met": bool(baselines) and succ[catok] > max(baselines.values()),
+        "catok": succ[catok],
+        "best_baseline": max(baselines.values(), default=None),
+    }
+    if baselines:
+        best = max(baselines, key=baselines.get)
+        level = baselines[best]
+        step = _steps_to_reach(done[catok]["curve"], level)
+        out["catok_steps_to_best_baseline"] = {
+            "best_baseline": best,
+            "level": level,
+            "step": step,
+            "fraction_of_steps": step / total_steps if step else None,
+            "met": step is not None and level > 0 and step <= 0.6 * total_steps,
+            "note": "curve points are coarse (few evaluation steps); a level of 0 is reached trivially",
+        }
+    fast = next((k for k in done if done[k]["name"] == "fast"), None)
+    if fast is not None and interleaved and catok in interleaved and fast in interleaved:
+        lat, how = {k: interleaved[k] for k in (catok, fast)}, "interleaved, same states"
+    elif fast is not None and "latency_ms" in done[catok]["final"] and "latency_ms" in done[fast]["final"]:
+        lat, how = {k: done[k]["final"]["latency_ms"] for k in (catok, fast)}, "each after its own rollouts"
+    else:
+        return out
+    ratio = lat[fast]["total"] / lat[catok]["total"]
+    out["latency_vs_fast"] = {
+        "fast_over_catok": ratio,
+        "met": ratio >= 1.7,
+        "target": 1.7,
+        "generate_ratio": lat[fast]["generate"] / lat[catok]["generate"],
+        "catok_ms": lat[catok]["total"],
+        "fast_ms": lat[fast]["total"],
+        "measured": how,
+    }
+    return out
+
+
+def write_results(results: dict, out: Path) -> None:
+    atomic_write_json(out / "results.json", results)
+    (out / "results.md").write_text(format_results(results))
+    try:
+        plot_results(results, out)
+    except Exception as e:  # plotting must never lose the numbers
+        logger.warning("plotting failed: %s", e)
+
+
+def format_results(results: dict) -> str:
+    toks = {k: v for k, v in results["tokenizers"].items() if v.get("final")}
+    if not toks:
+        return "# VLA tokenizer comparison\n\n(no finished tokenizer yet)\n"
+    tasks = results["setup"]["tasks"]
+    s = results["setup"]
+    lines = [
+        "# VLA tokenizer comparison (closed loop)",
+        "",
+        f"Backbone {s['backbone']}, data {s['data']}, {s['train']['steps']} steps at batch "
+        f"{s['train']['batch_size']}, seed {s['train']['seed']}, H={s['horizon']}, "
+        f"n_execute={s['n_execute']}, "
+        f"{s['episodes_per_task_final']} held-out episodes per task (final), {s['episodes_per_task_curve']} "
+        f"for the curve points.",
+        "",
+        "## Success per task",
+        "",
+        "| tokenizer | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " | mean | 95% CI |",
+        "|---|" + "---|" * (len(tasks) + 2),
+    ]
+    for k, v in toks.items():
+        su = v["final"]["success"]
+        lines.append(
+            f"| {k} | "
+            + " | ".join(f"{su['per_task'][t]:.2f}" for t in tasks)
+            + f" | **{su['mean']:.3f}** | {su['ci95'][0]:.2f}-{su['ci95'][1]:.2f} |"
+        )
+    lines += [
+        "",
+        "## Latency per chunk (batch 1, median ms) and tokens",
+        "",
+        "| tokenizer | tokens/chunk (train) | tokens/chunk (generated) | generate | decode | total | "
+        "undecodable | train s | final loss |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, v in toks.items():
+        lat = v["final"].get("latency_ms", {})
+        rob = v["final"]["robustness"]
+        lines.append(
+            f"| {k} | {v['tokens_per_chunk_train']:.1f} | {lat.get('tokens_per_chunk', float('nan')):.1f} | "
+            f"{lat.get('generate', float('nan')):.1f} | {lat.get('decode', float('nan')):.2f} | "
+            f"{lat.get('total', float('nan')):.1f} | {rob['undecodable']}/{rob['chunks']} | "
+            f"{v['train_seconds']:.0f} | {v['final_loss']:.3f} |"
+        )
+    inter = results.get("latency_interleaved")
+    if inter:
+        lines += [
+            "",
+            "## End-to-end latency per chunk, round-robin on the same states (batch 1, median ms)",
+            "",
+            "| tokenizer | tokens/chunk | generate | decode | total |",
+            "|---|---|---|---|---|",
+        ]
+        for k, v in inter.items():
+            lines.append(
+                f"| {k} | {v['tokens_per_chunk']:.1f} | {v['generate']:.1f} | {v['decode']:.2f} | "
+                f"{v['total']:.1f} |"
+            )
+    lines += [
+        "",
+        "## Training efficiency (success vs step)",
+        "",
+        "| tokenizer | " + " | ".join(str(p) for p in s["eval_steps"]) + " |",
+        "|---|" + "---|" * len(s["eval_steps"]),
+    ]
+    for k, v in toks.items():
+        by = {p["step"]: p["success"] for p in v["curve"]}
+        lines.append(
+            f"| {k} | " + " | ".join(f"{by[p]:.3f}" if p in by else "-" for p in s["eval_steps"]) + " |"
+        )
+    tg = results.get("targets", {})
+    if tg:
+        lines += ["", "## Targets", ""]
+        if "catok_highest_mean_success" in tg:
+            t = tg["catok_highest_mean_success"]
+            lines.append(
+                f"- CATok highest mean success: **{'met' if t['met'] else 'not met'}** "
+                f"(CATok {t['catok']:.3f}, best baseline {t['best_baseline']})"
+            )
+        if "catok_steps_to_best_baseline" in tg:
+            t = tg["catok_steps_to_best_baseline"]
+            lines.append(
+                f"- CATok reaches the best baseline ({t['best_baseline']}, {t['level']:.3f}) within ~half "
+                f"the steps: **{'met' if t['met'] else 'not met'}** (first reached at step {t['step']}; "
+                f"{t['note']})"
+            )
+        if "latency_vs_fast" in tg:
+            t = tg["latency_vs_fast"]
+            lines.append(
+                f"- End-to-end latency >= 1.7x lower than FAST: **{'met' if t['met'] else 'not met'}** "
+                f"(FAST / CATok = {t['fast_over_catok']:.2f}x total, {t['generate_ratio']:.2f}x generation; "
+                f"{t['measured']})"
+            )
+    if s.get("notes"):
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in s["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def plot_results(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    toks = {k: v for k, v in results["tokenizers"].items() if v.get("final")}
+    if not toks:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for k, v in toks.items():
+        ax.plot([p["step"] for p in v["curve"]], [p["success"] for p in v["curve"]], marker="o", label=k)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("MT10 mean success")
+    ax.set_title("(a) training efficiency")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "training_efficiency.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    inter = results.get("latency_interleaved") or {}
+    for k, v in toks.items():
+        lat = inter.get(k) or v["final"].get("latency_ms")
+        if lat:
+            ax.scatter(lat["total"], v["final"]["success"]["mean"], s=60)
+            ax.annotate(
+                k, (lat["total"], v["final"]["success"]["mean"]), textcoords="offset points", xytext=(5, 5)
+            )
+    ax.set_xlabel("end-to-end latency per chunk (ms, batch 1)")
+    ax.set_ylabel("MT10 mean success")
+    ax.set_title("(b) latency vs success")
+    fig.tight_layout()
+    fig.savefig(out / "latency_vs_success.png", dpi=120)
+    plt.close(fig)
+
+    tasks = results["setup"]["tasks"]
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    w = 0.8 / len(toks)
+    for j, (k, v) in enumerate(toks.items()):
+        ax.bar(
+            np.arange(len(tasks)) + j * w, [v["final"]["success"]["per_task"][t] for t in tasks], w, label=k
+        )
+    ax.set_xticks(
+        np.arange(len(tasks)) + 0.4 - w / 2,
+        [t.removesuffix("-v3") for t in tasks],
+        rotation=40,
+        ha="right",
+        fontsize=7,
+    )
+    ax.set_ylabel("success")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "success_per_task.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,312 @@
+"""Train a VLA policy: teacher-forced cross-entropy on the action tokens, frozen action tokenizer.
+
+The labels are precomputed once (``build_training_set``: every chunk of the training episodes,
+stride 1, encoded under ``torch.no_grad`` by the frozen tokenizer), so no gradient can reach the
+tokenizer and its parameters are never in the optimizer. AdamW with warm-up + cosine decay,
+gradient clipping, JSONL logs, atomic checkpoints (``checkpoint/`` is itself a policy folder plus
+``optimizer.pt`` and ``state.json``), exact resume (every step re-seeds its batch from
+(seed, step, rank)), data parallel via Accelerate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .._io import atomic_write_dir
+from ..data.episodes import ChunkDataset, EpisodeData
+from .model import CONFIG_NAME, VLAPolicy
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_DIR = "checkpoint"
+LOG_NAME = "log.jsonl"
+
+
+@dataclass(frozen=True)
+class PolicyTrainConfig:
+    """Settings of a policy training run (not saved with the policy's architecture)."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    betas: tuple[float, float] = (0.9, 0.95)
+    seed: int = 0
+    log_every: int = 50
+    save_every: int = 500
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "save_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"PolicyTrainConfig.{name} must be a positive int, got {v!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+
+    def replace(self, **changes) -> PolicyTrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class TrainingSet:
+    """Precomputed training samples: N chunks, their states, instructions and LM target ids.
+
+    Attributes:
+        instructions: (N,) instruction of every chunk.
+        states: (N, S) float32 observation at the chunk's first step.
+        targets: (N, T) int64 LM ids of the suffix (action ids [+ EOS], PAD after).
+        lengths: (N,) non-PAD targets per row.
+    """
+
+    instructions: np.ndarray
+    states: np.ndarray
+    targets: torch.Tensor
+    lengths: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def episode_instructions(data: EpisodeData) -> np.ndarray:
+    """(E,) instruction per episode: ``data.instructions`` or the task descriptions of ``task_names``."""
+    if data.instructions is not None:
+        return np.asarray(data.instructions).astype(str)
+    if data.task_names is not None:
+        from ..data.metaworld import TASK_DESCRIPTIONS
+
+        return np.asarray([TASK_DESCRIPTIONS.get(str(t), str(t)) for t in data.task_names])
+    raise ValueError(f"{data.source} has neither instructions nor task names; a policy needs one per episode")
+
+
+def training_chunks(data: EpisodeData, horizon: int, episodes: np.ndarray | None = None) -> ChunkDataset:
+    """Every chunk (stride 1) of the chosen episodes, padded at episode ends by the last action."""
+    return ChunkDataset(data, episodes, horizon, stride=1)
+
+
+def build_training_set(
+    policy: VLAPolicy, data: EpisodeData, episodes: np.ndarray | None = None, batch: int = 4096
+) -> TrainingSet:
+    """Encode every training chunk once with the frozen tokenizer (no_grad) into LM target ids."""
+    if data.observations is None:
+        raise ValueError(f"{data.source} has no observations; the policy is state-conditioned")
+    c = policy.config
+    if data.action_dim != c.action_dim:
+        raise ValueError(f"{data.source} has {data.action_dim}-D actions, the policy expects {c.action_dim}")
+    ds = training_chunks(data, c.horizon, episodes)
+    ep, start = ds.locate(np.arange(len(ds)))
+    states = np.asarray(data.observations[start], np.float32)  # (N, S)
+    if states.shape[1] != c.state_dim:
+        raise ValueError(
+            f"{data.source} has {states.shape[1]}-D observations, the policy expects {c.state_dim}"
+        )
+    instructions = episode_instructions(data)[ep]
+    targets = []
+    with torch.no_grad():
+        for lo in range(0, len(ds), batch):
+            chunks = ds.chunks(np.arange(lo, min(lo + batch, len(ds))))
+            targets.append(policy.to_lm_ids(policy.action_tokenizer.encode(chunks)))
+    tgt = torch.cat(targets)  # (N, T)
+    lengths = (tgt != c.pad_id).sum(1).numpy()
+    return TrainingSet(instructions, states, tgt, lengths)
+
+
+def lr_factor(step: int, cfg: PolicyTrainConfig) -> float:
+    """Linear warm-up to 1, then cosine decay to ``min_lr_ratio`` at ``cfg.steps``."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = min((step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1), 1.0)
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _param_groups(policy: VLAPolicy, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for p in policy.trainable_parameters():
+        (decay if p.dim() >= 2 else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def sample_batch(policy: VLAPolicy, train_set: TrainingSet, rng: np.random.Generator, n: int):
+    """(text ids (n, Lt), states (n, S), targets (n, T_batch)) with trailing all-PAD columns trimmed."""
+    idx = rng.integers(0, len(train_set), n)
+    t = int(train_set.lengths[idx].max())
+    text = policy.encode_instructions(train_set.instructions[idx].tolist())
+    return text, torch.from_numpy(train_set.states[idx]), train_set.targets[idx, :t]
+
+
+@dataclass
+class PolicyTrainResult:
+    policy: VLAPolicy
+    out_dir: Path
+    steps: int
+    history: list[dict]
+
+
+def _save_checkpoint(
+    out: Path, policy: VLAPolicy, optimizer, scheduler, step: int, cfg: PolicyTrainConfig
+) -> None:
+    def write(tmp: Path) -> None:
+        policy.write_files(tmp)
+        torch.save(
+            {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optimizer.pt"
+        )
+        (tmp / "state.json").write_text(json.dumps({"step": step, "train_config": dataclasses.asdict(cfg)}))
+
+    atomic_write_dir(out / CHECKPOINT_DIR, write)
+
+
+def publish_policy(policy: VLAPolicy, out: Path) -> None:
+    """Make ``out`` itself a policy folder (each file or sub-folder replaced atomically)."""
+    staging = out / ".policy-staging"
+    policy.save_pretrained(staging)
+    for entry in staging.iterdir():
+        target = out / entry.name
+        if entry.is_dir() and target.exists():
+            old = out / f".{entry.name}.old-{os.getpid()}"
+            os.replace(target, old)
+            os.replace(entry, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(entry, target)
+    staging.rmdir()
+
+
+def train_policy(
+    policy: VLAPolicy,
+    train_set: TrainingSet,
+    cfg: PolicyTrainConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    stop_after: int | None = None,
+    progress: bool = True,
+    accelerator=None,
+    callback: Callable[[int, VLAPolicy], bool | None] | None = None,
+    save_at: Sequence[int] = (),
+) -> PolicyTrainResult:
+    """Train ``policy`` in place and write the policy folder to ``out_dir``.
+
+    Args:
+        policy: a built (``VLAPolicy.build``) or loaded policy; its action tokenizer stays frozen.
+        train_set: from ``build_training_set``.
+        out_dir: receives the policy files, ``log.jsonl`` and ``checkpoint/``.
+        resume: continue exactly from ``out_dir/checkpoint``.
+        stop_after: stop (with a checkpoint) after this many steps, e.g. to simulate an interruption.
+        callback: ``callback(step, policy)`` after every step on the main process (e.g. closed-loop
+            evaluation at chosen steps); returning True stops training.
+        save_at: steps at which a snapshot policy folder ``out_dir/step_<n>`` is also written.
+    """
+    from accelerate import Accelerator
+    from safetensors.torch import load_model
+
+    acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+    rank, world = acc.process_index, acc.num_processes
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
+    out = Path(out_dir)
+    ckpt = out / CHECKPOINT_DIR
+    model = policy.model
+    optimizer = torch.optim.AdamW(_param_groups(policy, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
+    start_step = 0
+    if resume:
+        if not (ckpt / "state.json").is_file():
+            raise FileNotFoundError(f"resume: no checkpoint in {ckpt}")
+        saved = json.loads((ckpt / CONFIG_NAME).read_text())
+        if saved != policy.config.to_dict():
+            raise ValueError(f"resume: {ckpt} holds a policy with a different config")
+        load_model(model, str(ckpt / "model.safetensors"), strict=True)
+        state = torch.load(ckpt / "optimizer.pt", weights_only=False)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_step = json.loads((ckpt / "state.json").read_text())["step"]
+    ddp_model, optimizer = acc.prepare(model, optimizer)
+    model.train()
+    suffix = policy.suffix_ids.to(acc.device)
+    log_path = out / LOG_NAME
+    if acc.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            log_path.write_text("")
+    local = cfg.batch_size // world
+    end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
+    bar = tqdm(
+        range(start_step, end_step),
+        initial=start_step,
+        total=cfg.steps,
+        desc="policy",
+        disable=not (progress and acc.is_main_process),
+        dynamic_ncols=True,
+    )
+    history: list[dict] = []
+    t_last, n_last, losses = time.perf_counter(), 0, []
+    done = start_step
+    for step in bar:
+        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
+        rng = np.random.default_rng([cfg.seed, step, rank])
+        text, states, targets = sample_batch(policy, train_set, rng, local)
+        loss = ddp_model(text.to(acc.device), states.to(acc.device), suffix, targets.to(acc.device))
+        optimizer.zero_grad(set_to_none=True)
+        acc.backward(loss)
+        grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        done = step + 1
+        losses.append(float(loss.detach()))
+        n_last += cfg.batch_size
+        if acc.is_main_process and (done % cfg.log_every == 0 or done == end_step):
+            dt = time.perf_counter() - t_last
+            rec = {
+                "step": done,
+                "loss": float(np.mean(losses)),
+                "grad_norm": float(grad_norm),
+                "lr": optimizer.param_groups[0]["lr"],
+                "samples_per_s": n_last / max(dt, 1e-9),
+                "time": time.time(),
+            }
+            t_last, n_last, losses = time.perf_counter(), 0, []
+            bar.set_postfix(loss=f"{rec['loss']:.3f}", sps=f"{rec['samples_per_s']:.0f}")
+            history.append(rec)
+            with log_path.open("a") as f:
+                f.write(json.dumps(rec) + "\n")
+        stop = False
+        if acc.is_main_process:
+            t_cb = time.perf_counter()
+            if done in save_at:
+                policy.save_pretrained(out / f"step_{done}")
+            if callback is not None and callback(done, policy):
+                stop = True
+            model.train()
+            t_last += time.perf_counter() - t_cb  # evaluation time is not training throughput
+        if world > 1 and callback is not None:  # ranks must agree to stop
+            flag = torch.tensor([float(stop)], device=acc.device)
+            stop = bool(acc.reduce(flag, reduction="sum").item() > 0)
+        if stop:
+            end_step = done
+        if done % cfg.save_every == 0 or done == end_step:
+            acc.wait_for_everyone()
+            if acc.is_main_process:
+                _save_checkpoint(out, policy, optimizer, scheduler, done, cfg)
+        if stop:
+            break
+    bar.close()
+    acc.wait_for_everyone()
+    if acc.is_main_process:
+        publish_policy(policy, out)
+    model.eval()
+    return PolicyTrainResult(policy, out, done, history)

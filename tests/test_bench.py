@@ -1,0 +1,138 @@
+"""`catok bench` end to end on the bundled MT10 data with tiny budgets, and its building blocks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from catok.baselines.oat import OATConfig, OATTrainConfig
+from catok.bench import (
+    CORRUPTIONS,
+    TokenizerSpec,
+    add_bench_parser,
+    corrupt,
+    parse_tokenizers,
+    render,
+    run_bench,
+)
+
+TINY_OAT = {"config": OATConfig(num_tokens=4, width=16, encoder_depth=1, decoder_depth=1, num_heads=2),
+            "train_config": OATTrainConfig(batch_size=16)}
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    result = run_bench("metaworld-mt10", "bin,fast,oat,catok,catok-2=" + str(out / "saved" / "catok"),
+                       out / "run", budget_minutes=5, steps=3, sweep_k=(4,), preset="tiny",
+                       max_eval_chunks=192, max_corrupt_chunks=96, max_prefix_chunks=48, min_seconds=0.02,
+                       tokenizer_kwargs={"oat": TINY_OAT}, save_tokenizers=out / "saved", plots=True)
+    return result, out / "run"
+
+
+def test_parse_tokenizers():
+    specs = parse_tokenizers("bin, fast,catok-k8,catok-2h=runs/x", sweep_k=(8, 16, 32), base_k=16)
+    assert [s.name for s in specs] == ["bin", "fast", "catok-k8", "catok-2h", "catok-k16", "catok-k32"]
+    assert specs[2] == TokenizerSpec("catok-k8", "catok", None, 8)
+    assert specs[3].folder == "runs/x" and specs[3].kind is None
+    # with catok listed, K = base_k is the catok run itself
+    assert [s.name for s in parse_tokenizers("catok", sweep_k=(16, 32), base_k=16)] == ["catok", "catok-k32"]
+    with pytest.raises(ValueError, match="Did you mean 'fast'"):
+        parse_tokenizers("fats")
+    with pytest.raises(ValueError, match="unique"):
+        parse_tokenizers("bin,bin")
+    with pytest.raises(ValueError, match="NAME=FOLDER"):
+        parse_tokenizers("catok=")
+
+
+def test_corruptions_by_hand():
+    rng = np.random.default_rng(0)
+    seqs = [np.array([3, 1, 4, 1, 5]), np.array([9, 2])]
+    drop = corrupt(seqs, "drop_last", 10, fixed_length=False, rng=rng)
+    assert [s.tolist() for s in drop] == [[3, 1, 4, 1], [9]]
+    fixed = corrupt(seqs, "drop_last", 10, fixed_length=True, rng=rng)
+    assert all(len(a) == len(b) and (a[:-1] == b[:-1]).all() for a, b in zip(fixed, seqs, strict=True))
+    rep = corrupt(seqs * 50, "replace_one", 10, fixed_length=True, rng=rng)
+    assert all(int((a != b).sum()) == 1 for a, b in zip(rep, seqs * 50, strict=True))
+    rnd = corrupt(seqs, "random", 10, fixed_length=False, rng=rng)
+    assert [len(s) for s in rnd] == [5, 2] and all(((s >= 0) & (s < 10)).all() for s in rnd)
+    assert seqs[0].tolist() == [3, 1, 4, 1, 5]  # inputs untouched
+
+
+def test_bench_json_has_every_field(bench):
+    result, out = bench
+    on_disk = json.loads((out / "results.json").read_text())
+    assert set(on_disk["tokenizers"]) == {"bin", "fast", "oat", "catok", "catok-k4", "catok-2"}
+    for key in ("data", "machine", "split", "versions", "targets", "sweep"):
+        assert key in on_disk
+    assert on_disk["machine"]["torch_threads"] >= 1 and on_disk["data"]["episodes"] == 200
+    for name, r in on_disk["tokenizers"].items():
+        assert isinstance(r["tokens_per_chunk_mean"], float) and r["tokens_per_chunk_mean"] > 0, name
+        assert isinstance(r["tokens_per_chunk_max"], int)
+        for key in ("cr", "mse", "mae", "mse_raw", "vrr_x_cr"):
+            assert isinstance(r[key], float) and r[key] >= 0, (name, key)
+        assert set(r["vrr"]) == {"0.005", "0.01", "0.02", "0.05"}
+        assert r["vrr_x_cr"] == pytest.approx(r["vrr"]["0.02"] * r["cr"])
+        assert r["cr"] == pytest.approx(20 * 4 / r["tokens_per_chunk_mean"])
+        for key in ("encode_chunks_per_s", "decode_chunks_per_s"):
+            assert {"batch1", "batch256"} <= set(r[key]) and all(v > 0 for v in r[key].values())
+        assert set(r["decodability"]) == set(CORRUPTIONS)
+        assert all(0.0 <= v <= 1.0 for v in r["decodability"].values())
+        assert set(r["decodability_detail"]) == {"strict", "relaxed"}
+        assert {"fitted_here", "seconds", "steps"} <= set(r["fit"]) or not r["fit"]["fitted_here"]
+    catok = on_disk["tokenizers"]["catok"]
+    assert {"batch256_steps10", "batch1_steps10"} <= set(catok["decode_chunks_per_s"])
+    assert catok["fit"]["steps"] == 3 and on_disk["tokenizers"]["oat"]["fit"]["steps"] == 3
+    assert set(catok["by_decode_steps"]) == {"1", "10"}
+    for n in ("oat", "catok"):
+        pr = on_disk["tokenizers"][n]["prefix"]
+        assert pr["k"][0] == 0 and pr["k"][-1] == on_disk["tokenizers"][n]["num_tokens_max"]
+    assert [r["num_tokens"] for r in on_disk["sweep"]] == [4, 8]
+    for f in ("results.md", "vrr_sigma.png", "vrr_x_cr.png", "tokens_vs_vrr.png", "throughput.png",
+              "decodability.png", "prefix.png", "sweep.png"):
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    md = (out / "results.md").read_text()
+    assert "metaworld-mt10" in md and "Loaded, not trained in this run" in md
+
+
+def test_bench_numbers_are_sane(bench):
+    toks = bench[0]["tokenizers"]
+    assert toks["bin"]["mse"] <= (1 / 256) ** 2 + 1e-12  # within half a bin, in the shared units
+    assert toks["bin"]["tokens_per_chunk_mean"] == 80 and toks["bin"]["vrr"]["0.005"] == 1.0
+    fast = toks["fast"]
+    assert fast["tokens_per_chunk_mean"] < 80
+    assert fast["tokens_per_chunk_max"] >= fast["tokens_per_chunk_mean"]
+    assert fast["decodability"]["drop_last"] < 1.0 and fast["decodability"]["random"] < 1.0
+    assert fast["decodability_relaxed"]["drop_last"] == 1.0  # relaxed pads instead of failing
+    for name in ("catok", "catok-k4", "oat", "bin"):
+        assert toks[name]["decodability"] == {k: 1.0 for k in CORRUPTIONS}, name
+        assert toks[name]["decodability_relaxed"] == {k: 1.0 for k in CORRUPTIONS}, name
+
+
+def test_loaded_entry(bench):
+    """``catok-2=FOLDER`` reloads the catok tokenizer the same run saved: identical numbers."""
+    toks = bench[0]["tokenizers"]
+    assert toks["catok-2"]["fit"]["fitted_here"] is False and toks["catok-2"]["fit"]["fit"]["steps"] == 3
+    for key in ("mse", "vrr", "tokens_per_chunk_mean", "decodability"):
+        assert toks["catok-2"][key] == toks["catok"][key], key
+
+
+def test_render_rewrites_report_from_json(bench):
+    out = bench[1]
+    (out / "results.md").unlink()
+    (out / "sweep.png").unlink()
+    again = render(out)
+    assert again["tokenizers"]["fast"]["mse"] == bench[0]["tokenizers"]["fast"]["mse"]
+    assert (out / "sweep.png").is_file() and "## Targets of the issue" in (out / "results.md").read_text()
+
+
+def test_cli_parser():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_bench_parser(p.add_subparsers(dest="command"))
+    args = p.parse_args(["bench", "--data", "metaworld-mt10", "--out", "x", "--sweep-k", "8,32"])
+    assert args.tokenizers == "bin,fast,oat,catok" and args.budget_minutes == 4.0 and args.sweep_k == "8,32"
+    assert args.fn.__name__ == "cmd_bench"
