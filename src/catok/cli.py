@@ -254,6 +254,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-progress", action="store_true")
     a.set_defaults(fn=cmd_analyze)
 
+    from .bench import add_bench_parser
+    from .policy.cli import add_policy_parser
+
+    add_bench_parser(sub)
+    add_policy_parser(sub)
+
     pr = sub.add_parser("presets", help="list the named presets")
     pr.set_defaults(fn=cmd_presets)
     return p
