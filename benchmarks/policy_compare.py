@@ -24,6 +24,8 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from catok.data import load_data  # noqa: E402
 from catok.policy.compare import add_interleaved_latency, run_compare, write_results  # noqa: E402
+from catok.policy.model import VLAPolicy  # noqa: E402
+from catok.policy.rollout import evaluate_policy  # noqa: E402
 from catok.policy.train import PolicyTrainConfig  # noqa: E402
 
 
@@ -66,6 +68,11 @@ def main() -> int:
         "update OUT/results.json",
     )
     p.add_argument("--latency-chunks", type=int, default=30)
+    p.add_argument(
+        "--fast-relaxed",
+        action="store_true",
+        help="also evaluate the finished FAST policy with relaxed (pad/truncate) decoding",
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -74,6 +81,15 @@ def main() -> int:
         results = json.loads((Path(args.out) / "results.json").read_text())
         folders = {k: work / "policies" / k for k in results["tokenizers"]}
         add_interleaved_latency(results, folders, load_data(results["setup"]["data"]), args.latency_chunks)
+        if args.fast_relaxed and "fast" in folders:
+            r = evaluate_policy(
+                VLAPolicy.from_pretrained(folders["fast"]),
+                results["setup"]["tasks"],
+                results["setup"]["episodes_per_task_final"],
+                decode_mode="relaxed",
+                latency_chunks=0,
+            )
+            results.setdefault("variants", {})["fast, relaxed decoding (same policy)"] = r
         write_results(results, Path(args.out))
         print(json.dumps(results["latency_interleaved"], indent=2))
         return 0

@@ -89,7 +89,9 @@ def test_bench_json_has_every_field(bench):
     for n in ("oat", "catok"):
         pr = on_disk["tokenizers"][n]["prefix"]
         assert pr["k"][0] == 0 and pr["k"][-1] == on_disk["tokenizers"][n]["num_tokens_max"]
-    assert [r["num_tokens"] for r in on_disk["sweep"]] == [4, 8]
+    # the loaded catok-2 was trained by this run's catok (same budget and preset): it joins the sweep
+    assert sorted((r["num_tokens"], r["name"]) for r in on_disk["sweep"]) == [
+        (4, "catok-k4"), (8, "catok"), (8, "catok-2")]
     for f in ("results.md", "vrr_sigma.png", "vrr_x_cr.png", "tokens_vs_vrr.png", "throughput.png",
               "decodability.png", "prefix.png", "sweep.png"):
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f

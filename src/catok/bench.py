@@ -526,14 +526,29 @@ def render(out_dir: str | Path) -> dict:
     return result
 
 
+def training_record(fit: dict) -> dict | None:
+    """How a tokenizer was trained: this run's fit record, or the one saved next to a loaded folder
+    by ``--save-tokenizers`` (None when unknown, e.g. a folder from ``catok train``)."""
+    return fit if fit.get("fitted_here") else fit.get("fit")
+
+
 def token_budget_sweep(result: dict, specs: Sequence[TokenizerSpec]) -> list[dict]:
-    """The CATok runs fitted here with the same budget and different K (``catok`` and ``catok-kN``)."""
+    """CATok (variant ``catok``) runs trained with this run's budget and preset, by K.
+
+    ``catok`` and ``catok-kN`` trained here, and loaded folders whose saved fit record (written by
+    ``--save-tokenizers``) shows the same budget and preset.
+    """
     rows = []
     for s in specs:
-        if s.folder is None and s.kind == "catok":
-            r = result["tokenizers"][s.name]
-            rows.append({"name": s.name, "num_tokens": r["num_tokens_max"], "cr": r["cr"], "mse": r["mse"],
-                         "vrr": r["vrr"]["0.02"], "vrr_x_cr": r["vrr_x_cr"], "fit_steps": r["fit"]["steps"]})
+        r = result["tokenizers"][s.name]
+        rec = training_record(r["fit"])
+        if r.get("variant") != "catok" or rec is None or rec.get("budget_seconds") is None:
+            continue
+        same_budget = abs(rec["budget_seconds"] - 60 * result["budget_minutes"]) < 1e-6
+        if not same_budget or rec.get("preset") != result["preset"]:
+            continue
+        rows.append({"name": s.name, "num_tokens": r["num_tokens_max"], "cr": r["cr"], "mse": r["mse"],
+                     "vrr": r["vrr"]["0.02"], "vrr_x_cr": r["vrr_x_cr"], "fit_steps": rec.get("steps")})
     return sorted(rows, key=lambda r: r["num_tokens"]) if len(rows) > 1 else []
 
 
@@ -722,8 +737,11 @@ def results_markdown(result: dict) -> str:
               "|---|---|---|---|---|---|" + "---|" * len(sig) + "---|---|"]
     for n, r in toks.items():
         fit = r["fit"]
-        how = (f"{fit['seconds']:.0f} s" + (f", {fit['steps']} steps" if fit.get("steps") else "")
-               if fit["fitted_here"] else "loaded")
+        rec = training_record(fit)
+        how = "" if rec is None else (f"{rec['seconds']:.0f} s"
+                                      + (f", {rec['steps']} steps" if rec.get("steps") else ""))
+        if not fit["fitted_here"]:
+            how = "loaded" + (f" (trained by an earlier `catok bench`: {how})" if how else "")
         lines.append(f"| {n} | {r['tokens_per_chunk_mean']:.1f} ({r['tokens_per_chunk_max']}) | "
                      f"{r['cr']:.2f} | {r['mse']:.2e} | {r['mae']:.4f} | {r['mse_raw']:.2e} | "
                      + " | ".join(f"{r['vrr'][s]:.3f}" for s in sig) + f" | {r['vrr_x_cr']:.2f} | {how} |")

@@ -332,6 +332,15 @@ def format_results(results: dict) -> str:
             f"{lat.get('total', float('nan')):.1f} | {rob['undecodable']}/{rob['chunks']} | "
             f"{v['train_seconds']:.0f} | {v['final_loss']:.3f} |"
         )
+    for name, r in results.get("variants", {}).items():
+        su, rob = r["success"], r["robustness"]
+        lines += [
+            "",
+            f"**{name}**: mean success {su['mean']:.3f} (95% CI {su['ci95'][0]:.2f}-{su['ci95'][1]:.2f}); "
+            f"per task "
+            + ", ".join(f"{t.removesuffix('-v3')} {v:.2f}" for t, v in su["per_task"].items())
+            + f"; undecodable {rob['undecodable']}/{rob['chunks']}",
+        ]
     inter = results.get("latency_interleaved")
     if inter:
         lines += [
