@@ -98,7 +98,7 @@ def test_analyze_end_to_end(tiny_trained, no_annealing, mt10, tmp_path):
         str(tiny_trained.out_dir),
         mt10,
         str(tmp_path),
-        compare=["bin", f"catok-b={no_annealing.out_dir}"],
+        compare=["bin", "fast", f"catok-b={no_annealing.out_dir}"],
         seeds=(0, 1),
         entropy_steps=20,
         entropy_batch=32,
@@ -122,3 +122,10 @@ def test_analyze_end_to_end(tiny_trained, no_annealing, mt10, tmp_path):
         assert (tmp_path / png).stat().st_size > 1000
     assert res["claims"] and all(isinstance(c["supported"], bool) for c in res["claims"])
     assert isinstance(CATokTokenizer.from_pretrained(tiny_trained.out_dir), CATokTokenizer)
+
+
+def test_pad_sequences_to_a_fixed_length():
+    from catok.analysis import pad_sequences
+
+    ids, mask = pad_sequences([np.array([1, 2, 3]), np.array([4])], pad=9, length=2)
+    assert ids.tolist() == [[1, 2], [4, 9]] and mask.tolist() == [[True, True], [True, False]]

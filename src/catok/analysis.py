@@ -51,14 +51,20 @@ class TinyGPT(nn.Module):
         return self.head(self.norm(h))
 
 
-def pad_sequences(seqs: Sequence[np.ndarray] | np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
-    """Variable-length ids -> (N, L) padded array and (N, L) bool mask of real tokens."""
-    if isinstance(seqs, np.ndarray) and seqs.ndim == 2:
+def pad_sequences(
+    seqs: Sequence[np.ndarray] | np.ndarray, pad: int, length: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Variable-length ids -> (N, L) padded array and (N, L) bool mask of real tokens.
+
+    ``length`` fixes L (longer sequences are cut); by default L is the longest sequence.
+    """
+    if isinstance(seqs, np.ndarray) and seqs.ndim == 2 and (length is None or length == seqs.shape[1]):
         return seqs.astype(np.int64), np.ones(seqs.shape, bool)
-    length = max(len(s) for s in seqs)
+    length = length or max(len(s) for s in seqs)
     out = np.full((len(seqs), length), pad, np.int64)
     mask = np.zeros((len(seqs), length), bool)
     for i, s in enumerate(seqs):
+        s = np.asarray(s)[:length]
         out[i, : len(s)] = s
         mask[i, : len(s)] = True
     return out, mask
@@ -272,12 +278,12 @@ def entropy_probe(
 ) -> dict:
     """Forward (and reversed) next-token entropy curves of one tokenizer, with slopes and CIs."""
 
-    def ids_of(chunks):
+    def ids_of(chunks, length=None):
         toks = encode(chunks)
-        return pad_sequences(toks if isinstance(toks, np.ndarray) else list(toks), pad=0)
+        return pad_sequences(toks if isinstance(toks, np.ndarray) else list(toks), pad=0, length=length)
 
     tr, trm = ids_of(train_chunks)
-    te, tem = ids_of(test_chunks)
+    te, tem = ids_of(test_chunks, length=tr.shape[1])  # held-out positions beyond training's are cut
     out: dict = {}
     for direction in ("forward", "reverse") if reverse else ("forward",):
         if direction == "reverse":  # reverse each sequence's real tokens (padding stays at the end)
