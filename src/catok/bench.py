@@ -630,7 +630,11 @@ def bench_figures(result: dict, out: Path) -> dict[str, str]:
         ax.scatter(r["tokens_per_chunk_mean"], r["vrr"]["0.02"], color=colors[n], s=40)
         ax.annotate(n, (r["tokens_per_chunk_mean"], r["vrr"]["0.02"]), fontsize=7, xytext=(4, 3),
                     textcoords="offset points")
+    lengths = [toks[n]["tokens_per_chunk_mean"] for n in names]
+    ticks = [t for t in (2, 4, 8, 16, 32, 64, 128, 256, 512) if min(lengths) / 1.5 <= t <= max(lengths) * 1.5]
     ax.set(xscale="log", xlabel="tokens per chunk (mean)", ylabel="VRR(0.02)", title="fidelity vs length")
+    ax.minorticks_off()
+    ax.set_xticks(ticks, [str(t) for t in ticks])
     save(fig, "tokens_vs_vrr.png", "Tokens per chunk vs VRR (Fig. 6b)")
 
     # throughput, log-scale bars (Fig. 6d-e)
@@ -682,13 +686,13 @@ def bench_figures(result: dict, out: Path) -> dict[str, str]:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
         ks = [r["num_tokens"] for r in sw]
         axes[0].plot(ks, [r["mse"] for r in sw], marker="o")
-        axes[0].set(xscale="log", yscale="log", xlabel="K", ylabel="MSE (normalized)",
-                    title="CATok: error vs K")
+        axes[0].set(xscale="log", xlabel="K", ylabel="MSE (normalized)", title="CATok: error vs K")
         axes[1].plot(ks, [r["vrr_x_cr"] for r in sw], marker="o", label="VRR x CR")
         axes[1].plot(ks, [r["vrr"] for r in sw], marker="s", label="VRR(0.02)")
         axes[1].set(xscale="log", xlabel="K", title="CATok: VRR(0.02) and VRR x CR vs K")
         axes[1].legend(fontsize=7)
         for ax in axes:
+            ax.minorticks_off()
             ax.set_xticks(ks, [str(k) for k in ks])
         save(fig, "sweep.png", "Token-budget sweep (CATok)")
     return files
