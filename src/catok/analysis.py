@@ -342,7 +342,6 @@ def analyze(
 
     from tqdm.auto import tqdm
 
-    from . import plots
     from ._io import atomic_write_json
 
     out = Path(out_dir)
@@ -422,6 +421,20 @@ def analyze(
         result["compare"][name] = entry
         steps.update()
     steps.close()
+    atomic_write_json(out / "analysis.json", result)
+    return render(out)
+
+
+def render(out_dir) -> dict:
+    """(Re)compute the claims and redraw the figures and report.md from ``analysis.json``."""
+    import json
+    from pathlib import Path
+
+    from . import plots
+    from ._io import atomic_write_json
+
+    out = Path(out_dir)
+    result = json.loads((out / "analysis.json").read_text())
     result["claims"] = claims(result)
     atomic_write_json(out / "analysis.json", result)
     figures = plots.analysis_figures(result, out)
@@ -466,7 +479,7 @@ def claims(result: dict) -> list[dict]:
             other = result["compare"][name]["entropy"]["forward_slope"]
             out.append(
                 {
-                    "claim": f"{name.upper()}'s entropy curve is flatter than CATok's (Fig. 5a)",
+                    "claim": f"CATok's entropy falls more steeply than {name.upper()}'s (Fig. 5a)",
                     "measured": f"{name} slope {other['slope']:.3f} vs CATok {fwd['slope']:.3f}",
                     "supported": bool(fwd["slope"] < other["slope"]),
                 }
