@@ -55,9 +55,10 @@ def write_results(path_json: Path, result: dict) -> None:
             "",
             "Throughput (chunks/s): "
             + ", ".join(
-                f"{k} {v:,.0f}"
-                for k, v in {**result["encode_chunks_per_s"], **result["decode_chunks_per_s"]}.items()
-            ),
+                [f"encode {k} {v:,.0f}" for k, v in result["encode_chunks_per_s"].items()]
+                + [f"decode {k} {v:,.0f}" for k, v in result["decode_chunks_per_s"].items()]
+            )
+            + f" ({result['threads']} thread(s), on a machine shared with other benchmarks)",
         ]
     m = result["machine"]
     lines += [
