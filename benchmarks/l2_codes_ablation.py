@@ -22,7 +22,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     t = np.linspace(0, 1, 20)[:, None]
     chunks = np.stack([np.sin(2 * np.pi * (f * t + p)) * 0.8 for f, p in rng.uniform(0.3, 1.5, (6, 2))])
-    x = torch.tensor(np.repeat(chunks[..., :1], 4, axis=-1) * np.array([1.0, -0.5, 0.3, 0.9]), dtype=torch.float32)
+    x = torch.tensor(
+        np.repeat(chunks[..., :1], 4, axis=-1) * np.array([1.0, -0.5, 0.3, 0.9]), dtype=torch.float32
+    )
     for l2 in (True, False):
         cfg = ablation_config(get_preset("tiny").model, "d")
         cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, l2_normalize=l2))
