@@ -46,3 +46,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def require_files(path: Path, names: tuple[str, ...] | list[str]) -> None:
+    """Raise FileNotFoundError naming the folder and the files of ``names`` it lacks."""
+    missing = [n for n in names if not (Path(path) / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"tokenizer folder {str(path)!r} is missing {missing}")

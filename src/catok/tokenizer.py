@@ -14,7 +14,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ._io import atomic_write_dir
+from ._io import atomic_write_dir, require_files
 from .config import CATokConfig
 from .model import CATokModel
 from .normalize import QuantileNormalizer
@@ -136,9 +136,7 @@ class CATokTokenizer:
         path = Path(path)
         if not path.is_dir():
             raise FileNotFoundError(f"tokenizer folder {str(path)!r} does not exist (or is not a folder)")
-        missing = [n for n in (CONFIG_NAME, WEIGHTS_NAME, NORMALIZER_NAME) if not (path / n).is_file()]
-        if missing:
-            raise FileNotFoundError(f"tokenizer folder {str(path)!r} is missing {missing}")
+        require_files(path, (CONFIG_NAME, WEIGHTS_NAME, NORMALIZER_NAME))
         try:
             config = CATokConfig.from_dict(json.loads((path / CONFIG_NAME).read_text()))
         except (json.JSONDecodeError, TypeError) as e:

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.fft import dct, idct
 
-from .._io import atomic_write_dir
+from .._io import atomic_write_dir, require_files
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
 from .protocol import (
@@ -236,9 +236,7 @@ class FASTTokenizer(ActionTokenizer):
         path = Path(path)
         cfg = read_config(path)
         expect_type(cfg, cls.name, path)
-        for name in (BPE_NAME, NORMALIZER_NAME):
-            if not (path / name).is_file():
-                raise FileNotFoundError(f"tokenizer folder {str(path)!r} is missing {name}")
+        require_files(path, (BPE_NAME, NORMALIZER_NAME))
         tok = cls(cfg["horizon"], cfg["action_dim"], cfg["scale"], cfg["vocab_size"], cfg["min_frequency"])
         tok.normalizer = QuantileNormalizer.load(path / NORMALIZER_NAME)
         tok.min_token, tok.max_token = int(cfg["min_token"]), int(cfg["max_token"])

@@ -35,7 +35,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .._io import atomic_write_dir
+from .._io import atomic_write_dir, require_files
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
 from .protocol import (
@@ -352,9 +352,7 @@ class OATTokenizer(ActionTokenizer):
         path = Path(path)
         cfg = read_config(path)
         expect_type(cfg, cls.name, path)
-        for name in (WEIGHTS_NAME, NORMALIZER_NAME):
-            if not (path / name).is_file():
-                raise FileNotFoundError(f"tokenizer folder {str(path)!r} is missing {name}")
+        require_files(path, (WEIGHTS_NAME, NORMALIZER_NAME))
         config = OATConfig.from_dict(cfg["model"])
         tok = cls(config.horizon, config.action_dim, config)
         tok.normalizer = QuantileNormalizer.load(path / NORMALIZER_NAME)
