@@ -140,13 +140,17 @@ def cmd_data_metaworld(args: argparse.Namespace) -> int:
         noise_std=args.noise_std,
         workers=args.workers,
         progress=not args.no_progress,
+        image_size=args.image_size,
+        camera=args.camera,
     )
     save_npz(args.out, arrays)
     print(f"{'task':28s} {'success':>8s} {'kept':>5s} {'mean len':>9s}")
     for task, s in summary.items():
-        if isinstance(s, dict):
+        if isinstance(s, dict) and "success_rate" in s:
             print(f"{task:28s} {s['success_rate']:8.2f} {s['successes']:5d} {s['mean_length']:9.1f}")
-    print(f"{summary['total_episodes']} episodes, {summary['total_steps']} steps -> {args.out}")
+    imgs = summary.get("images")
+    extra = f", {imgs['size']}x{imgs['size']} images ({imgs['camera']})" if imgs else ""
+    print(f"{summary['total_episodes']} episodes, {summary['total_steps']} steps{extra} -> {args.out}")
     return 0
 
 
@@ -230,6 +234,13 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--noise-std", type=float, default=0.0, help="Gaussian action noise for diversity")
     m.add_argument("--workers", type=int, default=1)
+    m.add_argument(
+        "--image-size",
+        type=int,
+        default=0,
+        help="also record an SxS RGB camera image per step (0: none; ~80 ms per frame, headless EGL)",
+    )
+    m.add_argument("--camera", default="corner", help="Meta-World camera of the images")
     m.add_argument("--out", required=True)
     m.add_argument("--no-progress", action="store_true")
     m.set_defaults(fn=cmd_data_metaworld)

@@ -273,6 +273,8 @@ class EpisodeData:
             array-likes of this module, h5py/zarr dataset).
         episode_ends: (E,) int64 exclusive end index of each episode, strictly increasing, last == N.
         observations: optional (N, S) state observations aligned with ``actions``.
+        images: optional (N, h, w, 3) uint8 camera images aligned with ``actions`` (the image seen
+            when each action was taken), for vision-language policies.
         task_names: optional (E,) task name per episode.
         instructions: optional (E,) language instruction per episode.
         source: where the data came from (for messages and logs).
@@ -286,6 +288,7 @@ class EpisodeData:
     actions: Any
     episode_ends: np.ndarray
     observations: Any | None = None
+    images: Any | None = None
     task_names: np.ndarray | None = None
     instructions: np.ndarray | None = None
     source: str = "<memory>"
@@ -326,6 +329,15 @@ class EpisodeData:
                     f"{self.source}: observations have shape {obs_shape} but actions have {shape[0]} rows "
                     f"(expected ({shape[0]}, S))"
                 )
+        if self.images is not None:
+            img_shape = tuple(self.images.shape)
+            if len(img_shape) != 4 or img_shape[0] != shape[0] or img_shape[3] != 3:
+                raise ValueError(
+                    f"{self.source}: images have shape {img_shape}, expected ({shape[0]}, h, w, 3) "
+                    f"(one RGB image per action row)"
+                )
+            if np.dtype(self.images.dtype) != np.uint8:
+                raise ValueError(f"{self.source}: images must be uint8 RGB, got dtype {self.images.dtype}")
         for name in ("task_names", "instructions"):
             value = getattr(self, name)
             if value is not None and len(value) != len(self.episode_ends):

@@ -796,5 +796,6 @@ def select_dims(data: EpisodeData, dims: list[int] | tuple[int, ...]) -> Episode
     else:
         actions = ColumnSelect(a, dims, name=f"{data.source}@{','.join(map(str, dims))}")
     return EpisodeData(actions=actions, episode_ends=data.episode_ends, observations=data.observations,
-                       task_names=data.task_names, instructions=data.instructions, source=data.source,
+                       images=data.images, task_names=data.task_names, instructions=data.instructions,
+                       source=data.source,
                        extra={**data.extra, "dims": dims})

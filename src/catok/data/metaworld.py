@@ -9,7 +9,15 @@ benchmark tasks and stores the successful episodes in catok's own ``.npz`` forma
   ``meta/episode_ends`` array of zarr replay buffers), strictly increasing, last entry ``== N``;
 * ``task_names``: unicode ``(E,)``, the task of each episode (e.g. ``"reach-v3"``);
 * ``instructions``: unicode ``(E,)``, the English instruction (:data:`TASK_DESCRIPTIONS`) of each episode;
-* ``format_version``: int64 scalar array, ``1``.
+* ``format_version``: int64 scalar array, ``1``;
+* ``images`` (only with ``image_size > 0``): uint8 ``(N, s, s, 3)``, the RGB camera image on which
+  each action was taken (camera :data:`DEFAULT_CAMERA` unless chosen), for vision-language policies.
+
+Rendering is headless: unless ``MUJOCO_GL`` is already set, MuJoCo's EGL backend is used on Mesa's
+surfaceless platform (``MUJOCO_GL=egl``, ``EGL_PLATFORM=surfaceless``: software rendering, no
+display, no OSMesa needed; about 80 ms per frame on one CPU core whatever the size, so image
+datasets are slow to collect). Frames are flipped vertically (MuJoCo's offscreen buffer is
+bottom-up), so the corner cameras are upright.
 
 Episodes never terminate on success in Meta-World (``terminated`` stays ``False``, episodes are
 truncated at ``env.max_path_length == 500``), so an episode is stopped at the first step whose
@@ -177,6 +185,59 @@ _SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "mt50": MT50_TASKS}
 _VERSION_SUFFIX = "-v3"
 
 
+DEFAULT_CAMERA = "corner"
+"""Meta-World camera of recorded images (``corner``, ``corner2``, ``corner3``, ``topview``,
+``behindGripper``, ``gripperPOV``)."""
+CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
+
+
+def offscreen_rendering() -> None:
+    """Select headless rendering (EGL on Mesa's surfaceless platform) unless ``MUJOCO_GL`` is set."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] == "egl":
+        os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+
+
+def make_env(mt1: Any, task: str, image_size: int = 0, camera: str = DEFAULT_CAMERA) -> Any:
+    """A Meta-World env of ``task`` from a benchmark ``mt1``; rendering ``image_size``² RGB if > 0."""
+    if not image_size:
+        return mt1.train_classes[task]()
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown Meta-World camera {camera!r}; expected one of {list(CAMERAS)}")
+    if not isinstance(image_size, int) or image_size < 8:
+        raise ValueError(f"image_size must be an int >= 8 (pixels), got {image_size!r}")
+    offscreen_rendering()
+    return mt1.train_classes[task](
+        render_mode="rgb_array", width=image_size, height=image_size, camera_name=camera
+    )
+
+
+def render_frame(env: Any) -> np.ndarray:
+    """The env's current camera image, (s, s, 3) uint8, upright."""
+    try:
+        img = env.render()
+    except Exception as e:  # MuJoCo raises its own error types when no GL context can be made
+        raise RuntimeError(
+            f"Meta-World rendering failed ({type(e).__name__}: {e}). Headless rendering needs Mesa's "
+            f"EGL (Debian: libegl1 libegl-mesa0) with MUJOCO_GL=egl EGL_PLATFORM=surfaceless, or "
+            f"MUJOCO_GL=osmesa with libosmesa6; MUJOCO_GL is {os.environ.get('MUJOCO_GL')!r}"
+        ) from e
+    if img is None:
+        raise RuntimeError("the env does not render RGB images (build it with make_env(image_size=...))")
+    return np.ascontiguousarray(np.asarray(img, dtype=np.uint8)[::-1])
+
+
+def close_env(env: Any) -> None:
+    """Close an env and its offscreen renderer (avoids EGL errors at interpreter exit)."""
+    renderer = getattr(env, "mujoco_renderer", None)
+    try:
+        if renderer is not None:
+            renderer.close()
+    except Exception:  # pragma: no cover - a renderer that never made a context
+        pass
+    env.close()
+
+
 def _import_metaworld() -> ModuleType:
     """Import ``metaworld`` lazily.
 
@@ -248,6 +309,8 @@ def _generate_task(
     noise_std: float,
     max_attempts_factor: int,
     show_progress: bool = False,
+    image_size: int = 0,
+    camera: str = DEFAULT_CAMERA,
 ) -> dict[str, Any]:
     """Collect successful expert episodes for a single task.
 
@@ -260,9 +323,11 @@ def _generate_task(
         noise_std: Std of the Gaussian noise added to the executed actions.
         max_attempts_factor: At most ``max_attempts_factor * episodes_per_task`` attempts.
         show_progress: Show a tqdm bar over kept episodes.
+        image_size, camera: record an ``image_size``² RGB image per step when > 0.
 
     Returns:
-        A dict with ``observations`` / ``actions`` (lists of per-episode float32 arrays),
+        A dict with ``observations`` / ``actions`` (lists of per-episode float32 arrays), ``images``
+        (per-episode uint8 arrays, empty without ``image_size``),
         ``attempts`` and ``successes``.
     """
     metaworld = _import_metaworld()
@@ -274,7 +339,7 @@ def _generate_task(
     rng = np.random.default_rng(rng_ss)
 
     mt1 = metaworld.MT1(task, seed=benchmark_seed)
-    env = mt1.train_classes[task]()
+    env = make_env(mt1, task, image_size, camera)
     variants = list(mt1.train_tasks)
     order = rng.permutation(len(variants))
     policy = ENV_POLICY_MAP[task]()
@@ -283,6 +348,7 @@ def _generate_task(
     max_attempts = max_attempts_factor * episodes_per_task
     ep_obs: list[np.ndarray] = []
     ep_act: list[np.ndarray] = []
+    ep_img: list[np.ndarray] = []
     attempts = 0
     bar = None
     if show_progress:
@@ -299,6 +365,7 @@ def _generate_task(
                 obs, _ = env.reset()
                 observations = np.empty((max_len, OBS_DIM), dtype=np.float32)
                 actions = np.empty((max_len, ACTION_DIM), dtype=np.float32)
+                images = np.empty((max_len, image_size, image_size, 3), np.uint8) if image_size else None
                 success = False
                 length = 0
                 for t in range(max_len):
@@ -307,6 +374,8 @@ def _generate_task(
                         action = np.clip(action + rng.normal(0.0, noise_std, size=ACTION_DIM), -1.0, 1.0)
                     observations[t] = obs
                     actions[t] = action
+                    if images is not None:
+                        images[t] = render_frame(env)
                     length = t + 1
                     obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
                     if float(info.get("success", 0.0)) > 0.0:
@@ -317,6 +386,8 @@ def _generate_task(
                 if success:
                     ep_obs.append(observations[:length].copy())
                     ep_act.append(actions[:length].copy())
+                    if images is not None:
+                        ep_img.append(images[:length].copy())
                     if bar is not None:
                         bar.update(1)
                 if bar is not None:
@@ -324,8 +395,14 @@ def _generate_task(
     finally:
         if bar is not None:
             bar.close()
-        env.close()
-    return {"observations": ep_obs, "actions": ep_act, "attempts": attempts, "successes": len(ep_act)}
+        close_env(env)
+    return {
+        "observations": ep_obs,
+        "actions": ep_act,
+        "images": ep_img,
+        "attempts": attempts,
+        "successes": len(ep_act),
+    }
 
 
 def generate_metaworld(
@@ -336,6 +413,8 @@ def generate_metaworld(
     workers: int = 1,
     max_attempts_factor: int = 3,
     progress: bool = True,
+    image_size: int = 0,
+    camera: str = DEFAULT_CAMERA,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Generate successful scripted-expert demonstrations on Meta-World v3 tasks.
 
@@ -354,6 +433,9 @@ def generate_metaworld(
             :class:`concurrent.futures.ProcessPoolExecutor` (spawn context).
         max_attempts_factor: Attempt budget per task, as a multiple of ``episodes_per_task``.
         progress: Show a tqdm progress bar (over episodes, or over tasks when parallel).
+        image_size: also record an ``image_size`` x ``image_size`` RGB image of ``camera`` at every
+            step (``images`` array); 0 (default) records none.
+        camera: the Meta-World camera (:data:`CAMERAS`).
 
     Returns:
         ``(arrays, summary)``: ``arrays`` in catok's ``.npz`` format version 1 (see the module
@@ -375,6 +457,10 @@ def generate_metaworld(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if max_attempts_factor < 1:
         raise ValueError(f"max_attempts_factor must be >= 1, got {max_attempts_factor}")
+    if image_size and (not isinstance(image_size, int) or image_size < 8):
+        raise ValueError(f"image_size must be 0 (no images) or an int >= 8, got {image_size!r}")
+    if image_size and camera not in CAMERAS:
+        raise ValueError(f"unknown Meta-World camera {camera!r}; expected one of {list(CAMERAS)}")
     _import_metaworld()  # fail early, in the parent process, with a clear message
 
     n_workers = min(workers, len(task_list))
@@ -388,14 +474,15 @@ def generate_metaworld(
         n_workers,
     )
     args = (episodes_per_task, seed, float(noise_std), max_attempts_factor)
+    render = {"image_size": int(image_size), "camera": camera}
     results: list[dict[str, Any]] = []
     if n_workers <= 1:
         for task in task_list:
-            results.append(_generate_task(task, *args, show_progress=progress))
+            results.append(_generate_task(task, *args, show_progress=progress, **render))
     else:
         ctx = multiprocessing.get_context("spawn")  # MuJoCo / torch are not fork-safe
         with concurrent.futures.ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
-            futures = [pool.submit(_generate_task, task, *args) for task in task_list]
+            futures = [pool.submit(_generate_task, task, *args, **render) for task in task_list]
             bar = None
             if progress:
                 from tqdm.auto import tqdm
@@ -414,6 +501,7 @@ def generate_metaworld(
     summary: dict[str, Any] = {}
     all_obs: list[np.ndarray] = []
     all_act: list[np.ndarray] = []
+    all_img: list[np.ndarray] = []
     names: list[str] = []
     for task, res in zip(task_list, results, strict=True):
         lengths = [len(a) for a in res["actions"]]
@@ -433,6 +521,7 @@ def generate_metaworld(
             )
         all_obs.extend(res["observations"])
         all_act.extend(res["actions"])
+        all_img.extend(res["images"])
         names.extend([task] * res["successes"])
 
     lengths = np.array([len(a) for a in all_act], dtype=np.int64)
@@ -444,6 +533,10 @@ def generate_metaworld(
         "instructions": np.array([TASK_DESCRIPTIONS[t] for t in names], dtype=np.str_),
         "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
     }
+    if image_size:
+        empty = np.zeros((0, image_size, image_size, 3), np.uint8)
+        arrays["images"] = np.concatenate(all_img) if all_img else empty
+        summary["images"] = {"size": int(image_size), "camera": camera}
     summary["total_episodes"] = int(len(lengths))
     summary["total_steps"] = int(lengths.sum())
     logger.info("kept %d episodes, %d steps", summary["total_episodes"], summary["total_steps"])

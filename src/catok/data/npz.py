@@ -1,7 +1,8 @@
 """catok's own ``.npz`` episode format (version 1).
 
 Keys: ``actions`` (N, D) float32, ``episode_ends`` (E,) int64 exclusive cumulative ends,
-optional ``observations`` (N, S), ``task_names`` (E,) str, ``instructions`` (E,) str,
+optional ``observations`` (N, S), ``images`` (N, h, w, 3) uint8,
+``task_names`` (E,) str, ``instructions`` (E,) str,
 ``format_version`` = 1. This is the format of the bundled dataset and of ``catok data metaworld``.
 
 An ``.npz`` is read whole into memory (it is usually compressed, so it cannot be memory-mapped);
@@ -46,7 +47,7 @@ def read_npz(path: str | Path, action_key: str = "actions", state_key: str | Non
         with np.load(path, allow_pickle=False) as f:
             keys = list(f.files)
             wanted = [k for k in (action_key, "episode_ends", state_key or "observations", "task_names",
-                                  "instructions") if k in keys]
+                                  "instructions", "images") if k in keys]
             arrays = {k: f[k] for k in wanted}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path}: not a readable .npz file (truncated or not what its extension "
@@ -68,6 +69,7 @@ def read_npz(path: str | Path, action_key: str = "actions", state_key: str | Non
         actions=np.asarray(actions, dtype=np.float32),
         episode_ends=arrays["episode_ends"],
         observations=obs,
+        images=arrays.get("images"),
         task_names=arrays.get("task_names"),
         instructions=arrays.get("instructions"),
         source=str(path),
@@ -82,6 +84,8 @@ def write_npz(path: str | Path, data: EpisodeData) -> None:
               "format_version": np.int64(1)}
     if data.observations is not None:
         arrays["observations"] = np.asarray(data.observations, dtype=np.float32)
+    if data.images is not None:
+        arrays["images"] = np.asarray(data.images, dtype=np.uint8)
     for key in ("task_names", "instructions"):
         if getattr(data, key) is not None:
             arrays[key] = np.asarray(getattr(data, key), dtype=str)

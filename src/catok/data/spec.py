@@ -197,6 +197,11 @@ def concat_sources(datas: list[EpisodeData], weights: list[float], names: list[s
             obs = ConcatRows([d.observations for d in datas], name=f"{spec} (observations)")
     elif any(d.observations is not None for d in datas):
         logger.info("%s: observations dropped (not every source has them with the same dim)", spec)
+    images = None
+    if all(d.images is not None for d in datas) and len({tuple(d.images.shape[1:]) for d in datas}) == 1:
+        images = np.concatenate([np.asarray(d.images) for d in datas])
+    elif any(d.images is not None for d in datas):
+        logger.info("%s: images dropped (not every source has them at the same size)", spec)
     texts = {}
     for key in ("task_names", "instructions"):
         if any(getattr(d, key) is not None for d in datas):
@@ -207,8 +212,8 @@ def concat_sources(datas: list[EpisodeData], weights: list[float], names: list[s
     offsets = np.cumsum([0] + [d.num_steps for d in datas[:-1]])
     ends = np.concatenate([d.episode_ends + off for d, off in zip(datas, offsets, strict=True)])
     episode_source = np.concatenate([np.full(d.num_episodes, i, np.int64) for i, d in enumerate(datas)])
-    return EpisodeData(actions=actions, episode_ends=ends, observations=obs, task_names=texts["task_names"],
-                       instructions=texts["instructions"], source=spec,
+    return EpisodeData(actions=actions, episode_ends=ends, observations=obs, images=images,
+                       task_names=texts["task_names"], instructions=texts["instructions"], source=spec,
                        extra={"format": "mixture", "sources": datas},
                        episode_source=episode_source, source_weights=np.asarray(weights, np.float64),
                        source_names=list(names))

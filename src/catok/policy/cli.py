@@ -30,6 +30,7 @@ def cmd_policy_train(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..data import load_data
+    from .compare import vision_options
     from .model import VLAPolicy
     from .train import CHECKPOINT_DIR, PolicyTrainConfig, build_training_set, train_policy
 
@@ -57,6 +58,7 @@ def cmd_policy_train(args: argparse.Namespace) -> int:
             state_dim=obs.shape[1],
             n_execute=args.n_execute,
             seed=args.seed,
+            **vision_options(args.vision, data),
         )
     print(policy)
     train_set = build_training_set(policy, data)
@@ -127,6 +129,7 @@ def cmd_policy_compare(args: argparse.Namespace) -> int:
         args.data,
         args.out,
         backbone=args.backbone,
+        vision=args.vision,
         train_config=cfg,
         eval_fractions=fractions,
         episodes=args.episodes,
@@ -153,7 +156,13 @@ def add_policy_parser(sub) -> argparse.ArgumentParser:
         q.add_argument(
             "--backbone",
             default="llama-tiny",
-            help="llama-tiny, qwen2-tiny, llama-test, a config JSON or a local model folder",
+            help="llama-tiny, qwen2-tiny, llama-test, a config JSON or a local model folder "
+            "(a causal LM, or a PaliGemma folder: its vision tower is used)",
+        )
+        q.add_argument(
+            "--vision",
+            help="image input through a vision tower: siglip-tiny, siglip-test or a vision config "
+            "JSON (the data must carry images: catok data metaworld --image-size S)",
         )
         q.add_argument("--steps", type=int, default=2000)
         q.add_argument("--batch-size", type=int, default=64)

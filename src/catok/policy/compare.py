@@ -22,7 +22,7 @@ from ..baselines import load_tokenizer, make_tokenizer
 from ..data import load_data
 from ..data.metaworld import resolve_tasks
 from .model import VLAPolicy
-from .rollout import evaluate_policy
+from .rollout import Sample, evaluate_policy, generate_one
 from .train import PolicyTrainConfig, build_training_set, train_policy, training_chunks
 
 logger = logging.getLogger(__name__)
@@ -47,12 +47,25 @@ def get_tokenizer(
     return tok, info
 
 
+def vision_options(vision: str | dict | None, data) -> dict:
+    """``VLAPolicy.build`` keywords of a vision tower trained on ``data``'s images."""
+    if vision is None:
+        return {}
+    if data.images is None:
+        raise ValueError(
+            f"a vision tower ({vision!r}) needs images in the data; {data.source} has none "
+            f"(record them with `catok data metaworld --image-size S`)"
+        )
+    return {"vision": vision, "image_size": int(data.images.shape[1])}
+
+
 def run_compare(
     tokenizers: Mapping[str, str],
     data: str,
     out_dir: str | Path,
     *,
     backbone: str | dict = "llama-tiny",
+    vision: str | dict | None = None,
     train_config: PolicyTrainConfig | None = None,
     eval_fractions: Sequence[float] = (0.25, 0.5, 1.0),
     episodes: int = 3,
@@ -70,6 +83,7 @@ def run_compare(
 
     Args:
         tokenizers: label -> registry name or tokenizer folder, e.g. ``{"catok": "runs/tok", "bin": "bin"}``.
+        vision: a vision tower (``policy.vision``) for every policy; the data must carry images.
         eval_fractions: fractions of the training steps at which the policy is evaluated (closed
             loop, ``episodes`` per task); the last point uses ``final_episodes`` and is the table.
     """
@@ -86,6 +100,7 @@ def run_compare(
             "data": data,
             "tasks": task_names,
             "backbone": backbone,
+            "vision": vision,
             "horizon": horizon,
             "n_execute": n_execute,
             "train": {k: getattr(cfg, k) for k in ("steps", "batch_size", "lr", "seed")},
@@ -103,7 +118,13 @@ def run_compare(
             spec, horizon, ds.action_dim, chunks, out / "tokenizers" / label, tokenizer_budget_s, seed
         )
         policy = VLAPolicy.build(
-            backbone, tok, state_mean=obs.mean(0), state_std=obs.std(0), n_execute=n_execute, seed=seed
+            backbone,
+            tok,
+            state_mean=obs.mean(0),
+            state_std=obs.std(0),
+            n_execute=n_execute,
+            seed=seed,
+            **vision_options(vision, ds),
         )
         train_set = build_training_set(policy, ds)
         curve: list[dict] = []
@@ -168,31 +189,35 @@ def run_compare(
     return results
 
 
-def latency_samples(data, n: int) -> list[tuple[str, np.ndarray]]:
-    """``n`` (instruction, state) pairs spread evenly over the dataset's chunk start states."""
+def latency_samples(data, n: int) -> list[Sample]:
+    """``n`` (instruction, state[, image]) samples spread evenly over the dataset's steps."""
     from .train import episode_instructions
 
     instr = episode_instructions(data)
     rows = np.linspace(0, data.num_steps - 1, n).astype(np.int64)
     episode = np.searchsorted(data.episode_ends, rows, side="right")
     return [
-        (str(instr[e]), np.asarray(data.observations[r], np.float32))
+        Sample(
+            str(instr[e]),
+            np.asarray(data.observations[r], np.float32),
+            None if data.images is None else np.asarray(data.images[r]),
+        )
         for r, e in zip(rows, episode, strict=True)
     ]
 
 
 def interleaved_latency(
-    policies: Mapping[str, VLAPolicy], samples: Sequence[tuple[str, np.ndarray]], num_steps: int = 1
+    policies: Mapping[str, VLAPolicy], samples: Sequence[Sample], num_steps: int = 1
 ) -> dict[str, dict]:
     """Per-chunk latency at batch 1 of several policies on the same states, measured round-robin
     (sample by sample, every policy in turn), so load changes on a shared machine hit all alike."""
     times = {k: {"generate": [], "decode": [], "total": [], "tokens": []} for k in policies}
     for pol in policies.values():  # warm-up
-        pol.generate_actions([samples[0][0]], samples[0][1][None], num_steps=num_steps)
-    for instruction, state in samples:
+        generate_one(pol, samples[0], num_steps)
+    for sample in samples:
         for k, pol in policies.items():
             t = time.perf_counter()
-            o = pol.generate_actions([instruction], state[None], num_steps=num_steps)
+            o = generate_one(pol, sample, num_steps)
             times[k]["total"].append((time.perf_counter() - t) * 1e3)
             times[k]["generate"].append(o.generate_s * 1e3)
             times[k]["decode"].append(o.decode_s * 1e3)

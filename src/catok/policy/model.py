@@ -3,6 +3,7 @@
 Sequence layout (one row per sample; axes: B batch, P prefix length, T suffix length, W width,
 K action tokens, H horizon, D action dims, S state dims):
 
+    [image embeddings x N, if configured]
     [PAD.. "Task: <instruction>, State:"] [state embedding x num_state_tokens] [";\\nAction:"]
     [a_1 .. a_K]                       (fixed-length tokenizers: exactly K action ids)
     [a_1 .. a_n EOS PAD ..]            (variable-length tokenizers, FAST: EOS-terminated)
@@ -33,9 +34,14 @@ vocabulary, horizon, action dim or token count does not match the config.
 
 Pretrained backbones: pass a local model folder as ``backbone`` (``AutoModelForCausalLM``; on a GPU
 e.g. a Qwen2.5 or Gemma checkpoint already on disk): its own text tokenizer is used and the action
-ids are appended after its vocabulary (``resize_token_embeddings``). Vision-language backbones
-(PaliGemma, Qwen-VL) take image embeddings as further prefix embeddings; this CPU code path is
-state-only.
+ids are appended after its vocabulary (``resize_token_embeddings``).
+
+Images (``policy.vision``): with ``vision=`` a vision tower (a transformers SigLIP vision model) and
+a linear projector put one embedding per image patch at the head of the prefix, as PaliGemma does;
+a local PaliGemma folder as ``backbone`` is split into its own tower, projector and language model
+(``policy.vision.split_vision_language_model``), so the same code fine-tunes a pretrained PaliGemma.
+The images are the ones the data carry (``EpisodeData.images``), rendered the same way in closed
+loop (``PolicyConfig.vision["render_size"]`` / ``["camera"]``).
 """
 
 from __future__ import annotations
@@ -117,6 +123,7 @@ class PolicyConfig:
         max_text_tokens: the text prefix is left-padded (or truncated) to this many ids.
         state_dim, num_state_tokens: S and the number of state embeddings.
         n_execute: actions executed per generated chunk (receding horizon), 1 <= n_execute <= H.
+        vision: the vision spec (``policy.vision``) of the image prefix, or None (state only).
     """
 
     backbone: dict
@@ -131,6 +138,7 @@ class PolicyConfig:
     state_dim: int = 39
     num_state_tokens: int = 1
     n_execute: int = 10
+    vision: dict | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -151,6 +159,10 @@ class PolicyConfig:
             raise ValueError(f"n_execute={self.n_execute} exceeds the horizon H={self.horizon}")
         if "model_type" not in self.backbone:
             raise ValueError("PolicyConfig.backbone must be a transformers config dict with a 'model_type'")
+        if self.vision is not None:
+            missing = {"tower", "image_size", "mean", "std", "render_size", "camera"} - set(self.vision)
+            if missing:
+                raise ValueError(f"PolicyConfig.vision lacks {sorted(missing)}")
 
     @property
     def action_offset(self) -> int:
@@ -223,14 +235,18 @@ def _backbone_config(spec: dict[str, Any]):
 
 
 class VLAModel(nn.Module):
-    """Backbone + state projection; the embedding lookup happens in ``forward`` (inside DDP).
+    """Backbone + state projection (+ vision encoder); the embedding lookup happens in ``forward``
+    (inside DDP).
 
     Args:
         config: the policy config.
         backbone: an existing causal LM (built from ``config.backbone`` with random weights if None).
+        vision: an existing ``VisionEncoder`` (built from ``config.vision`` if None and configured).
     """
 
-    def __init__(self, config: PolicyConfig, backbone: nn.Module | None = None) -> None:
+    def __init__(
+        self, config: PolicyConfig, backbone: nn.Module | None = None, vision: nn.Module | None = None
+    ) -> None:
         super().__init__()
         from transformers import AutoModelForCausalLM
 
@@ -249,20 +265,45 @@ class VLAModel(nn.Module):
         self.state_proj = nn.Linear(config.state_dim, width * config.num_state_tokens)
         self.register_buffer("state_mean", torch.zeros(config.state_dim))
         self.register_buffer("state_std", torch.ones(config.state_dim))
+        self.vision = None
+        if config.vision is not None:
+            from .vision import VisionEncoder
+
+            self.vision = vision if vision is not None else VisionEncoder(config.vision, width)
 
     def embed_prefix(
-        self, text_ids: torch.Tensor, state: torch.Tensor, suffix_ids: torch.Tensor
+        self,
+        text_ids: torch.Tensor,
+        state: torch.Tensor,
+        suffix_ids: torch.Tensor,
+        images: torch.Tensor | np.ndarray | None = None,
     ) -> torch.Tensor:
-        """text (B, Lt), state (B, S), prompt suffix (Ls,) -> prefix embeddings (B, P, W)."""
+        """[images (B, h, w, 3) uint8], text (B, Lt), state (B, S), prompt suffix (Ls,) -> (B, P, W)."""
         emb = self.backbone.get_input_embeddings()
         b = text_ids.shape[0]
         s = ((state.float() - self.state_mean) / self.state_std).clamp(-STATE_CLIP, STATE_CLIP)
         s = self.state_proj(s).view(b, self.config.num_state_tokens, -1)  # (B, NS, W)
         mid = emb(suffix_ids.to(text_ids.device))[None].expand(b, -1, -1)  # (B, Ls, W)
-        return torch.cat([emb(text_ids), s.to(mid.dtype), mid], dim=1)  # (B, P, W)
+        parts = [emb(text_ids), s.to(mid.dtype), mid]
+        if self.vision is not None:
+            if images is None:
+                raise ValueError(
+                    "this policy has a vision tower: pass images, uint8 (B, h, w, 3), with the states"
+                )
+            if len(images) != b:
+                raise ValueError(f"{len(images)} images for {b} states")
+            parts.insert(0, self.vision(images).to(mid.dtype))  # (B, N, W)
+        elif images is not None:
+            raise ValueError("this policy is state-only (no vision tower) but images were passed")
+        return torch.cat(parts, dim=1)  # (B, P, W)
 
     def forward(
-        self, text_ids: torch.Tensor, state: torch.Tensor, suffix_ids: torch.Tensor, targets: torch.Tensor
+        self,
+        text_ids: torch.Tensor,
+        state: torch.Tensor,
+        suffix_ids: torch.Tensor,
+        targets: torch.Tensor,
+        images: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Teacher-forced cross-entropy on the action tokens (+EOS) only.
 
@@ -271,7 +312,7 @@ class VLAModel(nn.Module):
         Returns:
             the mean loss over the non-PAD target tokens.
         """
-        prefix = self.embed_prefix(text_ids, state, suffix_ids)  # (B, P, W)
+        prefix = self.embed_prefix(text_ids, state, suffix_ids, images)  # (B, P, W)
         inputs = torch.cat([prefix, self.backbone.get_input_embeddings()(targets[:, :-1])], dim=1)
         t = targets.shape[1]
         logits = self.backbone(inputs_embeds=inputs, use_cache=False, logits_to_keep=t).logits  # (B, T, V)
@@ -390,12 +431,21 @@ class VLAPolicy:
         num_state_tokens: int = 1,
         text_vocab_size: int = 512,
         seed: int = 0,
+        vision: str | dict | Path | None = None,
+        image_size: int | None = None,
+        camera: str = "corner",
     ) -> VLAPolicy:
         """A fresh policy (random backbone weights unless ``backbone`` is a local model folder).
 
         Args:
             backbone: a name in ``BACKBONES``, a transformers config dict (``model_type`` included),
-                a path to such a JSON file, or a local pretrained model folder.
+                a path to such a JSON file, or a local pretrained model folder (a causal LM, or a
+                PaliGemma vision-language model, whose vision tower is then used).
+            vision: a vision tower for image input (a name in ``policy.vision.VISION_TOWERS``, a
+                transformers vision config dict or JSON file); None: state only (unless ``backbone``
+                is a vision-language model).
+            image_size, camera: size and Meta-World camera of the images the data carry (rendered
+                the same way in closed loop); the tower resizes them to its own input size.
             action_tokenizer: a fitted tokenizer; it is frozen here.
             instructions: texts the BPE text tokenizer is trained on (the 50 Meta-World task
                 descriptions by default).
@@ -403,12 +453,34 @@ class VLAPolicy:
         """
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
+        from .vision import (
+            is_vision_language_config,
+            resolve_vision,
+            split_vision_language_model,
+            vision_spec_from_tower,
+        )
+
         if action_tokenizer.normalizer is None:
             raise ValueError(f"the {action_tokenizer.name} tokenizer is not fitted")
-        pretrained = None
+        pretrained, encoder, vision_spec = None, None, None
+        if vision is not None:
+            vision_spec = resolve_vision(vision, render_size=image_size, camera=camera)
         if isinstance(backbone, str | Path) and Path(backbone).is_dir():
             text_tok = AutoTokenizer.from_pretrained(str(backbone), local_files_only=True)
-            pretrained = AutoModelForCausalLM.from_pretrained(str(backbone), local_files_only=True)
+            folder_config = json.loads((Path(backbone) / "config.json").read_text())
+            if is_vision_language_config(folder_config):
+                from transformers import AutoModelForImageTextToText
+
+                from .vision import VisionEncoder
+
+                if vision is not None:
+                    raise ValueError(f"{backbone} is a vision-language model with its own vision tower")
+                vlm = AutoModelForImageTextToText.from_pretrained(str(backbone), local_files_only=True)
+                pretrained, tower, proj = split_vision_language_model(vlm)
+                vision_spec = vision_spec_from_tower(tower, image_size, camera)
+                encoder = VisionEncoder(vision_spec, proj.out_features, tower, proj)
+            else:
+                pretrained = AutoModelForCausalLM.from_pretrained(str(backbone), local_files_only=True)
             spec = pretrained.config.to_dict()
             # action ids go after every existing row (some checkpoints pad their embedding table)
             text_rows = max(len(text_tok), pretrained.get_input_embeddings().num_embeddings)
@@ -433,6 +505,7 @@ class VLAPolicy:
             state_dim=state_dim,
             num_state_tokens=num_state_tokens,
             n_execute=n_execute,
+            vision=vision_spec,
         )
         spec = {
             **spec,
@@ -446,7 +519,7 @@ class VLAPolicy:
             spec = pretrained.config.to_dict()
         config = config.replace(backbone=_clean_spec(spec))
         torch.manual_seed(seed)
-        model = VLAModel(config, pretrained)
+        model = VLAModel(config, pretrained, encoder)
         if state_mean is not None:
             model.state_mean.copy_(torch.as_tensor(np.asarray(state_mean, np.float32)))
         if state_std is not None:
@@ -540,6 +613,7 @@ class VLAPolicy:
         self,
         instructions: Sequence[str],
         states: np.ndarray | torch.Tensor,
+        images: np.ndarray | torch.Tensor | None = None,
         *,
         do_sample: bool = False,
         temperature: float = 1.0,
@@ -551,7 +625,7 @@ class VLAPolicy:
         dev = self.device
         states = torch.as_tensor(np.asarray(states, np.float32)).reshape(len(instructions), c.state_dim)
         embeds = model.embed_prefix(
-            self.encode_instructions(instructions).to(dev), states.to(dev), self.suffix_ids.to(dev)
+            self.encode_instructions(instructions).to(dev), states.to(dev), self.suffix_ids.to(dev), images
         )  # (B, P, W)
         gen = GenerationConfig(
             max_new_tokens=c.max_new_tokens,
@@ -578,6 +652,7 @@ class VLAPolicy:
         self,
         instructions: Sequence[str],
         states: np.ndarray | torch.Tensor,
+        images: np.ndarray | torch.Tensor | None = None,
         *,
         num_steps: int = 1,
         mode: str = "strict",
@@ -591,7 +666,7 @@ class VLAPolicy:
         caller must replace them (``policy.rollout`` does, and counts them).
         """
         t0 = time.perf_counter()
-        lm_ids = self.generate_ids(instructions, states, do_sample=do_sample)
+        lm_ids = self.generate_ids(instructions, states, images, do_sample=do_sample)
         t1 = time.perf_counter()
         tokens, ok = self.from_lm_ids(lm_ids)
         out = self.action_tokenizer.decode_with_validity(tokens, mode=mode, num_steps=num_steps)
@@ -666,8 +741,9 @@ class VLAPolicy:
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.model.parameters())
         c = self.config
+        vision = f", vision={c.vision['tower']['model_type']}" if c.vision else ""
         return (
-            f"VLAPolicy(backbone={c.backbone['model_type']}, params={n / 1e6:.2f}M, "
+            f"VLAPolicy(backbone={c.backbone['model_type']}{vision}, params={n / 1e6:.2f}M, "
             f"tokenizer={c.tokenizer_name}, "
             f"K={c.num_action_tokens}{'' if c.fixed_length else ' (max)'}, H={c.horizon}, "
             f"n_execute={c.n_execute}, lm_vocab={c.lm_vocab_size})"

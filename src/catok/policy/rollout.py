@@ -12,6 +12,10 @@ environment that needs a new chunk); receding horizon: the first ``n_execute`` o
 each chunk are executed, then the policy is queried again. The per-chunk latency is measured
 separately at batch 1 (``measure_latency``) on states met during the rollouts.
 
+Vision policies (``policy.config.vision``) get the camera image of each environment that needs a new
+chunk, rendered headless as the training data were (``catok.data.metaworld.render_frame``, same
+camera and size); rendering time is counted in the rollout's ``render_s``, not in the latency.
+
 Robustness (counted in the result, never a crash):
 * a generated sequence the tokenizer cannot decode (FAST: no EOS, or not H x D coefficients in
   strict mode) or whose actions are not finite is replaced by the **fallback chunk**: the unexecuted
@@ -28,6 +32,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -57,15 +62,16 @@ def eval_seed(task: str, seed: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def make_envs(task: str, episodes: int, seed: int = 0) -> list:
-    """``episodes`` Meta-World envs of ``task``, each set to its own held-out task variant."""
-    from ..data.metaworld import _import_metaworld
+def make_envs(task: str, episodes: int, seed: int = 0, image_size: int = 0, camera: str = "corner") -> list:
+    """``episodes`` Meta-World envs of ``task``, each set to its own held-out task variant
+    (rendering ``image_size``² images of ``camera`` when ``image_size > 0``)."""
+    from ..data.metaworld import _import_metaworld, make_env
 
     metaworld = _import_metaworld()
     mt1 = metaworld.MT1(task, seed=eval_seed(task, seed))
     envs = []
     for i in range(episodes):
-        env = mt1.train_classes[task]()
+        env = make_env(mt1, task, image_size, camera)
         env.set_task(mt1.train_tasks[i % len(mt1.train_tasks)])
         envs.append(env)
     return envs
@@ -140,11 +146,13 @@ def run_episodes(
     n_exec = int(n_execute or policy.config.n_execute)
     if not 1 <= n_exec <= policy.config.horizon:
         raise ValueError(f"n_execute must be in [1, {policy.config.horizon}], got {n_exec}")
-    from ..data.metaworld import TASK_DESCRIPTIONS
+    from ..data.metaworld import TASK_DESCRIPTIONS, close_env, render_frame
 
+    vision = policy.config.vision
+    render = {"image_size": vision["render_size"], "camera": vision["camera"]} if vision else {}
     envs, env_task = [], []
     for task in tasks:
-        for env in make_envs(task, episodes, seed):
+        for env in make_envs(task, episodes, seed, **render):
             envs.append(env)
             env_task.append(task)
     n = len(envs)
@@ -156,8 +164,8 @@ def run_episodes(
     queue: list[list[np.ndarray]] = [[] for _ in range(n)]
     previous: list[np.ndarray | None] = [None] * n
     steps, success, active = np.zeros(n, int), np.zeros(n, bool), np.ones(n, bool)
-    nonfinite_actions, gen_s, dec_s, calls, batched_chunks = 0, 0.0, 0.0, 0, 0
-    states_seen: list[tuple[str, np.ndarray]] = []
+    nonfinite_actions, gen_s, dec_s, render_s, calls, batched_chunks = 0, 0.0, 0.0, 0.0, 0, 0
+    states_seen: list[Sample] = []
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*Constant\\(s\\) may be too high.*")
@@ -165,9 +173,15 @@ def run_episodes(
             need = [i for i in range(n) if active[i] and not queue[i]]
             for lo in range(0, len(need), max_batch):
                 part = need[lo : lo + max_batch]
+                images = None
+                if vision:
+                    t_render = time.perf_counter()
+                    images = np.stack([render_frame(envs[i]) for i in part])
+                    render_s += time.perf_counter() - t_render
                 out = policy.generate_actions(
                     [instr[i] for i in part],
                     np.stack([obs[i] for i in part]),
+                    images,
                     num_steps=num_steps,
                     mode=decode_mode,
                 )
@@ -179,7 +193,8 @@ def run_episodes(
                 )
                 for j, i in enumerate(part):
                     if len(states_seen) < collect_states and steps[i] % (4 * n_exec) == 0:
-                        states_seen.append((instr[i], obs[i].copy()))
+                        image = None if images is None else images[j].copy()
+                        states_seen.append(Sample(instr[i], obs[i].copy(), image))
                     chunk = guard.check(
                         out.actions[j],
                         bool(out.valid[j]),
@@ -200,7 +215,7 @@ def run_episodes(
                 elif terminated or truncated or steps[i] >= limits[i]:
                     active[i] = False
     for e in envs:
-        e.close()
+        close_env(e)
     return {
         "env_task": env_task,
         "success": success,
@@ -214,22 +229,39 @@ def run_episodes(
             "chunks": batched_chunks,
             "generate_s": gen_s,
             "decode_s": dec_s,
+            "render_s": render_s,
         },
     }
 
 
+class Sample(NamedTuple):
+    """One observation to time a chunk on: instruction, (S,) state, (h, w, 3) uint8 image or None."""
+
+    instruction: str
+    state: np.ndarray
+    image: np.ndarray | None = None
+
+
+def generate_one(policy: VLAPolicy, sample: Sample, num_steps: int = 1):
+    """``policy.generate_actions`` at batch 1 on ``sample`` (its image only if the policy has vision)."""
+    image = sample.image[None] if policy.config.vision is not None else None
+    if policy.config.vision is not None and sample.image is None:
+        raise ValueError("a vision policy needs samples with images")
+    return policy.generate_actions([sample.instruction], sample.state[None], image, num_steps=num_steps)
+
+
 def measure_latency(
-    policy: VLAPolicy, samples: Sequence[tuple[str, np.ndarray]], *, num_steps: int = 1, warmup: int = 2
+    policy: VLAPolicy, samples: Sequence[Sample], *, num_steps: int = 1, warmup: int = 2
 ) -> dict:
     """Per-chunk latency at batch 1 (ms): token generation, decoding and total, median/mean/p90."""
     if not samples:
         raise ValueError("measure_latency needs at least one (instruction, state) sample")
-    for instruction, state in list(samples)[:warmup]:
-        policy.generate_actions([instruction], state[None], num_steps=num_steps)
+    for sample in list(samples)[:warmup]:
+        generate_one(policy, sample, num_steps)
     gen, dec, tot, ntok = [], [], [], []
-    for instruction, state in samples:
+    for sample in samples:
         t = time.perf_counter()
-        out = policy.generate_actions([instruction], state[None], num_steps=num_steps)
+        out = generate_one(policy, sample, num_steps)
         tot.append((time.perf_counter() - t) * 1e3)
         gen.append(out.generate_s * 1e3)
         dec.append(out.decode_s * 1e3)

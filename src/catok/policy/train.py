@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -72,12 +73,16 @@ class TrainingSet:
         states: (N, S) float32 observation at the chunk's first step.
         targets: (N, T) int64 LM ids of the suffix (action ids [+ EOS], PAD after).
         lengths: (N,) non-PAD targets per row.
+        images: vision policies only: the data's (steps, h, w, 3) uint8 images (not copied).
+        image_rows: (N,) row of ``images`` at each chunk's first step.
     """
 
     instructions: np.ndarray
     states: np.ndarray
     targets: torch.Tensor
     lengths: np.ndarray
+    images: Any | None = None
+    image_rows: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.states)
@@ -116,6 +121,18 @@ def build_training_set(
             f"{data.source} has {states.shape[1]}-D observations, the policy expects {c.state_dim}"
         )
     instructions = episode_instructions(data)[ep]
+    images = None
+    if c.vision is not None:
+        if data.images is None:
+            raise ValueError(
+                f"{data.source} has no images but the policy has a vision tower; record them with "
+                f"`catok data metaworld --image-size {c.vision['render_size']}`"
+            )
+        got = tuple(data.images.shape[1:3])
+        want = (c.vision["render_size"],) * 2
+        if got != want:
+            raise ValueError(f"{data.source} has {got} images, the policy expects {want} (its render_size)")
+        images = data.images
     targets = []
     with torch.no_grad():
         for lo in range(0, len(ds), batch):
@@ -123,7 +140,7 @@ def build_training_set(
             targets.append(policy.to_lm_ids(policy.action_tokenizer.encode(chunks)))
     tgt = torch.cat(targets)  # (N, T)
     lengths = (tgt != c.pad_id).sum(1).numpy()
-    return TrainingSet(instructions, states, tgt, lengths)
+    return TrainingSet(instructions, states, tgt, lengths, images, start if images is not None else None)
 
 
 def lr_factor(step: int, cfg: PolicyTrainConfig) -> float:
@@ -142,11 +159,15 @@ def _param_groups(policy: VLAPolicy, weight_decay: float) -> list[dict]:
 
 
 def sample_batch(policy: VLAPolicy, train_set: TrainingSet, rng: np.random.Generator, n: int):
-    """(text ids (n, Lt), states (n, S), targets (n, T_batch)) with trailing all-PAD columns trimmed."""
+    """(text ids (n, Lt), states (n, S), targets (n, T_batch), images (n, h, w, 3) uint8 or None),
+    with trailing all-PAD target columns trimmed."""
     idx = rng.integers(0, len(train_set), n)
     t = int(train_set.lengths[idx].max())
     text = policy.encode_instructions(train_set.instructions[idx].tolist())
-    return text, torch.from_numpy(train_set.states[idx]), train_set.targets[idx, :t]
+    images = None
+    if train_set.images is not None:
+        images = torch.from_numpy(np.asarray(train_set.images[train_set.image_rows[idx]]))
+    return text, torch.from_numpy(train_set.states[idx]), train_set.targets[idx, :t], images
 
 
 @dataclass
@@ -259,8 +280,10 @@ def train_policy(
     for step in bar:
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
         rng = np.random.default_rng([cfg.seed, step, rank])
-        text, states, targets = sample_batch(policy, train_set, rng, local)
-        loss = ddp_model(text.to(acc.device), states.to(acc.device), suffix, targets.to(acc.device))
+        text, states, targets, images = sample_batch(policy, train_set, rng, local)
+        if images is not None:
+            images = images.to(acc.device)
+        loss = ddp_model(text.to(acc.device), states.to(acc.device), suffix, targets.to(acc.device), images)
         optimizer.zero_grad(set_to_none=True)
         acc.backward(loss)
         grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
