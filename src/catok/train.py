@@ -53,6 +53,29 @@ def lr_lambda(step: int, cfg: TrainConfig) -> float:
     return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+def open_run(
+    acc, out: Path, *, resume: bool, start_step: int, steps: int, stop_after: int | None, desc: str,
+    progress: bool,
+) -> tuple[Path, int, tqdm]:
+    """The shared start of a training loop: ``out/log.jsonl`` (emptied unless resuming, main process
+    only), the last step of this call and a tqdm bar over the steps -> (log path, end step, bar)."""
+    log_path = out / LOG_NAME
+    if acc.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            log_path.write_text("")
+    end_step = steps if stop_after is None else min(steps, start_step + stop_after)
+    bar = tqdm(
+        range(start_step, end_step),
+        initial=start_step,
+        total=steps,
+        desc=desc,
+        disable=not (progress and acc.is_main_process),
+        dynamic_ncols=True,
+    )
+    return log_path, end_step, bar
+
+
 def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -233,21 +256,11 @@ def train(
     model.train()
 
     history: list[dict] = []
-    log_path = out / LOG_NAME
-    if acc.is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            log_path.write_text("")
-    local_batch = cfg.batch_size // world
-    end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
-    bar = tqdm(
-        range(start_step, end_step),
-        initial=start_step,
-        total=cfg.steps,
-        desc="train",
-        disable=not (progress and acc.is_main_process),
-        dynamic_ncols=True,
+    log_path, end_step, bar = open_run(
+        acc, out, resume=resume, start_step=start_step, steps=cfg.steps, stop_after=stop_after,
+        desc="train", progress=progress,
     )
+    local_batch = cfg.batch_size // world
     t_last, n_last = time.perf_counter(), 0
     t_start = time.perf_counter()
     step = start_step

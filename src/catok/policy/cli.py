@@ -13,6 +13,20 @@ def _threads(n: int | None) -> None:
     torch.set_num_threads(n or 1)
 
 
+def _train_config(args: argparse.Namespace, save_every: int):
+    from .train import PolicyTrainConfig
+
+    return PolicyTrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        warmup_steps=min(100, max(args.steps // 10, 1)),
+        save_every=min(save_every, args.steps),
+        log_every=min(50, args.steps),
+    )
+
+
 def _load_or_fit_tokenizer(spec: str, horizon: int, data, budget_s: float, seed: int):
     from ..baselines import load_tokenizer, make_tokenizer
     from .train import training_chunks
@@ -32,19 +46,11 @@ def cmd_policy_train(args: argparse.Namespace) -> int:
     from ..data import load_data
     from .compare import vision_options
     from .model import VLAPolicy
-    from .train import CHECKPOINT_DIR, PolicyTrainConfig, build_training_set, train_policy
+    from .train import CHECKPOINT_DIR, build_training_set, train_policy
 
     _threads(args.threads)
     data = load_data(args.data)
-    cfg = PolicyTrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        warmup_steps=min(100, max(args.steps // 10, 1)),
-        save_every=min(args.save_every, args.steps),
-        log_every=min(50, args.steps),
-    )
+    cfg = _train_config(args, args.save_every)
     if args.resume:
         policy = VLAPolicy.from_pretrained(Path(args.out) / CHECKPOINT_DIR)
     else:
@@ -107,22 +113,13 @@ def cmd_policy_eval(args: argparse.Namespace) -> int:
 
 def cmd_policy_compare(args: argparse.Namespace) -> int:
     from .compare import run_compare
-    from .train import PolicyTrainConfig
 
     _threads(args.threads)
     specs = {}
     for item in args.tokenizers.split(","):
         label, _, spec = item.partition("=")
         specs[label] = spec or label
-    cfg = PolicyTrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        warmup_steps=min(100, max(args.steps // 10, 1)),
-        save_every=args.steps,
-        log_every=min(50, args.steps),
-    )
+    cfg = _train_config(args, args.steps)
     fractions = [float(f) for f in args.eval_at.split(",")]
     res = run_compare(
         specs,

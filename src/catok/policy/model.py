@@ -485,7 +485,7 @@ class VLAPolicy:
             # action ids go after every existing row (some checkpoints pad their embedding table)
             text_rows = max(len(text_tok), pretrained.get_input_embeddings().num_embeddings)
         else:
-            spec = _resolve_backbone(backbone)
+            spec = resolve_spec(backbone, BACKBONES, "backbone", " or a local model folder")
             text_tok = train_text_tokenizer(list(instructions or default_instructions()), text_vocab_size)
             text_rows = len(text_tok)
         texts = list(instructions or default_instructions())
@@ -750,20 +750,21 @@ class VLAPolicy:
         )
 
 
-def _resolve_backbone(backbone: str | dict | Path) -> dict[str, Any]:
-    if isinstance(backbone, dict):
-        spec = copy.deepcopy(backbone)
-    elif str(backbone) in BACKBONES:
-        spec = copy.deepcopy(BACKBONES[str(backbone)])
-    elif Path(backbone).is_file():
-        spec = json.loads(Path(backbone).read_text())
+def resolve_spec(value: str | dict | Path, presets: dict[str, dict], kind: str, extra: str = "") -> dict:
+    """A transformers config dict from a dict, a name in ``presets`` or a JSON file of one."""
+    if isinstance(value, dict):
+        spec = copy.deepcopy(value)
+    elif str(value) in presets:
+        spec = copy.deepcopy(presets[str(value)])
+    elif Path(value).is_file():
+        spec = json.loads(Path(value).read_text())
     else:
         raise ValueError(
-            f"unknown backbone {backbone!r}: expected one of {list(BACKBONES)}, a config dict, "
-            f"a config JSON file or a local model folder"
+            f"unknown {kind} {value!r}: expected one of {list(presets)}, a config dict, a config JSON "
+            f"file{extra}"
         )
     if "model_type" not in spec:
-        raise ValueError(f"backbone config {spec} has no 'model_type'")
+        raise ValueError(f"{kind} config {spec} has no 'model_type'")
     return spec
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import shutil
 import time
@@ -24,16 +23,15 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from .._io import atomic_write_dir
 from ..data.episodes import ChunkDataset, EpisodeData
+from ..train import lr_lambda, open_run
 from .model import CONFIG_NAME, VLAPolicy
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_DIR = "checkpoint"
-LOG_NAME = "log.jsonl"
 
 
 @dataclass(frozen=True)
@@ -143,14 +141,6 @@ def build_training_set(
     return TrainingSet(instructions, states, tgt, lengths, images, start if images is not None else None)
 
 
-def lr_factor(step: int, cfg: PolicyTrainConfig) -> float:
-    """Linear warm-up to 1, then cosine decay to ``min_lr_ratio`` at ``cfg.steps``."""
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    progress = min((step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1), 1.0)
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
 def _param_groups(policy: VLAPolicy, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for p in policy.trainable_parameters():
@@ -243,7 +233,7 @@ def train_policy(
     ckpt = out / CHECKPOINT_DIR
     model = policy.model
     optimizer = torch.optim.AdamW(_param_groups(policy, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_lambda(s, cfg))
     start_step = 0
     if resume:
         if not (ckpt / "state.json").is_file():
@@ -259,21 +249,11 @@ def train_policy(
     ddp_model, optimizer = acc.prepare(model, optimizer)
     model.train()
     suffix = policy.suffix_ids.to(acc.device)
-    log_path = out / LOG_NAME
-    if acc.is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            log_path.write_text("")
-    local = cfg.batch_size // world
-    end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
-    bar = tqdm(
-        range(start_step, end_step),
-        initial=start_step,
-        total=cfg.steps,
-        desc="policy",
-        disable=not (progress and acc.is_main_process),
-        dynamic_ncols=True,
+    log_path, end_step, bar = open_run(
+        acc, out, resume=resume, start_step=start_step, steps=cfg.steps, stop_after=stop_after,
+        desc="policy", progress=progress,
     )
+    local = cfg.batch_size // world
     history: list[dict] = []
     t_last, n_last, losses = time.perf_counter(), 0, []
     done = start_step

@@ -22,7 +22,6 @@ policy was trained on, rendered the same way in closed loop).
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 from typing import Any
 
@@ -71,21 +70,13 @@ def resolve_vision(
     vision: str | dict | Path, *, render_size: int | None = None, camera: str = DEFAULT_CAMERA
 ) -> dict[str, Any]:
     """A vision spec from a :data:`VISION_TOWERS` name, a tower config dict or a JSON file of one."""
+    from .model import resolve_spec
+
     if isinstance(vision, dict) and "tower" in vision:
         return copy.deepcopy(vision)
-    if isinstance(vision, dict):
-        tower = copy.deepcopy(vision)
-    elif str(vision) in VISION_TOWERS:
-        tower = copy.deepcopy(VISION_TOWERS[str(vision)])
-    elif Path(vision).is_file():
-        tower = json.loads(Path(vision).read_text())
-    else:
-        raise ValueError(
-            f"unknown vision tower {vision!r}: expected one of {list(VISION_TOWERS)}, a transformers "
-            f"vision config dict or a JSON file of one"
-        )
-    if "model_type" not in tower or "image_size" not in tower:
-        raise ValueError(f"vision tower config {tower} needs a 'model_type' and an 'image_size'")
+    tower = resolve_spec(vision, VISION_TOWERS, "vision tower")
+    if "image_size" not in tower:
+        raise ValueError(f"vision tower config {tower} has no 'image_size'")
     size = int(tower["image_size"])
     return {
         "tower": tower,
