@@ -2,6 +2,14 @@
 
     PYTHONPATH=src python benchmarks/policy_compare.py [--steps 1000] [--out benchmarks/results/policy_mt10]
 
+With images (a SigLIP vision tower in every policy; the data must carry camera images):
+
+    catok data metaworld --tasks mt10 --episodes-per-task 20 --seed 0 --image-size 32 \
+        --out runs/vision/mt10-img32.npz
+    PYTHONPATH=src python benchmarks/policy_compare.py --data runs/vision/mt10-img32.npz \
+        --vision siglip-tiny \
+        --out benchmarks/results/policy_vision_mt10 --work runs/policy_vision_mt10
+
 Same backbone (a random tiny Llama: hidden 128, 4 layers, 4 heads, intermediate 256), same bundled
 MT10 data, same steps, batch and seed for every tokenizer (``catok.policy.compare.run_compare``).
 CATok: the folder of the lead's 2-hour core run if it is finished (``runs/core_curve/run``), else a
@@ -54,6 +62,9 @@ def catok_tokenizer(out: Path) -> tuple[str, str]:
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--data", default="metaworld-mt10", help="a path or a bundled name")
+    p.add_argument("--vision", help="a vision tower (siglip-tiny ...): image + state policies")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=3, help="episodes per task at the curve points")
     p.add_argument("--final-episodes", type=int, default=5)
@@ -98,6 +109,12 @@ def main() -> int:
         "minutes per tokenizer, vs the paper's pretrained multi-billion-parameter VLMs trained for 10^4-10^5 "
         "GPU steps; absolute success is not comparable to the paper's."
     ]
+    if args.vision:
+        notes.append(
+            f"Images: every policy has a random {args.vision} vision tower (SigLIP) + linear projector; "
+            f"its patch embeddings lead the prefix; images rendered headless (EGL) from the "
+            f"corner camera, as in the data ({args.data})"
+        )
     specs = {}
     for name in args.tokenizers.split(","):
         if name == "catok":
@@ -110,6 +127,7 @@ def main() -> int:
         notes.append(f"OAT: CPU-sized config fitted here for {args.tokenizer_budget_s:.0f} s")
     cfg = PolicyTrainConfig(
         steps=args.steps,
+        seed=args.seed,
         batch_size=args.batch_size,
         warmup_steps=min(100, args.steps // 10),
         log_every=50,
@@ -118,8 +136,10 @@ def main() -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     res = run_compare(
         specs,
-        "metaworld-mt10",
+        args.data,
         args.out,
+        vision=args.vision,
+        seed=args.seed,
         train_config=cfg,
         episodes=args.episodes,
         final_episodes=args.final_episodes,
