@@ -84,6 +84,12 @@ def main() -> int:
         action="store_true",
         help="also evaluate the finished FAST policy with relaxed (pad/truncate) decoding",
     )
+    p.add_argument(
+        "--catok-prefix",
+        default="",
+        help="with --latency-only: also evaluate and time the finished CATok policy generating only "
+        "its first k tokens (anytime decoding), e.g. 8,12",
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -91,7 +97,22 @@ def main() -> int:
     if args.latency_only:
         results = json.loads((Path(args.out) / "results.json").read_text())
         folders = {k: work / "policies" / k for k in results["tokenizers"]}
-        add_interleaved_latency(results, folders, load_data(results["setup"]["data"]), args.latency_chunks)
+        prefix = {f"catok@{k}": ("catok", int(k)) for k in args.catok_prefix.split(",") if k}
+        add_interleaved_latency(
+            results, folders, load_data(results["setup"]["data"]), args.latency_chunks, prefix
+        )
+        for label, (base, k) in prefix.items():
+            r = evaluate_policy(
+                VLAPolicy.from_pretrained(folders[base]),
+                results["setup"]["tasks"],
+                results["setup"]["episodes_per_task_final"],
+                seed=results["setup"]["train"]["seed"],
+                latency_chunks=0,
+                prefix_tokens=k,
+            )
+            k_full = results["tokenizers"][base]["tokens_per_chunk_train"]
+            name = f"{label}: catok generating only its first {k} of {k_full:.0f} tokens (same policy)"
+            results.setdefault("variants", {})[name] = r
         if args.fast_relaxed and "fast" in folders:
             r = evaluate_policy(
                 VLAPolicy.from_pretrained(folders["fast"]),

@@ -378,3 +378,24 @@ def test_local_pretrained_backbone_folder(tokenizers, data, tmp_path):
     assert torch.equal(
         ids, VLAPolicy.from_pretrained(tmp_path / "pol").generate_ids(["open the door"], _obs(data, 1))
     )
+
+
+def test_anytime_prefix_generation(tokenizers, policies, data):
+    """prefix_tokens=k: only k ids generated, decoded with the tail masked (ordered tokenizers only)."""
+    pol = policies["catok"]
+    obs = _obs(data, 2)
+    ids = pol.generate_ids(["reach", "push"], obs, prefix_tokens=4)
+    full = pol.generate_ids(["reach", "push"], obs)
+    assert ids.shape == (2, 4) and torch.equal(ids, full[:, :4])  # greedy: the same first tokens
+    out = pol.generate_actions(["reach", "push"], obs, prefix_tokens=4)
+    padded = np.zeros((2, pol.config.num_action_tokens), np.int64)
+    padded[:, :4] = ids.numpy() - pol.config.action_offset
+    np.testing.assert_allclose(out.actions, tokenizers["catok"].prefix_decode(padded, 4), atol=1e-6)
+    assert out.valid.all() and out.tokens.shape == (2, 4)
+    assert not np.allclose(out.actions, pol.generate_actions(["reach", "push"], obs).actions)
+    r = evaluate_policy(pol, ["reach-v3"], 1, max_steps=12, latency_chunks=2, prefix_tokens=4)
+    assert r["settings"]["prefix_tokens"] == 4 and r["latency_ms"]["tokens_per_chunk"] == 4
+    with pytest.raises(ValueError, match="ordered fixed-length tokenizer"):
+        policies["bin"].generate_ids(["reach"], obs[:1], prefix_tokens=4)
+    with pytest.raises(ValueError, match=r"prefix_tokens must be an int in \[1, "):
+        pol.generate_ids(["reach"], obs[:1], prefix_tokens=99)

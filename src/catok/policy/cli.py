@@ -91,6 +91,7 @@ def cmd_policy_eval(args: argparse.Namespace) -> int:
         num_steps=args.num_steps,
         decode_mode=args.decode_mode,
         latency_chunks=args.latency_chunks,
+        prefix_tokens=args.prefix_tokens,
     )
     result["policy"] = str(args.policy)
     report = format_eval(result)
@@ -193,6 +194,11 @@ def add_policy_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--n-execute", type=int, help="default: the policy's")
     e.add_argument("--num-steps", type=int, default=1, help="flow steps of CATok decoding")
     e.add_argument("--decode-mode", choices=("strict", "relaxed"), default="strict")
+    e.add_argument(
+        "--prefix-tokens",
+        type=int,
+        help="anytime decoding (catok, oat): generate only the first k tokens, decode with the tail masked",
+    )
     e.add_argument("--latency-chunks", type=int, default=30, help="chunks timed at batch 1 (0: skip)")
     e.add_argument("--out", help="folder for eval.json / eval.md / plots (default POLICY/eval)")
     e.add_argument("--threads", type=int, default=1)

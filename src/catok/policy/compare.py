@@ -207,17 +207,22 @@ def latency_samples(data, n: int) -> list[Sample]:
 
 
 def interleaved_latency(
-    policies: Mapping[str, VLAPolicy], samples: Sequence[Sample], num_steps: int = 1
+    policies: Mapping[str, VLAPolicy],
+    samples: Sequence[Sample],
+    num_steps: int = 1,
+    prefix_tokens: Mapping[str, int] | None = None,
 ) -> dict[str, dict]:
     """Per-chunk latency at batch 1 of several policies on the same states, measured round-robin
-    (sample by sample, every policy in turn), so load changes on a shared machine hit all alike."""
+    (sample by sample, every policy in turn), so load changes on a shared machine hit all alike.
+    ``prefix_tokens[label]``: that entry generates only its first k tokens (anytime decoding)."""
+    prefix = dict(prefix_tokens or {})
     times = {k: {"generate": [], "decode": [], "total": [], "tokens": []} for k in policies}
-    for pol in policies.values():  # warm-up
-        generate_one(pol, samples[0], num_steps)
+    for k, pol in policies.items():  # warm-up
+        generate_one(pol, samples[0], num_steps, prefix.get(k))
     for sample in samples:
         for k, pol in policies.items():
             t = time.perf_counter()
-            o = generate_one(pol, sample, num_steps)
+            o = generate_one(pol, sample, num_steps, prefix.get(k))
             times[k]["total"].append((time.perf_counter() - t) * 1e3)
             times[k]["generate"].append(o.generate_s * 1e3)
             times[k]["decode"].append(o.decode_s * 1e3)
@@ -236,12 +241,26 @@ def interleaved_latency(
     }
 
 
-def add_interleaved_latency(results: dict, folders: Mapping[str, Path], data, n: int) -> None:
-    """Load each final policy folder; add ``latency_interleaved`` (and the latency target) to ``results``."""
+def add_interleaved_latency(
+    results: dict,
+    folders: Mapping[str, Path],
+    data,
+    n: int,
+    prefix_variants: Mapping[str, tuple[str, int]] | None = None,
+) -> None:
+    """Load each final policy folder; add ``latency_interleaved`` (and the latency target) to ``results``.
+
+    ``prefix_variants``: extra entries ``label -> (policy label, k)`` timed with the first k tokens only.
+    """
     policies = {
         k: VLAPolicy.from_pretrained(f) for k, f in folders.items() if Path(f, "config.json").is_file()
     }
-    results["latency_interleaved"] = interleaved_latency(policies, latency_samples(data, n))
+    prefix = {}
+    for label, (base, k) in (prefix_variants or {}).items():
+        policies[label], prefix[label] = policies[base], k
+    results["latency_interleaved"] = interleaved_latency(
+        policies, latency_samples(data, n), prefix_tokens=prefix
+    )
     results["targets"] = check_targets(
         results["tokenizers"], results["setup"]["train"]["steps"], results["latency_interleaved"]
     )
@@ -292,7 +311,10 @@ def check_targets(
     else:
         return out
     ratio = lat[fast]["total"] / lat[catok]["total"]
+    inter = interleaved or {}
+    prefix = {k: lat[fast]["total"] / v["total"] for k, v in inter.items() if k.startswith(f"{catok}@")}
     out["latency_vs_fast"] = {
+        "prefix_variants_fast_over": prefix,
         "fast_over_catok": ratio,
         "met": ratio >= 1.7,
         "target": 1.7,
@@ -415,6 +437,8 @@ def format_results(results: dict) -> str:
                 f"(FAST / CATok = {t['fast_over_catok']:.2f}x total, {t['generate_ratio']:.2f}x generation; "
                 f"{t['measured']})"
             )
+            for k, r in t.get("prefix_variants_fast_over", {}).items():
+                lines.append(f"  - anytime decoding, {k} (same CATok policy): FAST / {k} = {r:.2f}x total")
     if s.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in s["notes"]]
     return "\n".join(lines) + "\n"

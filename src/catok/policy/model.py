@@ -617,19 +617,26 @@ class VLAPolicy:
         *,
         do_sample: bool = False,
         temperature: float = 1.0,
+        prefix_tokens: int | None = None,
     ) -> torch.Tensor:
-        """Constrained generation -> (B, T) LM ids (only action ids, EOS and, after EOS, PAD)."""
+        """Constrained generation -> (B, T) LM ids (only action ids, EOS and, after EOS, PAD).
+
+        ``prefix_tokens`` (fixed-length tokenizers): stop after the first k of the K tokens.
+        """
         from transformers import GenerationConfig, LogitsProcessorList
 
         c, model = self.config, self.model.eval()
+        n_new = c.max_new_tokens
+        if prefix_tokens is not None:
+            n_new = self._check_prefix(prefix_tokens)
         dev = self.device
         states = torch.as_tensor(np.asarray(states, np.float32)).reshape(len(instructions), c.state_dim)
         embeds = model.embed_prefix(
             self.encode_instructions(instructions).to(dev), states.to(dev), self.suffix_ids.to(dev), images
         )  # (B, P, W)
         gen = GenerationConfig(
-            max_new_tokens=c.max_new_tokens,
-            min_new_tokens=c.max_new_tokens if c.fixed_length else 1,
+            max_new_tokens=n_new,
+            min_new_tokens=n_new if c.fixed_length else 1,
             do_sample=do_sample,
             temperature=temperature if do_sample else None,
             top_k=None,
@@ -657,6 +664,7 @@ class VLAPolicy:
         num_steps: int = 1,
         mode: str = "strict",
         do_sample: bool = False,
+        prefix_tokens: int | None = None,
     ) -> ActionOutput:
         """Generate action tokens and detokenize them into (B, H, D) raw actions.
 
@@ -664,15 +672,41 @@ class VLAPolicy:
         tokenizer cannot decode it (FAST strict: not H x D coefficients) or the actions are not finite;
         those rows hold the tokenizer's own fallback (zeros in normalized units) or garbage and the
         caller must replace them (``policy.rollout`` does, and counts them).
+
+        ``prefix_tokens`` = k < K (ordered tokenizers: CATok, OAT): anytime decoding, only the first
+        k tokens are generated and the chunk is decoded from them with the tail masked
+        (``prefix_decode``), trading detail for latency with the same trained policy.
         """
         t0 = time.perf_counter()
-        lm_ids = self.generate_ids(instructions, states, images, do_sample=do_sample)
+        lm_ids = self.generate_ids(
+            instructions, states, images, do_sample=do_sample, prefix_tokens=prefix_tokens
+        )
         t1 = time.perf_counter()
+        if prefix_tokens is not None and prefix_tokens < self.config.num_action_tokens:
+            full = torch.full(
+                (lm_ids.shape[0], self.config.num_action_tokens), self.config.action_offset, dtype=torch.long
+            )
+            full[:, : lm_ids.shape[1]] = lm_ids  # the masked tail's ids are never read
+            tokens, ok = self.from_lm_ids(full)
+            actions = self.action_tokenizer.prefix_decode(tokens, prefix_tokens, num_steps=num_steps)
+            actions = np.asarray(actions, np.float32)
+            valid = ok & np.isfinite(actions).all(axis=(1, 2))
+            return ActionOutput(actions, valid, tokens[:, :prefix_tokens], t1 - t0, time.perf_counter() - t1)
         tokens, ok = self.from_lm_ids(lm_ids)
         out = self.action_tokenizer.decode_with_validity(tokens, mode=mode, num_steps=num_steps)
         actions = np.asarray(out.actions, np.float32)
         valid = ok & np.asarray(out.valid, bool) & np.isfinite(actions).all(axis=(1, 2))
         return ActionOutput(actions, valid, tokens, t1 - t0, time.perf_counter() - t1)
+
+    def _check_prefix(self, k: int) -> int:
+        c = self.config
+        if not (c.fixed_length and getattr(self.action_tokenizer, "supports_prefix", False)):
+            raise ValueError(
+                f"prefix_tokens needs an ordered fixed-length tokenizer (catok, oat), not {c.tokenizer_name}"
+            )
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= c.num_action_tokens:
+            raise ValueError(f"prefix_tokens must be an int in [1, {c.num_action_tokens}], got {k!r}")
+        return k
 
     def fallback_chunk(self) -> np.ndarray:
         """(H, D) zeros in normalized units (the q01/q99 midpoint) in raw units."""

@@ -141,6 +141,7 @@ def run_episodes(
     decode_mode: str = "strict",
     max_batch: int = 64,
     collect_states: int = 32,
+    prefix_tokens: int | None = None,
 ) -> dict:
     """Run ``episodes`` per task in lockstep; -> per-episode results, guard counts and rollout timings."""
     n_exec = int(n_execute or policy.config.n_execute)
@@ -184,6 +185,7 @@ def run_episodes(
                     images,
                     num_steps=num_steps,
                     mode=decode_mode,
+                    prefix_tokens=prefix_tokens,
                 )
                 gen_s, dec_s, calls, batched_chunks = (
                     gen_s + out.generate_s,
@@ -242,26 +244,33 @@ class Sample(NamedTuple):
     image: np.ndarray | None = None
 
 
-def generate_one(policy: VLAPolicy, sample: Sample, num_steps: int = 1):
+def generate_one(policy: VLAPolicy, sample: Sample, num_steps: int = 1, prefix_tokens: int | None = None):
     """``policy.generate_actions`` at batch 1 on ``sample`` (its image only if the policy has vision)."""
     image = sample.image[None] if policy.config.vision is not None else None
     if policy.config.vision is not None and sample.image is None:
         raise ValueError("a vision policy needs samples with images")
-    return policy.generate_actions([sample.instruction], sample.state[None], image, num_steps=num_steps)
+    return policy.generate_actions(
+        [sample.instruction], sample.state[None], image, num_steps=num_steps, prefix_tokens=prefix_tokens
+    )
 
 
 def measure_latency(
-    policy: VLAPolicy, samples: Sequence[Sample], *, num_steps: int = 1, warmup: int = 2
+    policy: VLAPolicy,
+    samples: Sequence[Sample],
+    *,
+    num_steps: int = 1,
+    warmup: int = 2,
+    prefix_tokens: int | None = None,
 ) -> dict:
     """Per-chunk latency at batch 1 (ms): token generation, decoding and total, median/mean/p90."""
     if not samples:
         raise ValueError("measure_latency needs at least one (instruction, state) sample")
     for sample in list(samples)[:warmup]:
-        generate_one(policy, sample, num_steps)
+        generate_one(policy, sample, num_steps, prefix_tokens)
     gen, dec, tot, ntok = [], [], [], []
     for sample in samples:
         t = time.perf_counter()
-        out = generate_one(policy, sample, num_steps)
+        out = generate_one(policy, sample, num_steps, prefix_tokens)
         tot.append((time.perf_counter() - t) * 1e3)
         gen.append(out.generate_s * 1e3)
         dec.append(out.decode_s * 1e3)
@@ -293,6 +302,7 @@ def evaluate_policy(
     num_steps: int = 1,
     decode_mode: str = "strict",
     latency_chunks: int = 20,
+    prefix_tokens: int | None = None,
 ) -> dict:
     """Closed-loop success per task (+ mean with a 95% CI), robustness counts and latency per chunk."""
     from ..data.metaworld import resolve_tasks
@@ -310,6 +320,7 @@ def evaluate_policy(
         num_steps=num_steps,
         decode_mode=decode_mode,
         collect_states=latency_chunks,
+        prefix_tokens=prefix_tokens,
     )
     succ, env_task, guard = run["success"], np.asarray(run["env_task"]), run["guard"]
     per_task = {t: float(succ[env_task == t].mean()) for t in names}
@@ -343,12 +354,15 @@ def evaluate_policy(
             "n_execute": int(n_execute or policy.config.n_execute),
             "num_flow_steps": num_steps,
             "decode_mode": decode_mode,
+            "prefix_tokens": prefix_tokens or policy.config.num_action_tokens,
             "max_steps": max_steps or "max_path_length (500)",
             "tokenizer": policy.config.tokenizer_name,
         },
     }
     if latency_chunks > 0 and run["states"]:
-        result["latency_ms"] = measure_latency(policy, run["states"][:latency_chunks], num_steps=num_steps)
+        result["latency_ms"] = measure_latency(
+            policy, run["states"][:latency_chunks], num_steps=num_steps, prefix_tokens=prefix_tokens
+        )
     return result
 
 
