@@ -7,6 +7,7 @@
 
 ``model`` (the VLA: text tokenizer, id mapping, state projection, constrained generation),
 ``train`` (teacher-forced training with a frozen tokenizer), ``rollout`` (Meta-World closed loop),
+``vision`` (the optional image prefix: SigLIP tower + projector, PaliGemma folders),
 ``compare`` (the same run for every tokenizer), ``cli`` (``catok policy train|eval|compare``).
 Names are imported on first use, so ``add_policy_parser`` does not import torch or transformers.
 """
@@ -23,6 +24,8 @@ _EXPORTS = {
     "PolicyConfig": "model",
     "VLAModel": "model",
     "VLAPolicy": "model",
+    "VisionEncoder": "vision",
+    "VISION_TOWERS": "vision",
     "evaluate_policy": "rollout",
     "measure_latency": "rollout",
     "PolicyTrainConfig": "train",

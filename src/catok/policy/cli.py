@@ -80,7 +80,10 @@ def cmd_policy_eval(args: argparse.Namespace) -> int:
     from .rollout import evaluate_policy, format_eval
 
     _threads(args.threads)
-    policy = VLAPolicy.from_pretrained(args.policy, tokenizer=args.tokenizer)
+    import torch
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    policy = VLAPolicy.from_pretrained(args.policy, tokenizer=args.tokenizer, device=device)
     result = evaluate_policy(
         policy,
         args.tasks,
@@ -202,6 +205,7 @@ def add_policy_parser(sub) -> argparse.ArgumentParser:
     e.add_argument("--latency-chunks", type=int, default=30, help="chunks timed at batch 1 (0: skip)")
     e.add_argument("--out", help="folder for eval.json / eval.md / plots (default POLICY/eval)")
     e.add_argument("--threads", type=int, default=1)
+    e.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
     e.set_defaults(fn=cmd_policy_eval)
 
     c = ps.add_parser("compare", help="same backbone/data/steps/seed for each tokenizer: table and figures")
