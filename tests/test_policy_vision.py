@@ -223,3 +223,46 @@ def test_cli_train_with_vision(image_data, tmp_path, capsys):
         VLAPolicy.from_pretrained(tmp_path / "p").config.vision["tower"]["model_type"]
         == "siglip_vision_model"
     )
+
+
+def test_two_process_vision_policy_training(tmp_path):
+    """torchrun with 2 CPU processes (gloo) through Accelerate: a vision policy's ranks stay identical."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import sys, numpy as np, torch\n"
+        "torch.set_num_threads(1)\n"
+        "import torch.distributed as dist\n"
+        "from catok.baselines import make_tokenizer\n"
+        "from catok.data.episodes import EpisodeData\n"
+        "from catok.policy.compare import vision_options\n"
+        "from catok.policy.model import VLAPolicy\n"
+        "from catok.policy.train import PolicyTrainConfig, build_training_set, train_policy\n"
+        "from catok.policy.train import training_chunks\n"
+        "rng = np.random.default_rng(0)\n"
+        "n = 120\n"
+        "d = EpisodeData(rng.uniform(-1, 1, (n, 4)).astype(np.float32), [60, 120],\n"
+        "    observations=rng.normal(size=(n, 39)).astype(np.float32),\n"
+        "    images=rng.integers(0, 256, (n, 16, 16, 3), dtype=np.uint8),\n"
+        "    task_names=['reach-v3', 'push-v3'])\n"
+        "tok = make_tokenizer('bin', 20, 4).fit(training_chunks(d, 20).chunks())\n"
+        "pol = VLAPolicy.build('llama-test', tok, **vision_options('siglip-test', d))\n"
+        "cfg = PolicyTrainConfig(steps=3, batch_size=4, log_every=1, save_every=3, warmup_steps=1)\n"
+        "train_policy(pol, build_training_set(pol, d), cfg, sys.argv[1], progress=False)\n"
+        "vec = torch.cat([t.detach().flatten() for t in pol.model.state_dict().values()])\n"
+        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n"
+    )
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(root / "src"), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29583"]
+    proc = subprocess.run([*cmd, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    v0, v1 = torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
+    assert torch.equal(v0, v1)
+    saved = VLAPolicy.from_pretrained(out)
+    assert torch.equal(torch.cat([t.flatten() for t in saved.model.state_dict().values()]), v0)
