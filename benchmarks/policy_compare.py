@@ -155,6 +155,10 @@ def main() -> int:
         save_every=args.steps,
     )
     Path(args.out).mkdir(parents=True, exist_ok=True)
+    if args.vision:
+        from catok.plots import camera_frames
+
+        camera_frames(load_data(args.data), Path(args.out) / "camera_frames.png")
     res = run_compare(
         specs,
         args.data,

@@ -266,3 +266,12 @@ def test_two_process_vision_policy_training(tmp_path):
     assert torch.equal(v0, v1)
     saved = VLAPolicy.from_pretrained(out)
     assert torch.equal(torch.cat([t.flatten() for t in saved.model.state_dict().values()]), v0)
+
+
+def test_camera_frames_figure(image_data, tmp_path, mt10):
+    from catok.plots import camera_frames
+
+    path = camera_frames(image_data, tmp_path / "frames.png")
+    assert path.stat().st_size > 1000
+    with pytest.raises(ValueError, match="has no images"):
+        camera_frames(mt10, tmp_path / "none.png")

@@ -120,3 +120,36 @@ def analysis_figures(result: dict, out: Path) -> dict[str, str]:
     plt.close(fig)
     files["Donor-swap influence and token removal (Fig. 8)"] = "influence.png"
     return files
+
+
+def camera_frames(data, out: Path, per_episode: int = 4) -> Path:
+    """One row per task of ``data.images``: frames spread over its first episode -> ``out`` (PNG)."""
+    if data.images is None:
+        raise ValueError(f"{data.source} has no images")
+    plt = _plt()
+    names = (
+        [str(t) for t in data.task_names] if data.task_names is not None else ["episode"] * data.num_episodes
+    )
+    firsts = {}
+    for e, t in enumerate(names):
+        firsts.setdefault(t, e)
+    starts = np.concatenate([[0], data.episode_ends[:-1]])
+    fig, axes = plt.subplots(
+        len(firsts), per_episode, figsize=(1.4 * per_episode, 1.4 * len(firsts)), squeeze=False
+    )
+    for row, (task, e) in enumerate(firsts.items()):
+        rows = np.linspace(starts[e], data.episode_ends[e] - 1, per_episode).astype(int)
+        for col, r in enumerate(rows):
+            ax = axes[row, col]
+            ax.imshow(np.asarray(data.images[r]))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if col == 0:
+                ax.set_ylabel(task.removesuffix("-v3"), fontsize=7)
+            if row == 0:
+                ax.set_title(f"step {r - starts[e]}", fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
