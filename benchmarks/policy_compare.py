@@ -68,7 +68,7 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=3, help="episodes per task at the curve points")
     p.add_argument("--final-episodes", type=int, default=5)
-    p.add_argument("--tokenizers", default="catok,fast,bin,oat")
+    p.add_argument("--tokenizers", default="catok,fast,bin,oat", help="NAME or LABEL=FOLDER, comma separated")
     p.add_argument("--tokenizer-budget-s", type=float, default=150.0)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "policy_mt10"))
     p.add_argument("--work", default=str(ROOT / "runs" / "policy_mt10"))
@@ -137,14 +137,18 @@ def main() -> int:
             f"corner camera, as in the data ({args.data})"
         )
     specs = {}
-    for name in args.tokenizers.split(","):
-        if name == "catok":
+    for item in args.tokenizers.split(","):
+        name, _, folder = item.partition("=")
+        if folder:
+            specs[name] = folder
+            notes.append(f"{name}: the tokenizer in {folder}")
+        elif name == "catok":
             spec, note = catok_tokenizer(work)
             specs[name] = spec
             notes.append(note)
         else:
             specs[name] = name
-    if "oat" in specs:
+    if specs.get("oat") == "oat":
         notes.append(f"OAT: CPU-sized config fitted here for {args.tokenizer_budget_s:.0f} s")
     cfg = PolicyTrainConfig(
         steps=args.steps,
