@@ -227,7 +227,8 @@ def default_instructions() -> list[str]:
 
 
 # ---- the module Accelerate/DDP wraps ------------------------------------------------------------
-def _backbone_config(spec: dict[str, Any]):
+def config_from_spec(spec: dict[str, Any]):
+    """A transformers config object from its JSON dict (``model_type`` included)."""
     from transformers import AutoConfig
 
     spec = dict(spec)
@@ -254,7 +255,7 @@ class VLAModel(nn.Module):
         self.backbone = (
             backbone
             if backbone is not None
-            else AutoModelForCausalLM.from_config(_backbone_config(config.backbone))
+            else AutoModelForCausalLM.from_config(config_from_spec(config.backbone))
         )
         width = self.backbone.get_input_embeddings().embedding_dim
         if self.backbone.get_input_embeddings().num_embeddings < config.lm_vocab_size:

@@ -59,13 +59,6 @@ SIGLIP_STD = (0.5, 0.5, 0.5)
 DEFAULT_CAMERA = "corner"
 
 
-def _tower_config(spec: dict[str, Any]):
-    from transformers import AutoConfig
-
-    spec = dict(spec)
-    return AutoConfig.for_model(spec.pop("model_type"), **spec)
-
-
 def resolve_vision(
     vision: str | dict | Path, *, render_size: int | None = None, camera: str = DEFAULT_CAMERA
 ) -> dict[str, Any]:
@@ -103,8 +96,10 @@ class VisionEncoder(nn.Module):
         super().__init__()
         from transformers import AutoModel
 
+        from .model import config_from_spec
+
         self.spec = spec
-        self.tower = tower if tower is not None else AutoModel.from_config(_tower_config(spec["tower"]))
+        self.tower = tower if tower is not None else AutoModel.from_config(config_from_spec(spec["tower"]))
         hidden = self.tower.config.hidden_size
         self.proj = proj if proj is not None else nn.Linear(hidden, width)
         if self.proj.in_features != hidden or self.proj.out_features != width:
