@@ -147,7 +147,7 @@ def camera_frames(data, out: Path, per_episode: int = 4) -> Path:
             if col == 0:
                 ax.set_ylabel(task.removesuffix("-v3"), fontsize=7)
             if row == 0:
-                ax.set_title(f"step {r - starts[e]}", fontsize=7)
+                ax.set_title(f"{100 * col // max(per_episode - 1, 1)}% of episode", fontsize=7)
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=110)
