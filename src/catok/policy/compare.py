@@ -473,9 +473,25 @@ def plot_results(results: dict, out: Path) -> None:
             ax.annotate(
                 k, (lat["total"], v["final"]["success"]["mean"]), textcoords="offset points", xytext=(5, 5)
             )
+    anytime = []
+    for name, r in (results.get("variants") or {}).items():
+        # "catok@k: ..." (anytime decoding) is timed as its own entry; a relaxed FAST decode costs FAST's
+        key = name.split(":")[0] if "@" in name.split(":")[0] else ("fast" if "relaxed" in name else None)
+        if key in inter:
+            x, y = inter[key]["total"], r["success"]["mean"]
+            ax.scatter(x, y, s=60, facecolors="none", edgecolors="gray")
+            label = key if "@" in key else "fast relaxed"
+            offset = (5, -10) if "@" in key else (-20, 7)
+            ax.annotate(label, (x, y), textcoords="offset points", xytext=offset, fontsize=8, color="gray")
+            if "@" in key:
+                anytime.append((x, y))
+    base = next((k for k in toks if toks[k]["name"] == "catok"), None)
+    if anytime and base in inter:
+        pts = sorted(anytime + [(inter[base]["total"], toks[base]["final"]["success"]["mean"])])
+        ax.plot(*zip(*pts, strict=True), ls="--", color="gray", lw=0.8)
     ax.set_xlabel("end-to-end latency per chunk (ms, batch 1)")
     ax.set_ylabel("MT10 mean success")
-    ax.set_title("(b) latency vs success")
+    ax.set_title("(b) latency vs success (hollow: same policy, other decoding)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "latency_vs_success.png", dpi=120)
     plt.close(fig)
