@@ -1,0 +1,95 @@
+"""The comparison's targets, markdown and figures, on a synthetic results dict (no training)."""
+
+from __future__ import annotations
+
+from catok.policy.compare import check_targets, format_results, write_results
+
+TASKS = ["reach-v3", "push-v3"]
+
+
+def _final(success: float, total_ms: float) -> dict:
+    return {
+        "success": {
+            "mean": success,
+            "ci95": [success - 0.1, success + 0.1],
+            "per_task": dict.fromkeys(TASKS, success),
+        },
+        "robustness": {"undecodable": 0, "chunks": 10},
+        "latency_ms": {"generate": total_ms - 1, "decode": 1.0, "total": total_ms, "tokens_per_chunk": 8.0},
+    }
+
+
+def _tok(name: str, curve: list[tuple[int, float]], final: float, total_ms: float) -> dict:
+    return {
+        "name": name,
+        "tokens_per_chunk_train": 8.0,
+        "train_seconds": 1.0,
+        "final_loss": 0.5,
+        "curve": [{"step": s, "success": v} for s, v in curve],
+        "final": _final(final, total_ms),
+    }
+
+
+def results() -> dict:
+    inter = {
+        k: {"generate": v - 1, "decode": 1.0, "total": v, "tokens_per_chunk": 8.0}
+        for k, v in {"catok": 10.0, "fast": 20.0, "oat": 12.0, "catok@4": 5.0}.items()
+    }
+    return {
+        "setup": {
+            "data": "d",
+            "tasks": TASKS,
+            "backbone": "llama-test",
+            "horizon": 20,
+            "n_execute": 10,
+            "train": {"steps": 100, "batch_size": 8, "lr": 1e-3, "seed": 0},
+            "eval_steps": [50, 100],
+            "episodes_per_task_curve": 2,
+            "episodes_per_task_final": 4,
+            "notes": ["a note"],
+        },
+        "tokenizers": {
+            "catok": _tok("catok", [(50, 0.7), (100, 0.8)], 0.8, 10.0),
+            "fast": _tok("fast", [(50, 0.2), (100, 0.3)], 0.3, 20.0),
+            "oat": _tok("oat", [(50, 0.5), (100, 0.6)], 0.6, 12.0),
+        },
+        "latency_interleaved": inter,
+        "variants": {
+            "catok@4: catok generating only its first 4 of 8 tokens (same policy)": {
+                "success": {"mean": 0.5, "ci95": [0.4, 0.6], "per_task": dict.fromkeys(TASKS, 0.5)},
+                "robustness": {"undecodable": 0, "chunks": 10},
+            }
+        },
+    }
+
+
+def test_targets_met_and_missed():
+    r = results()
+    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    assert t["catok_highest_mean_success"]["met"] and t["catok_highest_mean_success"]["best_baseline"] == 0.6
+    assert t["catok_steps_to_best_baseline"]["step"] == 50 and t["catok_steps_to_best_baseline"]["met"]
+    lat = t["latency_vs_fast"]
+    assert (
+        lat["fast_over_catok"] == 2.0 and lat["met"] and lat["prefix_variants_fast_over"] == {"catok@4": 4.0}
+    )
+    r["tokenizers"]["oat"]["final"]["success"]["mean"] = 0.9  # a better baseline, never reached by CATok
+    r["latency_interleaved"]["catok"]["total"] = 15.0
+    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    assert not t["catok_highest_mean_success"]["met"] and t["catok_steps_to_best_baseline"]["step"] is None
+    assert not t["latency_vs_fast"]["met"]
+
+
+def test_markdown_and_figures(tmp_path):
+    r = results()
+    r["targets"] = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    md = format_results(r)
+    assert "| catok@4 | 8.0 |" in md and "FAST / catok@4 = 4.00x total" in md and "a note" in md
+    write_results(r, tmp_path)
+    for name in (
+        "results.json",
+        "results.md",
+        "training_efficiency.png",
+        "latency_vs_success.png",
+        "success_per_task.png",
+    ):
+        assert (tmp_path / name).stat().st_size > 0, name
