@@ -485,7 +485,7 @@ def plot_results(results: dict, out: Path) -> None:
             ax.annotate(label, (x, y), textcoords="offset points", xytext=offset, fontsize=8, color="gray")
             if "@" in key:
                 anytime.append((x, y))
-    base = next((k for k in toks if toks[k]["name"] == "catok"), None)
+    base = next((k for k in toks if toks[k].get("name") == "catok"), None)
     if anytime and base in inter:
         pts = sorted(anytime + [(inter[base]["total"], toks[base]["final"]["success"]["mean"])])
         ax.plot(*zip(*pts, strict=True), ls="--", color="gray", lw=0.8)
