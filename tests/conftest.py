@@ -1,3 +1,8 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -26,3 +31,31 @@ def tiny_trained(mt10, tmp_path_factory):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture
+def two_ranks(tmp_path):
+    """``run(body, port)``: torchrun ``body`` (a script whose argv[1] is an output folder; it must save
+    ``vec{rank}_of2.pt``) with 2 CPU processes (gloo) -> (output folder, rank-0 vector, rank-1 vector)."""
+    root = Path(__file__).resolve().parents[1]
+
+    def run(body: str, port: int):
+        script, out = tmp_path / "ddp.py", tmp_path / "out"
+        script.write_text(body)
+        env = {**os.environ, "PYTHONPATH": str(root / "src"), "OMP_NUM_THREADS": "1"}
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            str(port),
+        ]
+        proc = subprocess.run(
+            [*cmd, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return out, torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
+
+    return run

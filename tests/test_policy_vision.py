@@ -225,16 +225,9 @@ def test_cli_train_with_vision(image_data, tmp_path, capsys):
     )
 
 
-def test_two_process_vision_policy_training(tmp_path):
+def test_two_process_vision_policy_training(two_ranks):
     """torchrun with 2 CPU processes (gloo) through Accelerate: a vision policy's ranks stay identical."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    script = tmp_path / "ddp.py"
-    script.write_text(
+    out, v0, v1 = two_ranks(
         "import sys, numpy as np, torch\n"
         "torch.set_num_threads(1)\n"
         "import torch.distributed as dist\n"
@@ -255,14 +248,9 @@ def test_two_process_vision_policy_training(tmp_path):
         "cfg = PolicyTrainConfig(steps=3, batch_size=4, log_every=1, save_every=3, warmup_steps=1)\n"
         "train_policy(pol, build_training_set(pol, d), cfg, sys.argv[1], progress=False)\n"
         "vec = torch.cat([t.detach().flatten() for t in pol.model.state_dict().values()])\n"
-        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n"
+        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n",
+        29583,
     )
-    out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": str(root / "src"), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29583"]
-    proc = subprocess.run([*cmd, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    v0, v1 = torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
     assert torch.equal(v0, v1)
     saved = VLAPolicy.from_pretrained(out)
     assert torch.equal(torch.cat([t.flatten() for t in saved.model.state_dict().values()]), v0)

@@ -1,7 +1,4 @@
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -91,10 +88,9 @@ def test_validation_metrics_logged(tiny_trained):
     assert not set(split["train"]) & set(split["val"])
 
 
-def test_two_process_data_parallel(tmp_path):
+def test_two_process_data_parallel(two_ranks):
     """torchrun with 2 CPU processes (gloo) through Accelerate: ranks stay identical."""
-    script = tmp_path / "ddp.py"
-    script.write_text(
+    out, v0, v1 = two_ranks(
         "import sys, torch\n"
         "torch.set_num_threads(1)\n"
         "import torch.distributed as dist\n"
@@ -106,29 +102,9 @@ def test_two_process_data_parallel(tmp_path):
         " log_every=3), sys.argv[1], progress=False)\n"
         "m = r.tokenizer.model\n"
         "vec = torch.cat([t.detach().flatten() for t in list(m.parameters()) + list(m.buffers())])\n"
-        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n"
+        "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n",
+        29577,
     )
-    out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            "29577",
-            str(script),
-            str(out),
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    v0, v1 = torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
     assert torch.equal(v0, v1)
     init = torch.cat(
         [t.detach().flatten() for t in list(CATokTokenizer.from_pretrained(out).model.parameters())]
