@@ -294,3 +294,10 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
     assert cli_main(["data", "info", str(tmp_path / "x.h5")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("catok: error: ") and "x.h5" in err and "Traceback" not in err
+
+
+def test_display_source_names_bundled_data(mt10):
+    from catok.data.spec import display_source
+
+    assert display_source(mt10.source) == "metaworld-mt10"
+    assert display_source("runs/x.npz") == "runs/x.npz"

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .data.spec import display_source
 from .tokenizer import CATokTokenizer
 
 logger = logging.getLogger(__name__)
@@ -358,7 +359,7 @@ def analyze(
     x_val = tok.normalizer.normalize(torch.from_numpy(val_sub))
     result: dict = {
         "tokenizer": str(tokenizer_dir),
-        "data": data.source,
+        "data": display_source(data.source),
         "seeds": list(seeds),
         "num_tokens": tok.num_tokens,
         "num_steps": num_steps,

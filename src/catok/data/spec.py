@@ -39,6 +39,14 @@ logger = logging.getLogger(__name__)
 BUNDLED_DIR = Path(__file__).parent / "bundled"
 BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz"}
 
+def display_source(source: str) -> str:
+    """A bundled dataset's name instead of its install path (for reports); other sources unchanged."""
+    for name, path in BUNDLED.items():
+        if str(source) == str(path):
+            return name
+    return str(source)
+
+
 _DIMS_RE = re.compile(r"\d+(-\d+)?(,\d+(-\d+)?)*")
 _DIM_TOKEN_RE = re.compile(r"\d+(-\d+)?")
 MIXTURE_HELP = ("map them onto the same dims with PATH:WEIGHT@DIMS, e.g. 'a.hdf5:1@0-5,6,b.zarr:2@0-6' "
