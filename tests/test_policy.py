@@ -399,3 +399,24 @@ def test_anytime_prefix_generation(tokenizers, policies, data):
         policies["bin"].generate_ids(["reach"], obs[:1], prefix_tokens=4)
     with pytest.raises(ValueError, match=r"prefix_tokens must be an int in \[1, "):
         pol.generate_ids(["reach"], obs[:1], prefix_tokens=99)
+
+
+@pytest.mark.parametrize("name", ["catok-b", "catok-c", "catok-d"])
+def test_policy_with_catok_ablations(name, chunks, data, tmp_path):
+    """The ablations behind the same interface: id round trip, constrained generation, folder round trip."""
+    tiny = get_preset("tiny")
+    tok = make_tokenizer(name, H, D, model_config=tiny.model, train_config=tiny.train).fit(
+        chunks[::50], steps=3
+    )
+    pol = make_policy(tok, data)
+    ids = tok.encode(chunks[:3])
+    back, ok = pol.from_lm_ids(pol.to_lm_ids(ids))
+    assert ok.all() and np.array_equal(back, ids)
+    out = pol.generate_actions(["reach", "push"], _obs(data, 2))
+    assert out.actions.shape == (2, H, D) and out.valid.all()
+    pol.save_pretrained(tmp_path / "p")
+    again = VLAPolicy.from_pretrained(tmp_path / "p")
+    assert again.config.tokenizer_name == name
+    assert torch.equal(
+        again.generate_ids(["reach"], _obs(data, 1)), pol.generate_ids(["reach"], _obs(data, 1))
+    )
