@@ -112,6 +112,7 @@ def main() -> int:
             )
             k_full = results["tokenizers"][base]["tokens_per_chunk_train"]
             name = f"{label}: catok generating only its first {k} of {k_full:.0f} tokens (same policy)"
+            r.update(latency_key=label, label=label, anytime=True)  # for the latency-vs-success plot
             results.setdefault("variants", {})[name] = r
         if args.fast_relaxed and "fast" in folders:
             r = evaluate_policy(
@@ -121,6 +122,7 @@ def main() -> int:
                 decode_mode="relaxed",
                 latency_chunks=0,
             )
+            r.update(latency_key="fast", label="fast relaxed", anytime=False)  # relaxed decode costs FAST's
             results.setdefault("variants", {})["fast, relaxed decoding (same policy)"] = r
         write_results(results, Path(args.out))
         print(json.dumps(results["latency_interleaved"], indent=2))
@@ -159,10 +161,6 @@ def main() -> int:
         save_every=args.steps,
     )
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    if args.vision:
-        from catok.plots import camera_frames
-
-        camera_frames(load_data(args.data), Path(args.out) / "camera_frames.png")
     res = run_compare(
         specs,
         args.data,

@@ -58,6 +58,9 @@ def results() -> dict:
             "catok@4: catok generating only its first 4 of 8 tokens (same policy)": {
                 "success": {"mean": 0.5, "ci95": [0.4, 0.6], "per_task": dict.fromkeys(TASKS, 0.5)},
                 "robustness": {"undecodable": 0, "chunks": 10},
+                "latency_key": "catok@4",
+                "label": "catok@4",
+                "anytime": True,
             }
         },
     }

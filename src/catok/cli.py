@@ -240,7 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="also record an SxS RGB camera image per step (0: none; ~80 ms per frame, headless EGL)",
     )
-    m.add_argument("--camera", default="corner", help="Meta-World camera of the images")
+    m.add_argument(
+        "--camera", default="corner", help="Meta-World camera of the images (catok.data.metaworld.CAMERAS)"
+    )
     m.add_argument("--out", required=True)
     m.add_argument("--no-progress", action="store_true")
     m.set_defaults(fn=cmd_data_metaworld)

@@ -198,14 +198,21 @@ def offscreen_rendering() -> None:
         os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 
-def make_env(mt1: Any, task: str, image_size: int = 0, camera: str = DEFAULT_CAMERA) -> Any:
-    """A Meta-World env of ``task`` from a benchmark ``mt1``; rendering ``image_size``² RGB if > 0."""
-    if not image_size:
-        return mt1.train_classes[task]()
+def check_render_args(image_size: int, camera: str) -> None:
+    """ValueError unless ``image_size`` is 0 (no images) or an int >= 8 and ``camera`` is known."""
+    if image_size == 0:
+        return
+    if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size < 8:
+        raise ValueError(f"image_size must be 0 (no images) or an int >= 8 (pixels), got {image_size!r}")
     if camera not in CAMERAS:
         raise ValueError(f"unknown Meta-World camera {camera!r}; expected one of {list(CAMERAS)}")
-    if not isinstance(image_size, int) or image_size < 8:
-        raise ValueError(f"image_size must be an int >= 8 (pixels), got {image_size!r}")
+
+
+def make_env(mt1: Any, task: str, image_size: int = 0, camera: str = DEFAULT_CAMERA) -> Any:
+    """A Meta-World env of ``task`` from a benchmark ``mt1``; rendering ``image_size``² RGB if > 0."""
+    check_render_args(image_size, camera)
+    if not image_size:
+        return mt1.train_classes[task]()
     offscreen_rendering()
     return mt1.train_classes[task](
         render_mode="rgb_array", width=image_size, height=image_size, camera_name=camera
@@ -457,10 +464,7 @@ def generate_metaworld(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if max_attempts_factor < 1:
         raise ValueError(f"max_attempts_factor must be >= 1, got {max_attempts_factor}")
-    if image_size and (not isinstance(image_size, int) or image_size < 8):
-        raise ValueError(f"image_size must be 0 (no images) or an int >= 8, got {image_size!r}")
-    if image_size and camera not in CAMERAS:
-        raise ValueError(f"unknown Meta-World camera {camera!r}; expected one of {list(CAMERAS)}")
+    check_render_args(image_size, camera)
     _import_metaworld()  # fail early, in the parent process, with a clear message
 
     n_workers = min(workers, len(task_list))

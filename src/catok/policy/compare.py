@@ -83,7 +83,8 @@ def run_compare(
 
     Args:
         tokenizers: label -> registry name or tokenizer folder, e.g. ``{"catok": "runs/tok", "bin": "bin"}``.
-        vision: a vision tower (``policy.vision``) for every policy; the data must carry images.
+        vision: a vision tower (``policy.vision``) for every policy; the data must carry images
+            (their frames are drawn in ``out_dir/camera_frames.png``).
         eval_fractions: fractions of the training steps at which the policy is evaluated (closed
             loop, ``episodes`` per task); the last point uses ``final_episodes`` and is the table.
     """
@@ -92,6 +93,11 @@ def run_compare(
     out.mkdir(parents=True, exist_ok=True)
     task_names = resolve_tasks(tasks)
     ds = load_data(data)
+    if vision is not None:
+        vision_options(vision, ds)  # fail before any training when the data carry no images
+        from ..plots import camera_frames
+
+        camera_frames(ds, out / "camera_frames.png")
     chunks = training_chunks(ds, horizon).chunks()
     obs = np.asarray(ds.observations, np.float32)
     eval_steps = sorted({max(1, round(f * cfg.steps)) for f in eval_fractions} | {cfg.steps})
@@ -474,16 +480,16 @@ def plot_results(results: dict, out: Path) -> None:
                 k, (lat["total"], v["final"]["success"]["mean"]), textcoords="offset points", xytext=(5, 5)
             )
     anytime = []
-    for name, r in (results.get("variants") or {}).items():
-        # "catok@k: ..." (anytime decoding) is timed as its own entry; a relaxed FAST decode costs FAST's
-        key = name.split(":")[0] if "@" in name.split(":")[0] else ("fast" if "relaxed" in name else None)
+    for r in (results.get("variants") or {}).values():
+        # a same-policy variant names its latency entry, a short label, and whether it is anytime decoding
+        key = r.get("latency_key")
         if key in inter:
             x, y = inter[key]["total"], r["success"]["mean"]
             ax.scatter(x, y, s=60, facecolors="none", edgecolors="gray")
-            label = key if "@" in key else "fast relaxed"
-            offset = (5, -10) if "@" in key else (-20, 7)
+            offset = (5, -10) if r.get("anytime") else (-20, 7)
+            label = r.get("label", key)
             ax.annotate(label, (x, y), textcoords="offset points", xytext=offset, fontsize=8, color="gray")
-            if "@" in key:
+            if r.get("anytime"):
                 anytime.append((x, y))
     base = next((k for k in toks if toks[k].get("name") == "catok"), None)
     if anytime and base in inter:

@@ -62,6 +62,7 @@ from torch import nn
 
 from .._io import atomic_write_dir
 from ..baselines.protocol import ActionTokenizer, Tokens, load_tokenizer
+from ..data.metaworld import DEFAULT_CAMERA
 
 logger = logging.getLogger(__name__)
 
@@ -434,7 +435,7 @@ class VLAPolicy:
         seed: int = 0,
         vision: str | dict | Path | None = None,
         image_size: int | None = None,
-        camera: str = "corner",
+        camera: str = DEFAULT_CAMERA,
     ) -> VLAPolicy:
         """A fresh policy (random backbone weights unless ``backbone`` is a local model folder).
 

@@ -36,6 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..data.metaworld import DEFAULT_CAMERA
 from .model import VLAPolicy
 
 logger = logging.getLogger(__name__)
@@ -62,7 +63,9 @@ def eval_seed(task: str, seed: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def make_envs(task: str, episodes: int, seed: int = 0, image_size: int = 0, camera: str = "corner") -> list:
+def make_envs(
+    task: str, episodes: int, seed: int = 0, image_size: int = 0, camera: str = DEFAULT_CAMERA
+) -> list:
     """``episodes`` Meta-World envs of ``task``, each set to its own held-out task variant
     (rendering ``image_size``² images of ``camera`` when ``image_size > 0``)."""
     from ..data.metaworld import _import_metaworld, make_env

@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..data.metaworld import DEFAULT_CAMERA
+
 # Vision towers: architecture only (a random SigLIP vision transformer built from its config).
 VISION_TOWERS: dict[str, dict[str, Any]] = {
     "siglip-tiny": {
@@ -56,7 +58,6 @@ VISION_TOWERS: dict[str, dict[str, Any]] = {
 }
 SIGLIP_MEAN = (0.5, 0.5, 0.5)
 SIGLIP_STD = (0.5, 0.5, 0.5)
-DEFAULT_CAMERA = "corner"
 
 
 def resolve_vision(
