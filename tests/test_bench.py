@@ -127,7 +127,7 @@ def test_render_rewrites_report_from_json(bench):
     (out / "sweep.png").unlink()
     again = render(out)
     assert again["tokenizers"]["fast"]["mse"] == bench[0]["tokenizers"]["fast"]["mse"]
-    assert (out / "sweep.png").is_file() and "## Targets of the issue" in (out / "results.md").read_text()
+    assert (out / "sweep.png").is_file() and "## Targets" in (out / "results.md").read_text()
 
 
 def test_cli_parser():

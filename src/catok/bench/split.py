@@ -1,0 +1,33 @@
+"""The benchmark's data: the seeded episode split into training and held-out chunks.
+
+Axes: N chunks, H horizon, D action dims.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..data import ChunkDataset, EpisodeData, split_episodes
+
+
+def split_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, seed: int = 0,
+                 stride: int = 1) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Seeded episode split (the one ``catok train`` makes) -> (train (N, H, D), val (M, H, D), split)."""
+    train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed)
+    train = ChunkDataset(data, train_eps, horizon, stride).chunks()
+    val = ChunkDataset(data, val_eps, horizon, stride).chunks()
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError(f"{data.source}: the split has {len(train)} training and {len(val)} held-out chunks "
+                         f"of horizon {horizon}; need episodes on both sides")
+    split = {"seed": seed, "val_fraction": val_fraction, "stride": stride, "train_episodes": len(train_eps),
+             "val_episodes": len(val_eps), "train_chunks": len(train), "val_chunks": len(val),
+             "val_episode_ids": val_eps.tolist()}
+    return train, val, split
+
+
+
+def subsample(n: int, limit: int) -> np.ndarray:
+    """Evenly spaced indices of at most ``limit`` of n items (all when limit <= 0)."""
+    if limit <= 0 or n <= limit:
+        return np.arange(n)
+    return np.linspace(0, n - 1, limit).astype(np.int64)
