@@ -44,18 +44,14 @@ def test_decode_deterministic_and_seeded(tok, chunks):
     assert np.array_equal(s1, s2) and not np.array_equal(s1, s3)
 
 
-def test_decode_output_inside_normalizer_range(tok, chunks):
-    # decoded raw actions are finite and unnormalized with the stored statistics
-    out = tok.decode(tok.encode(chunks))
-    assert np.isfinite(out).all()
-    norm = tok.normalizer.normalize(torch.from_numpy(out))
-    assert torch.allclose(
-        tok.normalizer.unnormalize(norm),
-        torch.from_numpy(out).clamp(
-            torch.from_numpy(tok.normalizer.q_low), torch.from_numpy(tok.normalizer.q_high)
-        ),
-        atol=1e-5,
-    )
+def test_decode_is_the_model_decode_unnormalized(tok, chunks):
+    # raw = normalized * (q99 - q01) / 2 + (q99 + q01) / 2 per dim, with no clipping of the output
+    ids = tok.encode(chunks)
+    with torch.no_grad():
+        norm = tok.model.decode(torch.from_numpy(ids), 2).double().numpy()
+    low, high = tok.normalizer.q_low.astype(np.float64), tok.normalizer.q_high.astype(np.float64)
+    half = np.where((high - low) / 2 < tok.normalizer.eps, 1.0, (high - low) / 2)
+    np.testing.assert_allclose(tok.decode(ids, num_steps=2), norm * half + (high + low) / 2, atol=1e-5)
 
 
 def test_save_load_bit_exact(tok, chunks, tmp_path):
