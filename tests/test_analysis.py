@@ -56,8 +56,18 @@ def test_donor_swap_support_not_triangular_without_annealing(no_annealing, x_val
 def test_removal_and_prefix_fields(tiny_trained, x_val):
     tok = tiny_trained.tokenizer
     rm = removal_matrix(tok, x_val, num_steps=2)
-    assert np.asarray(rm["matrix"]).shape == (tok.num_tokens, tok.action_dim)
-    assert np.all(np.asarray(rm["matrix"]) >= 0) and len(rm["per_token"]) == tok.num_tokens
+    mat = np.asarray(rm["matrix"])
+    assert mat.shape == (tok.num_tokens, tok.action_dim)
+    # row k by hand: mean over chunks and time of |decode(all) - decode(token k zeroed)| per dim
+    with torch.no_grad():
+        ids = tok.model.encode(x_val)
+        full = tok.model.decode(ids, 2)
+        for k in (0, tok.num_tokens - 1):
+            keep = torch.ones_like(ids, dtype=torch.bool)
+            keep[:, k] = False
+            by_hand = (tok.model.decode(ids, 2, keep=keep) - full).abs().mean(dim=(0, 1)).numpy()
+            np.testing.assert_allclose(mat[k], by_hand, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(rm["per_token"], mat.mean(1), rtol=1e-12)
     pr = prefix_curve(tok, x_val, num_steps=2)
     assert set(pr["error"]) == {str(n) for n in range(tok.num_tokens + 1)}
     # keeping every token is the ordinary decode
@@ -69,8 +79,12 @@ def test_removal_and_prefix_fields(tiny_trained, x_val):
 
 def test_tsne_fields(tiny_trained, x_val):
     ts = token_embeddings_tsne(tiny_trained.tokenizer, x_val[:16])
-    assert np.asarray(ts["xy"]).shape == (16 * 8, 2) and len(ts["slot"]) == 16 * 8
-    assert -1 <= ts["silhouette_by_slot"] <= 1
+    assert np.asarray(ts["xy"]).shape == (16 * 8, 2)
+    assert ts["slot"] == list(range(8)) * 16  # chunk-major: the K slots of chunk 0, then chunk 1, ...
+    # the score is the silhouette of the returned map by slot (xy is stored rounded to 1e-3)
+    from sklearn.metrics import silhouette_score
+
+    assert ts["silhouette_by_slot"] == pytest.approx(silhouette_score(ts["xy"], ts["slot"]), abs=1e-3)
 
 
 def test_entropy_probe_detects_predictable_positions():
