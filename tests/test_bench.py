@@ -79,7 +79,8 @@ def test_bench_json_has_every_field(bench):
         for key in ("encode_chunks_per_s", "decode_chunks_per_s"):
             assert {"batch1", "batch256"} <= set(r[key]) and all(v > 0 for v in r[key].values())
         assert set(r["decodability"]) == set(CORRUPTIONS)
-        assert all(0.0 <= v <= 1.0 for v in r["decodability"].values())
+        if name != "fast":  # fixed-length ids always decode, whatever the corruption
+            assert all(v == 1.0 for v in r["decodability"].values()), name
         assert set(r["decodability_detail"]) == {"strict", "relaxed"}
         assert {"fitted_here", "seconds", "steps"} <= set(r["fit"]) or not r["fit"]["fitted_here"]
     catok = on_disk["tokenizers"]["catok"]
