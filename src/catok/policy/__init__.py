@@ -5,7 +5,8 @@
     train_policy(policy, build_training_set(policy, data), PolicyTrainConfig(steps=2000), "runs/pol")
     result = evaluate_policy(VLAPolicy.from_pretrained("runs/pol"), "mt10", episodes=5)
 
-``model`` (the VLA: text tokenizer, id mapping, state projection, constrained generation),
+``model`` (``VLAPolicy``: text tokenizer, id mapping, state projection, constrained generation, put
+together from ``config``, ``text``, ``ids``, ``network``, ``generation`` and ``folder``),
 ``train`` (teacher-forced training with a frozen tokenizer), ``rollout`` (Meta-World closed loop),
 ``vision`` (the optional image prefix: SigLIP tower + projector, PaliGemma folders),
 ``compare`` (the same run for every tokenizer), ``cli`` (``catok policy train|eval|compare``).
@@ -19,10 +20,10 @@ from typing import Any
 
 _EXPORTS = {
     "add_policy_parser": "cli",
-    "BACKBONES": "model",
-    "ActionOutput": "model",
-    "PolicyConfig": "model",
-    "VLAModel": "model",
+    "BACKBONES": "config",
+    "ActionOutput": "generation",
+    "PolicyConfig": "config",
+    "VLAModel": "network",
     "VLAPolicy": "model",
     "VisionEncoder": "vision",
     "VISION_TOWERS": "vision",

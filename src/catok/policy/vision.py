@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from ..data.metaworld import DEFAULT_CAMERA
+from .config import clean_spec, config_from_spec, resolve_spec
 
 # Vision towers: architecture only (a random SigLIP vision transformer built from its config).
 VISION_TOWERS: dict[str, dict[str, Any]] = {
@@ -64,8 +65,6 @@ def resolve_vision(
     vision: str | dict | Path, *, render_size: int | None = None, camera: str = DEFAULT_CAMERA
 ) -> dict[str, Any]:
     """A vision spec from a :data:`VISION_TOWERS` name, a tower config dict or a JSON file of one."""
-    from .model import resolve_spec
-
     if isinstance(vision, dict) and "tower" in vision:
         return copy.deepcopy(vision)
     tower = resolve_spec(vision, VISION_TOWERS, "vision tower")
@@ -96,8 +95,6 @@ class VisionEncoder(nn.Module):
     ) -> None:
         super().__init__()
         from transformers import AutoModel
-
-        from .model import config_from_spec
 
         self.spec = spec
         self.tower = tower if tower is not None else AutoModel.from_config(config_from_spec(spec["tower"]))
@@ -165,6 +162,4 @@ def split_vision_language_model(vlm: nn.Module) -> tuple[nn.Module, nn.Module, n
 
 def vision_spec_from_tower(tower: nn.Module, render_size: int | None, camera: str) -> dict[str, Any]:
     """The vision spec of an existing (pretrained) tower."""
-    from .model import _clean_spec
-
-    return resolve_vision(_clean_spec(tower.config.to_dict()), render_size=render_size, camera=camera)
+    return resolve_vision(clean_spec(tower.config.to_dict()), render_size=render_size, camera=camera)
