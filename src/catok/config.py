@@ -49,6 +49,9 @@ class QuantizerConfig:
     eps: float = 1e-5
     dead_code_threshold: float = 0.03
     dead_code_reset_count: float = 0.035
+    # Assign again against the codebook just updated by the EMA step (the assignment the decoder
+    # and the commitment loss see); False keeps the assignment made before the update.
+    reassign_after_update: bool = True
 
 
 @dataclass(frozen=True)
@@ -92,6 +95,22 @@ class LossConfig:
     alpha: float = 0.5
     beta: float = 0.25
     t_zero_fraction: float = 0.0
+    # Flow-time distribution of training: "uniform" (rectified flow, the paper's default),
+    # "logit_normal" (t = sigmoid(N(t_loc, t_scale)), SD3's choice) or "power" (t = u ** t_scale
+    # with u ~ U[0, 1]: t_scale > 1 biases toward small t, where one-step decoding evaluates).
+    t_sampling: Literal["uniform", "logit_normal", "power"] = "uniform"
+    t_loc: float = 0.0
+    t_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.t_sampling not in ("uniform", "logit_normal", "power"):
+            raise ValueError(
+                f"loss.t_sampling must be 'uniform', 'logit_normal' or 'power', got {self.t_sampling!r}"
+            )
+        if not self.t_scale > 0:
+            raise ValueError(f"loss.t_scale must be positive, got {self.t_scale!r}")
+        if not 0.0 <= self.t_zero_fraction < 1.0:
+            raise ValueError(f"loss.t_zero_fraction must be in [0, 1), got {self.t_zero_fraction!r}")
 
 
 @dataclass(frozen=True)
@@ -202,6 +221,15 @@ class TrainConfig:
     # Lay the warm-up + cosine schedule over wall-clock seconds instead of steps (benchmarks with
     # a time budget); training then stops when the time is up. Not exactly resumable.
     schedule_seconds: float | None = None
+    # Exponential moving average of the weights, used for validation and the published tokenizer
+    # (0 = off).
+    ema_decay: float = 0.0
+    # Dead-code restarts stop once this fraction of the schedule is done (1.0 = never stop), so the
+    # decoder sees a fixed codebook while the learning rate anneals.
+    restart_until: float = 1.0
+    # Publish the weights of the evaluation step with the lowest held-out MSE (1 flow step) rather
+    # than the last ones: small data overfits. Needs a validation split.
+    keep_best: bool = True
 
     def __post_init__(self) -> None:
         if self.steps <= 0:
@@ -212,6 +240,10 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.stride <= 0:
             raise ValueError(f"stride must be positive, got {self.stride}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not 0.0 <= self.restart_until <= 1.0:
+            raise ValueError(f"restart_until must be in [0, 1], got {self.restart_until}")
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

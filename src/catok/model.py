@@ -29,7 +29,7 @@ def dct_matrix(n: int) -> torch.Tensor:
 
 class LossOutput(NamedTuple):
     loss: torch.Tensor
-    metrics: dict[str, float]
+    metrics: dict[str, torch.Tensor]  # 0-d tensors: read them (a host sync) only when logging
 
 
 class CATokModel(nn.Module):
@@ -72,7 +72,14 @@ class CATokModel(nn.Module):
         return self.decoder(zeros, tokens.new_zeros(b), tokens)  # (B, H, D)
 
     def sample_t(self, batch: int, device: torch.device) -> torch.Tensor:
-        t = torch.rand(batch, device=device)
+        """(B,) flow times from ``LossConfig.t_sampling`` (a ``t_zero_fraction`` of them set to 0)."""
+        cfg = self.config.loss
+        if cfg.t_sampling == "logit_normal":
+            t = torch.sigmoid(cfg.t_loc + cfg.t_scale * torch.randn(batch, device=device))
+        elif cfg.t_sampling == "power":
+            t = torch.rand(batch, device=device) ** cfg.t_scale
+        else:
+            t = torch.rand(batch, device=device)
         n_zero = int(round(self.config.loss.t_zero_fraction * batch))
         if n_zero:
             t[:n_zero] = 0.0
@@ -99,17 +106,19 @@ class CATokModel(nn.Module):
         # DCT along time: (H, H) @ (B, H, D)
         l_smooth = (torch.einsum("kh,bhd->bkd", self.dct, v - target)).abs().mean()
         loss = l_fm + cfg.alpha * l_smooth + cfg.beta * vq.commit_loss
-        with torch.no_grad():
-            counts = torch.bincount(vq.indices.flatten(), minlength=self.quantizer.codebook_size).float()
+        with torch.no_grad():  # scatter_add, not bincount: no host sync on a GPU
+            flat = vq.indices.flatten()
+            counts = torch.zeros(self.quantizer.codebook_size, device=flat.device).scatter_add_(
+                0, flat, torch.ones_like(flat, dtype=torch.float32)
+            )
             p = counts / counts.sum()
-            perplexity = torch.exp(-(p[p > 0] * p[p > 0].log()).sum())
+            perplexity = torch.exp(-torch.xlogy(p, p).sum())
         metrics = {
-            "loss": float(loss.detach()),
-            "l_fm": float(l_fm.detach()),
-            "l_smooth": float(l_smooth.detach()),
-            "l_vq": float(vq.commit_loss.detach()),
-            "batch_codes_used": float((counts > 0).sum()),
-            "batch_perplexity": float(perplexity),
-            "restarts": float(self.quantizer.last_num_restarts),
+            "l_fm": l_fm.detach(),
+            "l_smooth": l_smooth.detach(),
+            "l_vq": vq.commit_loss.detach(),
+            "batch_codes_used": (counts > 0).sum().float(),
+            "batch_perplexity": perplexity,
+            "restarts": torch.as_tensor(self.quantizer.last_num_restarts).float(),
         }
         return LossOutput(loss, metrics)

@@ -48,7 +48,9 @@ class FactorizedVQ(nn.Module):
         # training batch initializes the codebook from data.
         self.register_buffer("ema_count", torch.zeros(config.codebook_size))
         self.register_buffer("ema_sum", torch.zeros(config.codebook_size, config.code_dim))
-        self.last_num_restarts = 0
+        # Dead-code restarts can be switched off late in training (``TrainConfig.restart_until``).
+        self.restarts_enabled = True
+        self.last_num_restarts = torch.zeros((), dtype=torch.long)
 
     @property
     def codebook_size(self) -> int:
@@ -76,7 +78,8 @@ class FactorizedVQ(nn.Module):
         indices = self.nearest(flat.detach())
         if self.training:
             self.ema_update(flat.detach(), indices)
-            indices = self.nearest(flat.detach())  # re-assign against the updated codebook
+            if self.config.reassign_after_update:
+                indices = self.nearest(flat.detach())  # re-assign against the updated codebook
         codes = F.embedding(indices, self.codebook).view_as(projected)  # (B, K, D')
         commit = F.mse_loss(projected, codes.detach())
         straight = projected + (codes - projected).detach()
@@ -105,13 +108,17 @@ class FactorizedVQ(nn.Module):
         self.codebook[live] = self.ema_sum[live] / self.ema_count[live, None].clamp_min(cfg.eps)
         if cfg.l2_normalize:  # spherical k-means step: the mean of unit vectors, renormalized
             self.codebook[live] = F.normalize(self.codebook[live], dim=-1)
-        num_dead = int(dead.sum())
-        self.last_num_restarts = num_dead
-        if num_dead:
-            choice = torch.randint(0, flat.shape[0], (num_dead,), device=flat.device)
-            new_codes = flat[choice].contiguous()  # (num_dead, D')
-            if _distributed():
-                dist.broadcast(new_codes, src=0)
-            self.codebook[dead] = new_codes
-            self.ema_count[dead] = cfg.dead_code_reset_count
-            self.ema_sum[dead] = new_codes * cfg.dead_code_reset_count
+        if not self.restarts_enabled:
+            self.last_num_restarts = torch.zeros((), dtype=torch.long, device=flat.device)
+            return
+        # Without a host sync: draw a candidate for every entry and keep those of the dead ones.
+        self.last_num_restarts = dead.sum()
+        choice = torch.randint(0, flat.shape[0], (cfg.codebook_size,), device=flat.device)
+        new_codes = flat[choice].contiguous()  # (C, D')
+        if _distributed():
+            dist.broadcast(new_codes, src=0)
+        dead_col = dead[:, None]
+        self.codebook.copy_(torch.where(dead_col, new_codes, self.codebook))
+        self.ema_count.copy_(torch.where(dead, torch.full_like(self.ema_count, cfg.dead_code_reset_count),
+                                         self.ema_count))
+        self.ema_sum.copy_(torch.where(dead_col, new_codes * cfg.dead_code_reset_count, self.ema_sum))

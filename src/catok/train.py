@@ -1,82 +1,94 @@
-"""Train a CATok tokenizer: AdamW with warm-up + cosine decay, gradient clipping, periodic validation
-on held-out episodes, JSONL logs, atomic checkpoints, exact resume, data parallel via Accelerate.
+"""Train a CATok tokenizer on the package's one training loop (``catok.training.run_loop``).
 
-Every step re-seeds torch and numpy from (seed, step, rank), so a resumed run draws exactly the
-batches, flow times, noise and dead-code restarts the uninterrupted run would have drawn.
+``train`` takes episodes (it splits them, fits the normalizer on the training episodes and
+validates on held-out ones); ``train_on_chunks`` takes in-memory chunks (the baselines' interface).
+Both run AdamW with warm-up + cosine decay, gradient clipping, an optional weight EMA, periodic
+validation, JSONL logs, atomic checkpoints and exact resume (every step re-seeds torch and numpy
+from (seed, step, rank)), data parallel via Accelerate.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import contextlib
 import json
 import logging
 import math
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
-from tqdm.auto import tqdm
 
 from . import metrics
-from ._io import atomic_write_bytes, atomic_write_dir, atomic_write_json
+from ._io import atomic_write_bytes, atomic_write_json
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, split_episodes
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .tokenizer import CATokTokenizer
+from .training import LoopConfig, WeightEMA, open_checkpoint, run_loop
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_DIR = "checkpoint"
-LOG_NAME = "log.jsonl"
 MAX_NORMALIZER_ROWS = 2_000_000
+BEST_NAME = "best.safetensors"
+# Warn when the held-out MSE is this many times the training MSE (and above OVERFIT_MIN_MSE).
+OVERFIT_RATIO = 3.0
+OVERFIT_MIN_MSE = 1e-3
 
 
 @dataclass
 class TrainResult:
     tokenizer: CATokTokenizer
-    out_dir: Path
+    out_dir: Path | None
     steps: int
     history: list[dict]
     split: dict
+    best_step: int | None = None
 
 
-def lr_lambda(step: int, cfg: TrainConfig) -> float:
-    """Linear warm-up to 1, then cosine decay to ``min_lr_ratio`` at ``cfg.steps``."""
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    progress = min((step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1), 1.0)
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+class ArrayChunks:
+    """In-memory chunks (N, H, D) behind the ``ChunkDataset`` sampling interface."""
+
+    def __init__(self, chunks: np.ndarray) -> None:
+        self.array = np.ascontiguousarray(chunks, dtype=np.float32)
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+    def chunks(self, idx: np.ndarray | None = None) -> np.ndarray:
+        return self.array if idx is None else self.array[np.asarray(idx, np.int64)]
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        return self.array[rng.integers(0, len(self.array), size=n)]
 
 
-def open_run(
-    acc, out: Path, *, resume: bool, start_step: int, steps: int, stop_after: int | None, desc: str,
-    progress: bool,
-) -> tuple[Path, int, tqdm]:
-    """The shared start of a training loop: ``out/log.jsonl`` (emptied unless resuming, main process
-    only), the last step of this call and a tqdm bar over the steps -> (log path, end step, bar)."""
-    log_path = out / LOG_NAME
-    if acc.is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            log_path.write_text("")
-    end_step = steps if stop_after is None else min(steps, start_step + stop_after)
-    bar = tqdm(
-        range(start_step, end_step),
-        initial=start_step,
-        total=steps,
-        desc=desc,
-        disable=not (progress and acc.is_main_process),
-        dynamic_ncols=True,
-    )
-    return log_path, end_step, bar
+def suggested_codebook_size(num_rows: int, horizon: int, num_tokens: int, floor: int = 64) -> int:
+    """The capacity rule: at most one code per token vector of the non-overlapping training chunks.
+
+    C_max = (rows / H) * K, rounded down to a power of two (at least ``floor``). A codebook far
+    larger than that cannot be filled by the data; most entries stay dead or are restarted forever.
+    """
+    budget = max(int(num_rows // max(horizon, 1)) * num_tokens, 1)
+    return max(floor, 2 ** int(math.floor(math.log2(budget))))
 
 
-def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
+    """A warning (or None) when the codebook is far too large for ``num_rows`` training steps."""
+    suggested = suggested_codebook_size(num_rows, config.horizon, config.num_tokens)
+    if config.quantizer.codebook_size > 2 * suggested:
+        return (
+            f"codebook_size {config.quantizer.codebook_size} is far too large for {num_rows} training steps "
+            f"(about {num_rows // config.horizon} non-overlapping chunks x K={config.num_tokens} token "
+            f"vectors); the capacity rule suggests at most {suggested} (catok train --codebook-size auto)"
+        )
+    return None
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings."""
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         (decay if p.dim() >= 2 and "pos" not in name and "queries" not in name else no_decay).append(p)
@@ -109,11 +121,12 @@ def validation_metrics(
         out: dict = {
             "val_loss": val_loss,
             **{
-                f"val_{k}": v for k, v in metrics.codebook_stats(ids.numpy(), model.config.vocab_size).items()
+                f"val_{k}": v
+                for k, v in metrics.codebook_stats(ids.cpu().numpy(), model.config.vocab_size).items()
             },
         }
         for steps in decode_steps:
-            rec = metrics.reconstruction_metrics(model.decode(ids, steps).numpy(), x_val.numpy())
+            rec = metrics.reconstruction_metrics(model.decode(ids, steps).cpu().numpy(), x_val.cpu().numpy())
             out[f"val_mse_steps{steps}"] = rec["mse"]
             out[f"val_vrr_steps{steps}"] = rec["vrr"]
         out["live_codes"] = int(
@@ -123,42 +136,151 @@ def validation_metrics(
     return out
 
 
-def _save_checkpoint(
-    out: Path,
-    step: int,
-    model: CATokModel,
-    optimizer,
-    scheduler,
-    normalizer: QuantileNormalizer,
-    model_cfg: CATokConfig,
-    train_cfg: TrainConfig,
-    split: dict,
-) -> None:
-    def write(tmp: Path) -> None:
-        save_file(
-            {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-            str(tmp / "model.safetensors"),
-        )
-        torch.save(
-            {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optimizer.pt"
-        )
-        (tmp / "config.json").write_text(json.dumps(model_cfg.to_dict(), indent=2))
-        (tmp / "train_config.json").write_text(json.dumps(dataclasses.asdict(train_cfg), indent=2))
-        normalizer.save(tmp / "normalizer.json")
-        (tmp / "state.json").write_text(json.dumps({"step": step, "split": split}))
-
-    atomic_write_dir(out / CHECKPOINT_DIR, write)
+def _fit_mse(model: CATokModel, x: torch.Tensor) -> float:
+    model.eval()
+    with torch.no_grad():
+        pred = model.decode(model.encode(x), 1)
+    model.train()
+    return float(((pred - x) ** 2).mean())
 
 
 def _save_tokenizer_files(out: Path, tok: CATokTokenizer) -> None:
     """Make ``out`` itself a tokenizer folder: each file replaced atomically."""
     staging = out / ".tokenizer-staging"
     tok.save_pretrained(staging)
-    for name in ("config.json", "model.safetensors", "normalizer.json"):
-        atomic_write_bytes(out / name, (staging / name).read_bytes())
-    for f in staging.iterdir():
+    for f in sorted(staging.iterdir()):
+        atomic_write_bytes(out / f.name, f.read_bytes())
         f.unlink()
     staging.rmdir()
+
+
+def _state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone().contiguous() for k, v in model.state_dict().items()}
+
+
+def _run(
+    train_ds,
+    x_val: torch.Tensor | None,
+    normalizer: QuantileNormalizer,
+    model_config: CATokConfig,
+    cfg: TrainConfig,
+    out: Path | None,
+    split: dict,
+    *,
+    resume: bool,
+    progress: bool,
+    accelerator,
+    stop_after: int | None,
+    max_seconds: float | None,
+    callback: Callable[[int, CATokModel, QuantileNormalizer], bool | None] | None,
+    num_rows: int,
+) -> TrainResult:
+    """The CATok-specific parts around ``run_loop``: batches, loss, validation, best weights, publish."""
+    from accelerate import Accelerator
+
+    acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+    world = acc.num_processes
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
+    warning = check_capacity(model_config, num_rows)
+    if warning and acc.is_main_process:
+        logger.warning(warning)
+    if normalizer.constant_dims and acc.is_main_process:
+        logger.warning("action dims %s are constant in the training data", normalizer.constant_dims)
+
+    torch.manual_seed(cfg.seed)
+    model = CATokModel(model_config)
+    best: dict = {"step": None, "mse": math.inf, "state": None}
+    ckpt_state: dict = {"split": split}
+    if resume:
+        folder, state = open_checkpoint(out)
+        saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
+        if saved != model_config:
+            raise ValueError(f"--resume: {folder} was trained with a different model config")
+        model.load_state_dict(load_file(str(folder / "model.safetensors")))
+        if state.get("best") and (folder / BEST_NAME).is_file():
+            best.update(step=state["best"]["step"], mse=state["best"]["mse"],
+                        state=load_file(str(folder / BEST_NAME)))
+    local_batch = cfg.batch_size // world
+    x_fit = None
+    if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
+        pick = np.linspace(0, len(train_ds) - 1, min(len(x_val), len(train_ds))).astype(np.int64)
+        x_fit = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
+
+    def batch_fn(step: int, rng: np.random.Generator) -> torch.Tensor:
+        return normalizer.normalize(torch.from_numpy(train_ds.sample(rng, local_batch))).to(acc.device)
+
+    def loss_fn(ddp_model, x1):
+        out_loss = ddp_model(x1)
+        return out_loss.loss, out_loss.metrics
+
+    def before_step(step: int, frac: float) -> None:
+        model.quantizer.restarts_enabled = frac < cfg.restart_until
+
+    def on_log(done: int, rec: dict, ema: WeightEMA | None, is_last: bool) -> None:
+        if x_val is None or not (done % cfg.eval_every == 0 or is_last):
+            return
+        ctx = ema.applied(model) if ema is not None else contextlib.nullcontext(model)
+        with ctx:
+            rec.update(validation_metrics(model, x_val.to(acc.device)))
+            rec["train_mse_steps1"] = _fit_mse(model, x_fit.to(acc.device))
+            if cfg.keep_best and rec["val_mse_steps1"] < best["mse"]:
+                best.update(step=done, mse=rec["val_mse_steps1"], state=_state_dict(model))
+                ckpt_state["best"] = {"step": done, "mse": best["mse"]}
+        logger.info(
+            "step %d: val mse %.5f (1 step) VRR@0.02 %.3f (1 step) / %.3f (10 steps), %d codes",
+            done, rec["val_mse_steps1"], rec["val_vrr_steps1"]["0.02"], rec["val_vrr_steps10"]["0.02"],
+            rec["val_codes_used"],
+        )
+        ratio = rec["val_mse_steps1"] / max(rec["train_mse_steps1"], 1e-12)
+        if ratio > OVERFIT_RATIO and rec["val_mse_steps1"] > OVERFIT_MIN_MSE:
+            logger.warning(
+                "step %d: held-out MSE %.5f is %.1fx the training MSE %.5f: the tokenizer overfits "
+                "(fewer steps, a smaller codebook or more data would help)",
+                done, rec["val_mse_steps1"], ratio, rec["train_mse_steps1"],
+            )
+
+    def write_model(folder: Path) -> None:
+        save_file(_state_dict(model), str(folder / "model.safetensors"))
+        (folder / "config.json").write_text(json.dumps(model_config.to_dict(), indent=2))
+        (folder / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+        normalizer.save(folder / "normalizer.json")
+        if best["state"] is not None:
+            save_file(best["state"], str(folder / BEST_NAME))
+
+    def user_callback(done: int) -> bool | None:
+        return callback(done, model, normalizer) if callback is not None else None
+
+    published: dict = {}
+
+    def publish(ema: WeightEMA | None) -> None:
+        final = ema.state_dict(model) if ema is not None else _state_dict(model)
+        published["best_step"] = None
+        if cfg.keep_best and best["state"] is not None:
+            final = best["state"]
+            published["best_step"] = best["step"]
+        pub = CATokModel(model_config)
+        pub.load_state_dict(final)
+        published["model"] = pub.eval()
+        if out is not None:
+            _save_tokenizer_files(out, CATokTokenizer(model_config, normalizer, pub))
+            atomic_write_json(out / "split.json", split)
+
+    loop_cfg = LoopConfig(
+        steps=cfg.steps, lr=cfg.lr, warmup_steps=cfg.warmup_steps, min_lr_ratio=cfg.min_lr_ratio,
+        grad_clip=cfg.grad_clip, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
+        schedule_seconds=cfg.schedule_seconds, ema_decay=cfg.ema_decay,
+    )
+    result = run_loop(
+        model, param_groups(model, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
+        write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
+        accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
+        on_log=on_log, callback=user_callback if callback is not None else None,
+        before_step=before_step, progress=progress, desc="train", samples_per_step=cfg.batch_size,
+    )
+    final_model = published.get("model", model.eval())
+    tok = CATokTokenizer(model_config, normalizer, final_model)
+    return TrainResult(tok, out, result.steps, result.history, split, published.get("best_step"))
 
 
 def train(
@@ -178,8 +300,8 @@ def train(
     Args:
         data: episodes; ``model_config.action_dim`` must equal ``data.action_dim``.
         model_config, train_config: architecture and run settings.
-        out_dir: receives config.json / model.safetensors / normalizer.json, ``log.jsonl`` and
-            ``checkpoint/`` (everything needed to resume).
+        out_dir: receives config.json / model.safetensors / normalizer.json, ``split.json``,
+            ``log.jsonl`` and ``checkpoint/`` (everything needed to resume).
         resume: continue from ``out_dir/checkpoint`` exactly where it stopped.
         accelerator: an ``accelerate.Accelerator``; one is created if None (it picks up
             multi-process settings from ``accelerate launch`` / ``torchrun``).
@@ -189,151 +311,81 @@ def train(
         callback: called as ``callback(step, model, normalizer)`` after every step on the main
             process (e.g. for time-based evaluation); returning True stops training.
     """
-    from accelerate import Accelerator
-
     cfg = train_config
     if model_config.action_dim != data.action_dim:
         raise ValueError(
             f"the model config has action_dim={model_config.action_dim} but {data.source} has "
             f"{data.action_dim}-D actions"
         )
-    acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
-    rank, world = acc.process_index, acc.num_processes
-    if cfg.batch_size % world:
-        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
     out = Path(out_dir)
-    ckpt = out / CHECKPOINT_DIR
-    start_step = 0
     if resume:
-        if not (ckpt / "state.json").is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint in {ckpt}")
-        saved = CATokConfig.from_dict(json.loads((ckpt / "config.json").read_text()))
-        if saved != model_config:
-            raise ValueError(f"--resume: {ckpt} was trained with a different model config")
-        state = json.loads((ckpt / "state.json").read_text())
-        start_step, split = state["step"], state["split"]
+        folder, state = open_checkpoint(out)
+        split = state["split"]
         train_eps, val_eps = np.asarray(split["train"], np.int64), np.asarray(split["val"], np.int64)
-        normalizer = QuantileNormalizer.load(ckpt / "normalizer.json")
+        normalizer = QuantileNormalizer.load(folder / "normalizer.json")
     else:
         train_eps, val_eps = split_episodes(
             data.num_episodes, cfg.val_fraction, cfg.seed, groups=data.episode_source
         )
-        split = {"train": train_eps.tolist(), "val": val_eps.tolist(), "seed": cfg.seed}
+        split = {"train": train_eps.tolist(), "val": val_eps.tolist(), "seed": cfg.seed,
+                 "val_fraction": cfg.val_fraction}
         normalizer = fit_normalizer(data, train_eps, cfg.seed)
-    if normalizer.constant_dims and acc.is_main_process:
-        logger.warning("action dims %s are constant in the training data", normalizer.constant_dims)
     train_ds = ChunkDataset(data, train_eps, model_config.horizon, cfg.stride)
     val_ds = ChunkDataset(data, val_eps, model_config.horizon, cfg.stride) if len(val_eps) else None
     if len(train_ds) == 0:
         raise ValueError(f"{data.source}: no training chunks")
-    if acc.is_main_process:
-        logger.info(
-            "split (seed %d): %d train episodes (%d chunks), %d val episodes (%d chunks)",
-            cfg.seed,
-            len(train_eps),
-            len(train_ds),
-            len(val_eps),
-            len(val_ds) if val_ds else 0,
-        )
-        if data.source_names:
-            per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
-            logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
+    logger.info(
+        "split (seed %d): %d train episodes (%d chunks), %d val episodes (%d chunks)",
+        cfg.seed, len(train_eps), len(train_ds), len(val_eps), len(val_ds) if val_ds else 0,
+    )
+    if data.source_names:
+        per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
+        logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
         x_val = normalizer.normalize(torch.from_numpy(val_ds.chunks(pick)))
-
-    torch.manual_seed(cfg.seed)
-    model = CATokModel(model_config)
-    optimizer = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_lambda(s, cfg))
-    if resume:
-        model.load_state_dict(load_file(str(ckpt / "model.safetensors")))
-        opt_state = torch.load(ckpt / "optimizer.pt", weights_only=False)
-        optimizer.load_state_dict(opt_state["optimizer"])
-        scheduler.load_state_dict(opt_state["scheduler"])
-    ddp_model, optimizer = acc.prepare(model, optimizer)
-    model.train()
-
-    history: list[dict] = []
-    log_path, end_step, bar = open_run(
-        acc, out, resume=resume, start_step=start_step, steps=cfg.steps, stop_after=stop_after,
-        desc="train", progress=progress,
+    num_rows = int((data.episode_ends[train_eps] - data.episode_starts[train_eps]).sum())
+    return _run(
+        train_ds, x_val, normalizer, model_config, cfg, out, split, resume=resume, progress=progress,
+        accelerator=accelerator, stop_after=stop_after, max_seconds=max_seconds, callback=callback,
+        num_rows=num_rows,
     )
-    local_batch = cfg.batch_size // world
-    t_last, n_last = time.perf_counter(), 0
-    t_start = time.perf_counter()
-    step = start_step
-    stop = False
-    for step in bar:
-        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
-        rng = np.random.default_rng([cfg.seed, step, rank])
-        x1 = normalizer.normalize(torch.from_numpy(train_ds.sample(rng, local_batch))).to(acc.device)
-        out_loss = ddp_model(x1)
-        optimizer.zero_grad(set_to_none=True)
-        acc.backward(out_loss.loss)
-        grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        scheduler.step()
-        if cfg.schedule_seconds:  # time-based schedule: progress = elapsed / schedule_seconds
-            frac = min((time.perf_counter() - t_start) / cfg.schedule_seconds, 1.0)
-            cosine = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
-            factor = min((step + 1) / cfg.warmup_steps, cosine) if step < cfg.warmup_steps else cosine
-            for group in optimizer.param_groups:
-                group["lr"] = cfg.lr * factor
-            if frac >= 1:
-                stop = True
-        n_last += cfg.batch_size
-        done = step + 1
-        if acc.is_main_process and (done % cfg.log_every == 0 or done == end_step):
-            dt = time.perf_counter() - t_last
-            rec = {
-                "step": done,
-                **out_loss.metrics,
-                "grad_norm": float(grad_norm),
-                "lr": optimizer.param_groups[0]["lr"],
-                "chunks_per_s": n_last / max(dt, 1e-9),
-                "time": time.time(),
-            }
-            t_last, n_last = time.perf_counter(), 0
-            bar.set_postfix(
-                loss=f"{rec['loss']:.4f}",
-                codes=int(rec["batch_codes_used"]),
-                cps=f"{rec['chunks_per_s']:.0f}",
-            )
-            if x_val is not None and (done % cfg.eval_every == 0 or done == cfg.steps):
-                rec.update(validation_metrics(model, x_val))
-                logger.info(
-                    "step %d: val mse %.5f (1 step) VRR@0.02 %.3f (1 step) / %.3f (10 steps), %d codes",
-                    done,
-                    rec["val_mse_steps1"],
-                    rec["val_vrr_steps1"]["0.02"],
-                    rec["val_vrr_steps10"]["0.02"],
-                    rec["val_codes_used"],
-                )
-            history.append(rec)
-            with log_path.open("a") as f:
-                f.write(json.dumps(rec) + "\n")
-        if acc.is_main_process and callback is not None and callback(done, model, normalizer):
-            stop = True
-        if max_seconds is not None and time.perf_counter() - t_start >= max_seconds:
-            stop = True
-        if world > 1 and (max_seconds is not None or callback is not None):  # ranks must agree to stop
-            flag = torch.tensor([float(stop)], device=acc.device)
-            stop = bool(acc.reduce(flag, reduction="sum").item() > 0)
-        if stop:
-            end_step = done
-        if done % cfg.save_every == 0 or done == end_step:
-            acc.wait_for_everyone()
-            if acc.is_main_process:
-                _save_checkpoint(out, done, model, optimizer, scheduler, normalizer, model_config, cfg, split)
-        if stop:
-            break
-    bar.close()
-    tok = CATokTokenizer(model_config, normalizer, model)
-    acc.wait_for_everyone()
-    if acc.is_main_process:
-        _save_tokenizer_files(out, tok)
-        atomic_write_json(out / "split.json", split)
-    model.eval()
-    return TrainResult(tok, out, end_step, history, split)
+
+
+def train_on_chunks(
+    train_chunks: np.ndarray,
+    model_config: CATokConfig,
+    train_config: TrainConfig,
+    *,
+    normalizer: QuantileNormalizer,
+    val_chunks: np.ndarray | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool = False,
+    accelerator=None,
+    max_seconds: float | None = None,
+) -> TrainResult:
+    """Train on in-memory raw chunks (N, H, D) with a normalizer already fitted on them.
+
+    No episode split is made: ``val_chunks`` (raw units), if given, are the held-out chunks used for
+    validation and ``keep_best``. Without ``out_dir`` nothing is written to disk.
+    """
+    chunks = np.asarray(train_chunks, np.float32)
+    if chunks.ndim != 3 or chunks.shape[1:] != (model_config.horizon, model_config.action_dim):
+        raise ValueError(
+            f"train_chunks must be (N, {model_config.horizon}, {model_config.action_dim}), got {chunks.shape}"
+        )
+    x_val = None
+    if val_chunks is not None and len(val_chunks):
+        v = np.asarray(val_chunks, np.float32)
+        pick = np.linspace(0, len(v) - 1, min(train_config.eval_max_chunks, len(v))).astype(np.int64)
+        x_val = normalizer.normalize(torch.from_numpy(v[pick]))
+    split = {"train": "<in-memory chunks>", "num_train_chunks": len(chunks),
+             "num_val_chunks": 0 if val_chunks is None else len(val_chunks)}
+    # The capacity rule counts rows: N chunks a step apart span about N rows.
+    return _run(
+        ArrayChunks(chunks), x_val, normalizer, model_config, train_config,
+        Path(out_dir) if out_dir is not None else None, split, resume=False, progress=progress,
+        accelerator=accelerator, stop_after=None, max_seconds=max_seconds, callback=None,
+        num_rows=len(chunks),
+    )

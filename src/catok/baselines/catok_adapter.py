@@ -4,17 +4,16 @@
 ``catok-c`` VQ-VAE with the same MMDiT decoder trained with random token masking,
 ``catok-d`` VQ-VAE with the same MMDiT decoder (``catok.presets.ablation_config``).
 
-``fit`` runs the real training loop (``catok.train.train``): each training chunk becomes one
-"episode" of length H read with stride H, so ``ChunkDataset`` yields exactly the given chunks, none
-crossing another and none padded; the normalizer is fitted on all their rows, as for the baselines.
-No validation split is taken inside (``val_fraction=0``): pass ``val_chunks`` to get a held-out MSE
-in ``fit_info``. A folder written by ``save_pretrained`` is a plain ``CATokTokenizer`` folder.
+``fit`` runs the package's one training loop on the given chunks in memory
+(``catok.train.train_on_chunks``); the normalizer is fitted once on all their rows, as for the
+baselines. No validation split is taken inside, and ``val_chunks`` never steer training (they are
+often a benchmark's test chunks): they only give a held-out MSE in ``fit_info``. A folder written
+by ``save_pretrained`` is a plain ``CATokTokenizer`` folder.
 """
 
 from __future__ import annotations
 
 import logging
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,6 @@ import numpy as np
 import torch
 
 from ..config import CATokConfig, TrainConfig
-from ..data.episodes import EpisodeData
 from ..presets import ablation_config, get_preset
 from ..tokenizer import CATokTokenizer
 from ..validation import ArrayLike
@@ -117,12 +115,12 @@ class CATokAdapter(ActionTokenizer):
         (``TrainConfig.schedule_seconds``) and training stops when the time is up (or at ``steps``,
         whichever comes first), so the schedule ends with the budget whatever the machine's load.
         """
-        from ..train import train
+        from ..train import train_on_chunks
 
         start = time.perf_counter()
-        x_norm = torch.from_numpy(self._fit_normalizer(train_chunks))  # checks the chunks too
-        n, h, d = x_norm.shape  # (N, H, D)
-        cfg = self.train_config.replace(stride=h, val_fraction=0.0, seed=seed)
+        self._fit_normalizer(train_chunks)  # checks the chunks too
+        n, h, d = np.asarray(train_chunks).shape  # (N, H, D)
+        cfg = self.train_config.replace(val_fraction=0.0, seed=seed)
         total = int(steps) if steps is not None else cfg.steps
         if steps is not None and total <= 0:
             raise ValueError(f"steps must be positive, got {steps!r}")
@@ -135,12 +133,10 @@ class CATokAdapter(ActionTokenizer):
             warmup = cfg.warmup_steps
         else:
             warmup = min(cfg.warmup_steps, total // 5)
-        cfg = cfg.replace(steps=total, warmup_steps=warmup, save_every=total, eval_every=total,
-                          log_every=min(cfg.log_every, total))
-        data = EpisodeData(actions=np.asarray(train_chunks, np.float32).reshape(-1, d),
-                           episode_ends=np.arange(1, n + 1, dtype=np.int64) * h, source="<training chunks>")
-        with tempfile.TemporaryDirectory(prefix="catok-fit-") as tmp:
-            result = train(data, self.model_config, cfg, tmp, progress=progress)
+        cfg = cfg.replace(steps=total, warmup_steps=warmup, save_every=total,
+                          eval_every=min(cfg.eval_every, total), log_every=min(cfg.log_every, total))
+        result = train_on_chunks(train_chunks, self.model_config, cfg, normalizer=self.normalizer,
+                                 progress=progress)
         self.tokenizer = result.tokenizer
         self.normalizer = result.tokenizer.normalizer
         last = result.history[-1] if result.history else {}

@@ -217,12 +217,6 @@ class OATModel(nn.Module):
         return F.mse_loss(self.decode_embeddings(codes, keep), x)
 
 
-def _lr_factor(step: int, progress: float, warmup: int) -> float:
-    """Linear warm-up over ``warmup`` steps, cosine decay to 0 as ``progress`` goes 0 -> 1."""
-    cosine = 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
-    return min((step + 1) / warmup, cosine) if step < warmup else cosine
-
-
 class OATTokenizer(ActionTokenizer):
     """OAT behind the common interface.
 
@@ -262,7 +256,7 @@ class OATTokenizer(ActionTokenizer):
         ``catok.train`` does with ``schedule_seconds``, and training stops when the time is up;
         with both, progress is the larger of the two fractions.
         """
-        from tqdm.auto import tqdm
+        from ..training import LoopConfig, run_loop
 
         start = time.perf_counter()  # the budget covers the whole fit, setup included
         cfg = self.train_config
@@ -274,30 +268,25 @@ class OATTokenizer(ActionTokenizer):
             raise ValueError(f"budget_seconds must be positive, got {budget_seconds!r}")
         by_steps = budget_seconds is None or steps is not None
         warmup = min(cfg.warmup_steps, total // 5) if budget_seconds is None else cfg.warmup_steps
+        schedule_seconds = None
+        if budget_seconds is not None:
+            schedule_seconds = max(budget_seconds - (time.perf_counter() - start), 1e-3)
         torch.manual_seed(seed)
-        gen = torch.Generator().manual_seed(seed)
         self.model = model = OATModel(self.config)
-        model.train()
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
-        bar = tqdm(total=total if by_steps else None, desc="oat", disable=not progress, dynamic_ncols=True)
-        step, loss, frac = 0, float("nan"), 0.0
-        while frac < 1.0:
-            for group in opt.param_groups:
-                group["lr"] = cfg.lr * _lr_factor(step, frac, max(warmup, 1))
-            batch = x[torch.randint(len(x), (cfg.batch_size,), generator=gen)]
-            out = model.loss(batch)
-            opt.zero_grad(set_to_none=True)
-            out.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            loss = float(out.detach())
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4f}")
-            frac = step / total if by_steps else 0.0
-            if budget_seconds is not None:
-                frac = max(frac, (time.perf_counter() - start) / budget_seconds)
-        bar.close()
+        loop_cfg = LoopConfig(
+            steps=total if by_steps else 10**9, lr=cfg.lr, warmup_steps=max(warmup, 1),
+            grad_clip=cfg.grad_clip,
+            log_every=max(total // 20, 1) if by_steps else 100, save_every=10**9, seed=seed,
+            schedule_seconds=schedule_seconds,
+        )
+        result = run_loop(
+            model, [{"params": list(model.parameters()), "weight_decay": cfg.weight_decay}],
+            lambda step, rng: x[torch.from_numpy(rng.integers(0, len(x), cfg.batch_size))],
+            lambda m, batch: (m.loss(batch), {}), loop_cfg, None, write_model=lambda folder: None,
+            betas=cfg.betas, progress=progress, desc="oat",
+        )
+        step = result.steps
+        loss = result.history[-1]["loss"] if result.history else float("nan")
         model.eval()
         self.fit_info = {"steps": step, "seconds": time.perf_counter() - start, "train_loss": loss}
         if val_chunks is not None:

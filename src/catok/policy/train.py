@@ -5,7 +5,7 @@ stride 1, encoded under ``torch.no_grad`` by the frozen tokenizer), so no gradie
 tokenizer and its parameters are never in the optimizer. AdamW with warm-up + cosine decay,
 gradient clipping, JSONL logs, atomic checkpoints (``checkpoint/`` is itself a policy folder plus
 ``optimizer.pt`` and ``state.json``), exact resume (every step re-seeds its batch from
-(seed, step, rank)), data parallel via Accelerate.
+(seed, step, rank)), data parallel via Accelerate: the package's one loop, ``catok.training``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import shutil
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,14 +23,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .._io import atomic_write_dir
 from ..data.episodes import ChunkDataset, EpisodeData
-from ..train import lr_lambda, open_run
+from ..training import CHECKPOINT_DIR, LoopConfig, open_checkpoint, run_loop
 from .model import CONFIG_NAME, VLAPolicy
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_DIR = "checkpoint"
+__all__ = ["CHECKPOINT_DIR", "PolicyTrainConfig", "build_training_set", "train_policy"]
 
 
 @dataclass(frozen=True)
@@ -168,19 +166,6 @@ class PolicyTrainResult:
     history: list[dict]
 
 
-def _save_checkpoint(
-    out: Path, policy: VLAPolicy, optimizer, scheduler, step: int, cfg: PolicyTrainConfig
-) -> None:
-    def write(tmp: Path) -> None:
-        policy.write_files(tmp)
-        torch.save(
-            {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optimizer.pt"
-        )
-        (tmp / "state.json").write_text(json.dumps({"step": step, "train_config": dataclasses.asdict(cfg)}))
-
-    atomic_write_dir(out / CHECKPOINT_DIR, write)
-
-
 def publish_policy(policy: VLAPolicy, out: Path) -> None:
     """Make ``out`` itself a policy folder (each file or sub-folder replaced atomically)."""
     staging = out / ".policy-staging"
@@ -226,90 +211,44 @@ def train_policy(
     from safetensors.torch import load_model
 
     acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
-    rank, world = acc.process_index, acc.num_processes
+    world = acc.num_processes
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
     out = Path(out_dir)
-    ckpt = out / CHECKPOINT_DIR
     model = policy.model
-    optimizer = torch.optim.AdamW(_param_groups(policy, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_lambda(s, cfg))
-    start_step = 0
     if resume:
-        if not (ckpt / "state.json").is_file():
-            raise FileNotFoundError(f"resume: no checkpoint in {ckpt}")
-        saved = json.loads((ckpt / CONFIG_NAME).read_text())
+        folder, _ = open_checkpoint(out)
+        saved = json.loads((folder / CONFIG_NAME).read_text())
         if saved != policy.config.to_dict():
-            raise ValueError(f"resume: {ckpt} holds a policy with a different config")
-        load_model(model, str(ckpt / "model.safetensors"), strict=True)
-        state = torch.load(ckpt / "optimizer.pt", weights_only=False)
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start_step = json.loads((ckpt / "state.json").read_text())["step"]
-    ddp_model, optimizer = acc.prepare(model, optimizer)
-    model.train()
+            raise ValueError(f"resume: {folder} holds a policy with a different config")
+        load_model(model, str(folder / "model.safetensors"), strict=True)
     suffix = policy.suffix_ids.to(acc.device)
-    log_path, end_step, bar = open_run(
-        acc, out, resume=resume, start_step=start_step, steps=cfg.steps, stop_after=stop_after,
-        desc="policy", progress=progress,
-    )
     local = cfg.batch_size // world
-    history: list[dict] = []
-    t_last, n_last, losses = time.perf_counter(), 0, []
-    done = start_step
-    for step in bar:
-        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
-        rng = np.random.default_rng([cfg.seed, step, rank])
+
+    def batch_fn(step: int, rng: np.random.Generator):
         text, states, targets, images = sample_batch(policy, train_set, rng, local)
-        if images is not None:
-            images = images.to(acc.device)
-        loss = ddp_model(text.to(acc.device), states.to(acc.device), suffix, targets.to(acc.device), images)
-        optimizer.zero_grad(set_to_none=True)
-        acc.backward(loss)
-        grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        scheduler.step()
-        done = step + 1
-        losses.append(float(loss.detach()))
-        n_last += cfg.batch_size
-        if acc.is_main_process and (done % cfg.log_every == 0 or done == end_step):
-            dt = time.perf_counter() - t_last
-            rec = {
-                "step": done,
-                "loss": float(np.mean(losses)),
-                "grad_norm": float(grad_norm),
-                "lr": optimizer.param_groups[0]["lr"],
-                "samples_per_s": n_last / max(dt, 1e-9),
-                "time": time.time(),
-            }
-            t_last, n_last, losses = time.perf_counter(), 0, []
-            bar.set_postfix(loss=f"{rec['loss']:.3f}", sps=f"{rec['samples_per_s']:.0f}")
-            history.append(rec)
-            with log_path.open("a") as f:
-                f.write(json.dumps(rec) + "\n")
-        stop = False
-        if acc.is_main_process:
-            t_cb = time.perf_counter()
-            if done in save_at:
-                policy.save_pretrained(out / f"step_{done}")
-            if callback is not None and callback(done, policy):
-                stop = True
-            model.train()
-            t_last += time.perf_counter() - t_cb  # evaluation time is not training throughput
-        if world > 1 and callback is not None:  # ranks must agree to stop
-            flag = torch.tensor([float(stop)], device=acc.device)
-            stop = bool(acc.reduce(flag, reduction="sum").item() > 0)
-        if stop:
-            end_step = done
-        if done % cfg.save_every == 0 or done == end_step:
-            acc.wait_for_everyone()
-            if acc.is_main_process:
-                _save_checkpoint(out, policy, optimizer, scheduler, done, cfg)
-        if stop:
-            break
-    bar.close()
-    acc.wait_for_everyone()
-    if acc.is_main_process:
-        publish_policy(policy, out)
-    model.eval()
-    return PolicyTrainResult(policy, out, done, history)
+        return (text.to(acc.device), states.to(acc.device), targets.to(acc.device),
+                images.to(acc.device) if images is not None else None)
+
+    def loss_fn(ddp_model, batch):
+        text, states, targets, images = batch
+        return ddp_model(text, states, suffix, targets, images), {}
+
+    def step_callback(done: int) -> bool | None:
+        if done in save_at:
+            policy.save_pretrained(out / f"step_{done}")
+        return callback(done, policy) if callback is not None else None
+
+    loop_cfg = LoopConfig(
+        steps=cfg.steps, lr=cfg.lr, warmup_steps=cfg.warmup_steps, min_lr_ratio=cfg.min_lr_ratio,
+        grad_clip=cfg.grad_clip, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
+    )
+    result = run_loop(
+        model, _param_groups(policy, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
+        write_model=policy.write_files, publish=lambda ema: publish_policy(policy, out),
+        checkpoint_state={"train_config": dataclasses.asdict(cfg)}, resume=resume, accelerator=acc,
+        stop_after=stop_after, betas=cfg.betas,
+        callback=step_callback if (callback is not None or save_at) else None, progress=progress,
+        desc="policy", samples_per_step=cfg.batch_size,
+    )
+    return PolicyTrainResult(policy, out, result.steps, result.history)
