@@ -149,7 +149,7 @@ def worker(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(args.threads)
     from catok.data import formats, load_data
-    from catok.data.episodes import ChunkDataset, split_episodes
+    from catok.data.episodes import ChunkDataset, split_data
     from catok.model import CATokModel
     from catok.presets import get_preset
     from catok.train import _param_groups, fit_normalizer
@@ -173,7 +173,11 @@ def worker(args: argparse.Namespace) -> dict:
     res["load_s"] = round(time.perf_counter() - t, 2)
     res["actions_type"] = type(data.actions).__name__
     res["rss_after_load"] = sample_mem()
-    train_eps, val_eps = split_episodes(data.num_episodes, 0.05, 0)
+    split = split_data(data, 0.05, 0)
+    train_eps = split.train
+    res["split"] = {"seed": split.seed, "val_fraction": split.val_fraction, "by_source": split.by_source,
+                    "train_episodes": len(split.train), "val_episodes": len(split.val),
+                    "val_episode_ids": split.val.tolist()}
     ds = ChunkDataset(data, train_eps, args.horizon, 1)
     res["train_chunks"] = len(ds)
     rng = np.random.default_rng(0)

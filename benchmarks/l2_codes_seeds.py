@@ -60,6 +60,8 @@ def main() -> int:
                     "val_vrr_0.02": last["val_vrr_steps1"]["0.02"],
                     "val_codes_used": last.get("val_codes_used"),
                     "seconds": time.perf_counter() - t,
+                    "split": {"seed": res.split["seed"], "val_fraction": cfg.val_fraction,
+                              "val": list(res.split["val"])},
                 }
             )
             print(json.dumps(runs[-1]), flush=True)

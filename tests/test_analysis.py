@@ -130,7 +130,10 @@ def test_analyze_end_to_end(tiny_trained, no_annealing, mt10, tmp_path):
     assert set(saved["prefix"]["error"]) == {str(n) for n in range(9)}
     assert len(saved["compare"]["bin"]["entropy"]["forward"]) == 80  # H x D tokens
     assert saved["compare"]["catok-b"]["donor_swap"]["triangular"] is False
+    # the tokenizer's own held-out episodes, recorded
+    assert saved["split"]["from"] == "split.json" and saved["split"]["val"] == tiny_trained.split["val"]
     report = (tmp_path / "report.md").read_text()
+    assert f"of {len(tiny_trained.split['val'])} held-out episodes" in report
     assert "| claim |" in report and "entropy.png" in report
     for png in ("entropy.png", "tsne.png", "prefix.png", "influence.png"):
         assert (tmp_path / png).stat().st_size > 1000

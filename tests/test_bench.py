@@ -16,7 +16,10 @@ from catok.bench import (
     parse_tokenizers,
     render,
     run_bench,
+    split_chunks,
 )
+from catok.cli import main as cli_main
+from catok.data import EpisodeData, load_data, split_episodes, write_npz
 
 TINY_OAT = {"config": OATConfig(num_tokens=4, width=16, encoder_depth=1, decoder_depth=1, num_heads=2),
             "train_config": OATTrainConfig(batch_size=16)}
@@ -139,3 +142,21 @@ def test_cli_parser():
     args = p.parse_args(["bench", "--data", "metaworld-mt10", "--out", "x", "--sweep-k", "8,32"])
     assert args.tokenizers == "bin,fast,oat,catok" and args.budget_minutes == 4.0 and args.sweep_k == "8,32"
     assert args.fn.__name__ == "cmd_bench"
+
+
+def test_bench_holds_out_the_episodes_train_holds_out_on_a_mixture(tmp_path):
+    rng = np.random.default_rng(0)
+    for name, episodes in (("a", 12), ("b", 7)):
+        acts = np.cumsum(rng.normal(0, 0.05, (episodes * 30, 4)), axis=0).astype(np.float32)
+        write_npz(tmp_path / f"{name}.npz", EpisodeData(acts, np.arange(1, episodes + 1) * 30))
+    spec = f"{tmp_path}/a.npz:1,{tmp_path}/b.npz:1"
+    out = tmp_path / "tok"
+    argv = ["train", "--data", spec, "--preset", "tiny", "--steps", "2", "--no-eval", "--no-progress"]
+    assert cli_main([*argv, "--out", str(out)]) == 0
+    trained = json.loads((out / "split.json").read_text())
+    data = load_data(spec)
+    _, _, split = split_chunks(data, 20, val_fraction=0.1, seed=trained["seed"])
+    assert split["val_episode_ids"] == trained["val"] and split["by_source"]
+    assert set(data.episode_source[trained["val"]].tolist()) == {0, 1}  # each source holds out episodes
+    # a split that ignores the sources holds out other episodes here: the test can tell them apart
+    assert split_episodes(data.num_episodes, 0.1, trained["seed"])[1].tolist() != trained["val"]

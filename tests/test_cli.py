@@ -54,6 +54,9 @@ def test_train_then_eval_end_to_end(tmp_path, capsys):
     assert report["num_chunks"] == 128 and report["cr"] == pytest.approx(20 * 4 / 8)
     assert set(report["vrr"]) == {"0.005", "0.01", "0.02", "0.05"}
     assert 0 <= report["steps1"]["mse"] < 1.0 and report["codebook"]["codes_used"] >= 1
+    held_out = json.loads((out / "split.json").read_text())["val"]
+    assert report["split"]["val"] == held_out  # the episodes it was scored on, recorded
+    assert json.loads((out / "eval.json").read_text())["split"]["val"] == held_out
     # resume continues the same run for more steps
     assert (
         main(

@@ -245,21 +245,27 @@ def token_embeddings_tsne(
 def _split_chunks(
     data,
     horizon: int,
-    split: dict | None,
+    saved: dict | None,
     val_fraction: float = 0.1,
     seed: int = 0,
     stride: int = 1,
-    groups=None,
-):
-    from .data.episodes import ChunkDataset, split_episodes
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(train chunks, held-out chunks, the split's record): the tokenizer's own split (its
+    ``split.json``) when it fits ``data``, else ``split_data``."""
+    from .data.episodes import ChunkDataset, split_data
 
-    if split is not None and max(split["train"] + split["val"]) < data.num_episodes:
-        train_eps, val_eps = np.asarray(split["train"]), np.asarray(split["val"])
+    if saved is not None and max(saved["train"] + saved["val"]) < data.num_episodes:
+        train_eps, val_eps = np.asarray(saved["train"], np.int64), np.asarray(saved["val"], np.int64)
+        record = {"from": "split.json", "seed": saved.get("seed"), "val_fraction": saved.get("val_fraction"),
+                  "train": train_eps.tolist(), "val": val_eps.tolist()}
     else:
-        train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed, groups=groups)
+        split = split_data(data, val_fraction, seed)
+        train_eps, val_eps = split.train, split.val
+        record = {"from": "split_data", **split.to_dict()}
     return (
         ChunkDataset(data, train_eps, horizon, stride).chunks(),
         ChunkDataset(data, val_eps, horizon, stride).chunks(),
+        record,
     )
 
 
@@ -354,7 +360,7 @@ def analyze(
         )
     split_path = Path(tokenizer_dir) / "split.json"
     split = json.loads(split_path.read_text()) if split_path.is_file() else None
-    train_chunks, val_chunks = _split_chunks(data, tok.horizon, split, groups=data.episode_source)
+    train_chunks, val_chunks, split_record = _split_chunks(data, tok.horizon, split)
     train_sub, val_sub = _subsample(train_chunks, 8192), _subsample(val_chunks, max_chunks)
     x_val = tok.normalizer.normalize(torch.from_numpy(val_sub))
     result: dict = {
@@ -364,6 +370,7 @@ def analyze(
         "num_tokens": tok.num_tokens,
         "num_steps": num_steps,
         "val_chunks": len(val_sub),
+        "split": split_record,
         "annealing": tok.config.decoder.conditional_annealing,
         "compare": {},
     }
@@ -518,10 +525,18 @@ def claims(result: dict) -> list[dict]:
 
 
 def report_markdown(result: dict, figures: dict[str, str]) -> str:
+    sp = result.get("split")
+    held_out = ""
+    if sp is not None:
+        how = f"seeded split, seed {sp['seed']}"
+        if sp["from"] == "split.json":
+            how = "the tokenizer's `split.json`"
+        held_out = f" of {len(sp['val'])} held-out episodes ({how})"
     lines = [
         f"# Causality analysis of `{result['tokenizer']}`",
         "",
-        f"Data: {result['data']}; {result['val_chunks']} held-out chunks; K = {result['num_tokens']}; "
+        f"Data: {result['data']}; {result['val_chunks']} held-out chunks{held_out}; "
+        f"K = {result['num_tokens']}; "
         f"conditional annealing: {result['annealing']}; decoding with {result['num_steps']} flow steps; "
         f"entropy seeds {result['seeds']}.",
         "",

@@ -82,6 +82,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         val = ChunkDataset(data, np.asarray(result.split["val"]), model_cfg.horizon, train_cfg.stride)
         report = evaluate_tokenizer(result.tokenizer, val.chunks())
         report["data"] = str(args.data)
+        report["split"] = {"seed": train_cfg.seed, "val_fraction": train_cfg.val_fraction,
+                           "val": list(result.split["val"])}
         Path(args.out, "eval.json").write_text(json.dumps(report, indent=2))
         print(f"\nEvaluation on {len(result.split['val'])} held-out episodes of {args.data}:")
         print(format_report(report))
@@ -107,14 +109,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError(
             f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}"
         )
-    episodes = None
+    episodes, split = None, None
     split_file = Path(args.tokenizer) / "split.json"
     if args.episodes == "val":
         if not split_file.is_file():
             raise FileNotFoundError(f"--episodes val needs {split_file}; use --episodes all")
-        episodes = np.asarray(json.loads(split_file.read_text())["val"], np.int64)
+        saved = json.loads(split_file.read_text())
+        episodes = np.asarray(saved["val"], np.int64)
         if episodes.size and episodes.max() >= data.num_episodes:
             raise ValueError(f"{split_file} names episodes beyond the {data.num_episodes} of {args.data}")
+        split = {"from": str(split_file), "seed": saved.get("seed"), "val": episodes.tolist()}
     ds = ChunkDataset(data, episodes, tok.horizon, args.stride)
     chunks = ds.chunks()
     if args.max_chunks and len(chunks) > args.max_chunks:
@@ -122,6 +126,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     report = evaluate_tokenizer(tok, chunks, measure_speed=not args.no_speed)
     report["data"] = str(args.data)
     report["episodes"] = args.episodes
+    report["split"] = split
     print(format_report(report))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -133,8 +133,9 @@ def results_markdown(result: dict) -> str:
              f"- **Data**: `{d['source']}`: {d['episodes']} episodes, {d['steps']} steps, "
              f"{d['action_dim']}-D actions"
              + (f", {d['tasks']} tasks" if "tasks" in d else "") + ".",
-             f"- **Split**: seeded episode split (seed {sp['seed']}, {sp['val_fraction']:.0%} held out, "
-             f"the split `catok train` makes): {sp['train_episodes']} training episodes "
+             f"- **Split**: seeded episode split (seed {sp['seed']}, {sp['val_fraction']:.0%} held out"
+             + (" within each source" if sp.get("by_source") else "")
+             + f", the split `catok train` makes): {sp['train_episodes']} training episodes "
              f"({sp['train_chunks']} chunks), {sp['val_episodes']} held-out episodes ({sp['val_chunks']} "
              f"chunks, {sp['val_chunks_scored']} scored); "
              f"H = {result['horizon']}, stride {sp['stride']}.",

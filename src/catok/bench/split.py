@@ -7,23 +7,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data import ChunkDataset, EpisodeData, split_episodes
+from ..data import ChunkDataset, EpisodeData, split_data
 
 
 def split_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, seed: int = 0,
                  stride: int = 1) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Seeded episode split (the one ``catok train`` makes) -> (train (N, H, D), val (M, H, D), split)."""
-    train_eps, val_eps = split_episodes(data.num_episodes, val_fraction, seed)
-    train = ChunkDataset(data, train_eps, horizon, stride).chunks()
-    val = ChunkDataset(data, val_eps, horizon, stride).chunks()
+    """Seeded episode split (``split_data``: the one ``catok train`` makes, within each source of a
+    mixture) -> (train (N, H, D), val (M, H, D), the split's record)."""
+    split = split_data(data, val_fraction, seed)
+    train = ChunkDataset(data, split.train, horizon, stride).chunks()
+    val = ChunkDataset(data, split.val, horizon, stride).chunks()
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"{data.source}: the split has {len(train)} training and {len(val)} held-out chunks "
                          f"of horizon {horizon}; need episodes on both sides")
-    split = {"seed": seed, "val_fraction": val_fraction, "stride": stride, "train_episodes": len(train_eps),
-             "val_episodes": len(val_eps), "train_chunks": len(train), "val_chunks": len(val),
-             "val_episode_ids": val_eps.tolist()}
-    return train, val, split
-
+    record = {"seed": seed, "val_fraction": val_fraction, "stride": stride,
+              "train_episodes": len(split.train), "val_episodes": len(split.val), "train_chunks": len(train),
+              "val_chunks": len(val), "val_episode_ids": split.val.tolist(), "by_source": split.by_source}
+    return train, val, record
 
 
 def subsample(n: int, limit: int) -> np.ndarray:

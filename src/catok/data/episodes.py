@@ -451,9 +451,40 @@ def _n_val(n: int, val_fraction: float) -> int:
     return n_val
 
 
-def split_data(data: EpisodeData, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`split_episodes` for ``data``: within each source for a mixture."""
-    return split_episodes(data.num_episodes, val_fraction, seed, groups=data.episode_source)
+@dataclass(frozen=True, eq=False)
+class EpisodeSplit:
+    """A seeded split of a dataset's episodes; unpacks as ``train, val = split``.
+
+    Attributes:
+        train, val: (E_train,) and (E_val,) sorted int64 episode indices.
+        seed, val_fraction: the arguments of the split.
+        by_source: True when the split was made within each source of a mixture.
+    """
+
+    train: np.ndarray
+    val: np.ndarray
+    seed: int
+    val_fraction: float
+    by_source: bool = False
+
+    def __iter__(self):
+        return iter((self.train, self.val))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record of the split (the keys of ``split.json`` written by ``catok train``, and
+        how it was made)."""
+        return {"train": self.train.tolist(), "val": self.val.tolist(), "seed": int(self.seed),
+                "val_fraction": float(self.val_fraction), "by_source": bool(self.by_source)}
+
+
+def split_data(data: EpisodeData, val_fraction: float, seed: int) -> EpisodeSplit:
+    """The episode split of ``data``, made within each source for a mixture.
+
+    The split ``catok train`` makes (``split_episodes`` grouped by ``episode_source``); ``catok bench``
+    and ``catok analyze`` use this, so with the same seed and fraction they hold out the same episodes.
+    """
+    train, val = split_episodes(data.num_episodes, val_fraction, seed, groups=data.episode_source)
+    return EpisodeSplit(train, val, int(seed), float(val_fraction), data.is_mixture)
 
 
 class ChunkDataset:
