@@ -125,6 +125,36 @@ def test_user_errors_exit_2(argv, match, capsys):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "error",
+    [KeyError("val"), TypeError("f() got an unexpected keyword"), AttributeError("no attribute 'x'"),
+     ImportError("cannot import name 'x' from 'catok.train'")],
+)
+def test_programming_errors_keep_their_traceback(monkeypatch, error):
+    import catok.cli as cli
+
+    def broken(args):
+        raise error
+
+    monkeypatch.setattr(cli, "cmd_presets", broken)
+    with pytest.raises(type(error)):
+        cli.main(["presets"])
+
+
+def test_missing_optional_package_is_a_user_error(monkeypatch, capsys):
+    import catok.cli as cli
+
+    def needs_extra(args):
+        try:
+            import no_such_package_for_catok  # noqa: F401
+        except ImportError as e:
+            raise ImportError("this needs no_such_package_for_catok: pip install 'catok[extra]'") from e
+
+    monkeypatch.setattr(cli, "cmd_presets", needs_extra)
+    assert cli.main(["presets"]) == 2
+    assert "pip install 'catok[extra]'" in capsys.readouterr().err
+
+
 def test_bad_dataset_files(tmp_path, capsys):
     trunc = tmp_path / "t.npz"
     np.savez(trunc, actions=np.zeros((10, 4), np.float32), episode_ends=np.array([10]))

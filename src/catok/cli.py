@@ -10,7 +10,23 @@ from pathlib import Path
 
 import numpy as np
 
-USER_ERRORS = (ValueError, TypeError, FileNotFoundError, ImportError, KeyError)
+# Bad input: the library's validation raises ValueError / FileNotFoundError naming the bad value.
+USER_ERRORS = (ValueError, FileNotFoundError)
+
+
+def is_user_error(e: BaseException) -> bool:
+    """True for bad input and for a missing optional package (exit code 2, one line on stderr).
+
+    Anything else (KeyError, TypeError, AttributeError, an ImportError inside ``catok`` ...) is a
+    programming error: the CLI lets it propagate with its traceback.
+    """
+    if isinstance(e, USER_ERRORS):
+        return True
+    if isinstance(e, ImportError):
+        missing = e if isinstance(e, ModuleNotFoundError) else e.__cause__
+        name = getattr(missing, "name", None) or "catok"
+        return isinstance(missing, ModuleNotFoundError) and name.split(".")[0] != "catok"
+    return False
 
 
 DATA_HELP = (
@@ -292,8 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.fn(args)
-    except USER_ERRORS as e:
-        if args.verbose:
+    except Exception as e:
+        if args.verbose or not is_user_error(e):
             raise
         print(f"catok: error: {e}", file=sys.stderr)
         return 2

@@ -337,8 +337,8 @@ def write_results(results: dict, out: Path) -> None:
     (out / "results.md").write_text(format_results(results))
     try:
         plot_results(results, out)
-    except Exception as e:  # plotting must never lose the numbers
-        logger.warning("plotting failed: %s", e)
+    except Exception:  # the numbers are written already; a plotting bug still shows its traceback
+        logger.warning("plotting failed; results.json and results.md are written", exc_info=True)
 
 
 def format_results(results: dict) -> str:
