@@ -3,6 +3,8 @@
 Spec syntax (what ``--data`` and ``catok data info`` accept)::
 
     metaworld-mt10                      a bundled dataset
+    synthetic-joint                     generated data (also -bimanual, -teleop, -small; see
+                                        ``catok.data.synthetic``)
     demos.hdf5                          a path; the format is detected (override with format=...)
     lerobot_dir:1.0,replay.zarr:5.0     a mixture; the numbers are sampling ratios: a sampled chunk
                                         comes from a source with probability weight / sum(weights)
@@ -38,6 +40,8 @@ logger = logging.getLogger(__name__)
 
 BUNDLED_DIR = Path(__file__).parent / "bundled"
 BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz"}
+# Generated on the fly from a seeded process (``catok.data.synthetic``): kinds unlike Meta-World.
+GENERATED = ("synthetic-joint", "synthetic-bimanual", "synthetic-teleop", "synthetic-small")
 
 def display_source(source: str) -> str:
     """A bundled dataset's name instead of its install path (for reports); other sources unchanged."""
@@ -63,7 +67,7 @@ class SourceSpec:
 
 
 def _exists(s: str) -> bool:
-    return s in BUNDLED or Path(s).exists()
+    return s in BUNDLED or s in GENERATED or Path(s).exists()
 
 
 def _parse_dims(text: str, item: str) -> tuple[int, ...]:
@@ -134,10 +138,11 @@ def parse_spec(spec: str | Path) -> list[SourceSpec]:
 
 
 def _not_found(path: str) -> FileNotFoundError:
-    close = difflib.get_close_matches(path, BUNDLED, n=1)
+    close = difflib.get_close_matches(path, [*BUNDLED, *GENERATED], n=1)
     hint = f" Did you mean the bundled dataset {close[0]!r}?" if close else ""
     return FileNotFoundError(
-        f"data {path!r} is neither a bundled dataset ({', '.join(BUNDLED)}) nor an existing path.{hint}"
+        f"data {path!r} is neither a bundled or generated dataset ({', '.join([*BUNDLED, *GENERATED])}) "
+        f"nor an existing path.{hint}"
     )
 
 
@@ -146,6 +151,10 @@ def load_source(path: str, format: str | None = None, action_key: str | None = N
     """One source: a bundled name or a path (any supported format)."""
     if path in BUNDLED:
         return read_npz(BUNDLED[path], action_key=action_key or "actions", state_key=state_key)
+    if path in GENERATED:
+        from .synthetic import generate
+
+        return generate(path.removeprefix("synthetic-"))
     if not Path(path).exists():
         raise _not_found(path)
     return read_dataset(path, format=format, action_key=action_key, state_key=state_key)
