@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import socket
 
 import numpy as np
 import pytest
@@ -225,6 +226,13 @@ def test_cli_train_with_vision(image_data, tmp_path, capsys):
     )
 
 
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 now (the OS picks it), for torchrun's rendezvous."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_two_process_vision_policy_training(two_ranks):
     """torchrun with 2 CPU processes (gloo) through Accelerate: a vision policy's ranks stay identical."""
     out, v0, v1 = two_ranks(
@@ -249,7 +257,7 @@ def test_two_process_vision_policy_training(two_ranks):
         "train_policy(pol, build_training_set(pol, d), cfg, sys.argv[1], progress=False)\n"
         "vec = torch.cat([t.detach().flatten() for t in pol.model.state_dict().values()])\n"
         "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n",
-        29583,
+        free_port(),
     )
     assert torch.equal(v0, v1)
     saved = VLAPolicy.from_pretrained(out)

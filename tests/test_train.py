@@ -1,4 +1,5 @@
 import json
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +109,13 @@ def test_validation_metrics_logged(tiny_trained):
     assert not set(split["train"]) & set(split["val"])
 
 
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 now (the OS picks it), for torchrun's rendezvous."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_two_process_data_parallel(two_ranks):
     """torchrun with 2 CPU processes (gloo) through Accelerate: ranks stay identical."""
     out, v0, v1 = two_ranks(
@@ -123,7 +131,7 @@ def test_two_process_data_parallel(two_ranks):
         "m = r.tokenizer.model\n"
         "vec = torch.cat([t.detach().flatten() for t in list(m.parameters()) + list(m.buffers())])\n"
         "torch.save(vec, f'{sys.argv[1]}/vec{dist.get_rank()}_of{dist.get_world_size()}.pt')\n",
-        29577,
+        free_port(),
     )
     assert torch.equal(v0, v1)
     init = torch.cat(
