@@ -282,7 +282,7 @@ def _steps_to_reach(curve: list[dict], level: float) -> int | None:
 def check_targets(
     tok_results: Mapping[str, dict], total_steps: int, interleaved: Mapping[str, dict] | None = None
 ) -> dict:
-    """The issue's three targets, measured: best mean success, steps to the best baseline, latency vs FAST."""
+    """The three targets, measured: best mean success, steps to the best baseline, latency vs FAST."""
     done = {k: v for k, v in tok_results.items() if v.get("final")}
     if not done:
         return {}
