@@ -133,9 +133,14 @@ class CATokTokenizer:
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> CATokTokenizer:
-        path = Path(path)
-        if not path.is_dir():
-            raise FileNotFoundError(f"tokenizer folder {str(path)!r} does not exist (or is not a folder)")
+        """Load a tokenizer folder, or a tokenizer shipped with the package by name (``catok.pretrained``).
+
+        An existing folder wins over a shipped name; anything else raises FileNotFoundError with
+        the nearest shipped name.
+        """
+        from .pretrained import resolve
+
+        path = resolve(path)
         require_files(path, (CONFIG_NAME, WEIGHTS_NAME, NORMALIZER_NAME))
         try:
             config = CATokConfig.from_dict(json.loads((path / CONFIG_NAME).read_text()))

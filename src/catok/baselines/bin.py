@@ -5,7 +5,7 @@ Axes: B batch, H horizon, D action dims. Token (h, d) sits at position h * D + d
 holds +1) and decodes to its centre, so the error is at most w / 2 in normalized units.
 
 Deviation from OpenVLA: OpenVLA takes ``np.linspace(-1, 1, 256)`` as bin *edges* (255 bins and
-centres, the 256th id unused); here all 256 ids are bins, as the issue specifies.
+centres, the 256th id unused); here all 256 ids are bins.
 """
 
 from __future__ import annotations

@@ -22,7 +22,9 @@ kept on purpose, because the reference has them:
   - a sequence whose bytes are not valid UTF-8 decodes with U+FFFD replacement characters, and in
     strict mode such a string is still "valid" when its length is H * D (its coefficient is huge).
 Raw units in and out: the normalizer wraps the pipeline like openpi/lerobot's Normalize/Unnormalize,
-so the zeros fallback is the q01/q99 midpoint in raw units.
+so the zeros fallback is the q01/q99 midpoint in raw units. That fallback is only visible through
+``decode_with_validity`` (with valid=False); ``decode`` raises ``UndecodableTokensError`` naming the
+sequences and their coefficient counts instead of handing back the made-up chunk.
 """
 
 from __future__ import annotations
@@ -213,6 +215,14 @@ class FASTTokenizer(ActionTokenizer):
         coef, valid, _ = self._coefficients_from_ids(bpe, seqs, mode)
         x_norm = idct(coef / self.scale, axis=1, norm="ortho")  # (B, H, D)
         return self._finish(self._raw(x_norm), valid, batched)
+
+    def _describe_invalid(self, tokens, bad: list[int], mode: str) -> str:
+        seqs, _ = check_variable_tokens(tokens, self.vocab_size)
+        picked = [seqs[i] for i in bad[:4]]
+        _, _, lengths = self._coefficients_from_ids(self._require_bpe(), picked, mode)
+        found = ", ".join(f"sequence {i} gives {n}" for i, n in zip(bad, lengths.tolist(), strict=False))
+        return (f"FAST needs exactly H x D = {self.horizon * self.action_dim} DCT coefficients per chunk; "
+                f"{found}" + (", ..." if len(bad) > 4 else ""))
 
     # ---- persistence ---------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path) -> Path:

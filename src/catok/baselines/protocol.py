@@ -5,6 +5,16 @@ per-dim quantile normalization (q01/q99 -> [-1, 1], clipped; ``catok.normalize``
 training chunks. Numpy in, numpy out; an unbatched chunk (H, D) gives unbatched tokens and back,
 as ``CATokTokenizer`` does.
 
+Every tokenizer also takes the calls of a Hugging Face action processor (FAST's, and
+``catok.processor.CATokProcessor``), so one loop compares any of them::
+
+    ids = tok(actions)                                       # list of B lists of ints
+    chunks = tok.decode(ids, time_horizon=H, action_dim=D)   # (B, H, D) raw units
+
+``decode`` never returns a made-up chunk: a sequence it cannot decode (FAST in strict mode, not
+H x D coefficients long) raises ``UndecodableTokensError`` naming it; ``decode_with_validity``
+returns a validity mask instead, and ``mode="relaxed"`` pads/truncates as lerobot does.
+
 A tokenizer folder always holds ``config.json``; its ``"tokenizer_type"`` field names the class
 that reads it back (``load_tokenizer``). CATok folders are the plain ``CATokTokenizer`` format
 (``"model_type": "catok"``); their variant is read off the decoder config.
@@ -23,7 +33,7 @@ import numpy as np
 import torch
 
 from ..normalize import QuantileNormalizer
-from ..validation import ArrayLike, check_actions, check_tokens
+from ..validation import ArrayLike, as_tensor, check_actions, check_tokens
 
 CONFIG_NAME = "config.json"
 NORMALIZER_NAME = "normalizer.json"
@@ -41,6 +51,57 @@ class DecodeOutput(NamedTuple):
 
     actions: np.ndarray
     valid: np.ndarray
+
+
+class UndecodableTokensError(ValueError):
+    """Some id sequences do not decode to a chunk; ``indices`` lists them (positions in the batch)."""
+
+    def __init__(self, message: str, indices: list[int]) -> None:
+        super().__init__(message)
+        self.indices = indices
+
+
+RETURN_TENSORS = (None, "np", "pt")
+
+
+def batch_of_actions(actions: ArrayLike) -> torch.Tensor | np.ndarray:
+    """[H, D] -> [1, H, D]; [B, H, D] and anything else unchanged (the shape checks come later)."""
+    x, _ = as_tensor(actions, "actions")
+    return x[None] if x.dim() == 2 else x
+
+
+def format_ids(ids: np.ndarray | list[np.ndarray], return_tensors: str | None, name: str
+               ) -> list[list[int]] | np.ndarray | torch.Tensor:
+    """(B, K) ids or a list of B id arrays -> what ``__call__`` returns.
+
+    ``return_tensors`` None: a list of B lists of ints (FAST's processor output); ``"np"``: an
+    int64 (B, K) array; ``"pt"``: an int64 (B, K) tensor. The last two need fixed-length ids.
+    """
+    if return_tensors not in RETURN_TENSORS:
+        raise ValueError(f"return_tensors must be one of {RETURN_TENSORS}, got {return_tensors!r}")
+    if return_tensors is None:
+        return [np.asarray(row).astype(np.int64).tolist() for row in ids]
+    if isinstance(ids, list):
+        lengths = sorted({len(row) for row in ids})
+        raise ValueError(
+            f"return_tensors={return_tensors!r} needs fixed-length ids, but {name} ids are variable length "
+            f"(lengths {lengths[0]}..{lengths[-1]} here); leave return_tensors=None for a list of lists"
+        )
+    arr = np.ascontiguousarray(ids, dtype=np.int64)  # (B, K)
+    return torch.from_numpy(arr) if return_tensors == "pt" else arr
+
+
+def check_layout(time_horizon: int | None, action_dim: int | None, horizon: int, expected_dim: int) -> None:
+    """A ``time_horizon`` / ``action_dim`` passed to ``decode`` must be the tokenizer's own (or None)."""
+    checks = (("time_horizon", time_horizon, horizon), ("action_dim", action_dim, expected_dim))
+    for arg, value, expected in checks:
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or int(value) != expected:
+            raise ValueError(
+                f"{arg}={value!r} does not match this tokenizer, which decodes chunks of "
+                f"time_horizon={horizon}, action_dim={expected_dim}; pass {arg}={expected} or leave it None"
+            )
 
 
 class ActionTokenizer(abc.ABC):
@@ -89,16 +150,51 @@ class ActionTokenizer(abc.ABC):
                              num_steps: int = 1) -> DecodeOutput:
         """Ids -> (raw actions (B, H, D), valid (B,)); see ``DecodeOutput``."""
 
-    def decode(self, tokens: Tokens | ArrayLike, *, mode: str = "strict", num_steps: int = 1) -> np.ndarray:
+    def __call__(self, actions: ArrayLike, *, return_tensors: str | None = None
+                 ) -> list[list[int]] | np.ndarray | torch.Tensor:
+        """Raw chunks [B, H, D] -> ids, as an action processor returns them (FAST's convention).
+
+        One chunk [H, D] is a batch of one. Returns a list of B lists of ints (variable length for
+        FAST); ``return_tensors="np"`` / ``"pt"`` gives an int64 (B, K) array / tensor instead
+        (fixed-length tokenizers only).
+        """
+        return format_ids(self.encode(batch_of_actions(actions)), return_tensors, self.name)
+
+    def decode(self, tokens: Tokens | ArrayLike, time_horizon: int | None = None,
+               action_dim: int | None = None, *, mode: str = "strict", num_steps: int = 1) -> np.ndarray:
         """Ids -> raw actions (B, H, D) (or (H, D) for one unbatched sequence).
 
         Args:
-            mode: ``"strict"`` (a FAST sequence that is not H x D coefficients decodes to the
-                zeros fallback, as in the reference) or ``"relaxed"`` (pad/truncate, as lerobot).
-                Fixed-length tokenizers accept both and behave the same.
+            tokens: a batch (list of id lists, a 2-D int array or tensor) or one 1-D sequence.
+            time_horizon, action_dim: optional, as FAST's processor takes them; when given they
+                must equal ``horizon`` / ``action_dim`` (ValueError otherwise).
+            mode: ``"strict"`` (a FAST sequence must decode to exactly H x D coefficients) or
+                ``"relaxed"`` (pad/truncate, as lerobot). Fixed-length tokenizers accept both and
+                behave the same.
             num_steps: flow ODE steps (CATok flow decoders only; ignored elsewhere).
+
+        Raises:
+            UndecodableTokensError: a sequence does not decode (FAST strict: wrong number of
+                coefficients) or decodes to non-finite values. The reference FAST processor
+                returns zeros there; use ``decode_with_validity`` for a validity mask instead.
         """
-        return self.decode_with_validity(tokens, mode=mode, num_steps=num_steps).actions
+        check_layout(time_horizon, action_dim, self.horizon, self.action_dim)
+        out = self.decode_with_validity(tokens, mode=mode, num_steps=num_steps)
+        valid = np.atleast_1d(out.valid)
+        if not valid.all():
+            bad = [int(i) for i in np.flatnonzero(~valid)]
+            shown = ", ".join(map(str, bad[:8])) + (", ..." if len(bad) > 8 else "")
+            raise UndecodableTokensError(
+                f"{len(bad)} of {len(valid)} {self.name} id sequences cannot be decoded (sequence {shown}): "
+                f"{self._describe_invalid(tokens, bad, mode)}. decode_with_validity() returns a validity "
+                f"mask instead of raising" + ("" if self.fixed_length else "; mode='relaxed' pads/truncates"),
+                bad,
+            )
+        return out.actions
+
+    def _describe_invalid(self, tokens: Tokens | ArrayLike, bad: list[int], mode: str) -> str:
+        """Why the sequences ``bad`` of ``tokens`` do not decode (for the error of ``decode``)."""
+        return "they decode to non-finite values"
 
     def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
         """Decode from the first ``k`` tokens only (ordered tokenizers)."""
