@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Train, evaluate and ship a pretrained tokenizer inside the package, loadable by name afterwards:
+#   CATokTokenizer.from_pretrained(NAME) / CATokProcessor.from_pretrained(NAME).
+#
+# Usage: bash scripts/train_shipped.sh [PRESET] [NAME]
+#   bash scripts/train_shipped.sh                          # preset small (K=16) -> metaworld-mt10
+#   bash scripts/train_shipped.sh k8 metaworld-mt10-k8     # a K=8 preset      -> metaworld-mt10-k8
+#
+# Steps: 1. catok train --data DATA --preset PRESET --out RUNS/shipped-k<K> --threads THREADS
+#        2. catok eval on the held-out episodes of that run (its split.json) -> RUNS/shipped-k<K>/eval.json
+#        3. the tokenizer folder + eval.json + model card (README.md) + processor files
+#           -> DEST/NAME (written atomically by CATokProcessor.save_pretrained)
+# Environment (all optional): DATA (metaworld-mt10), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
+# TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PRESET=${1:-small}
+NAME=${2:-metaworld-mt10}
+DATA=${DATA:-metaworld-mt10}
+THREADS=${THREADS:-2}
+RUNS=${RUNS:-runs}
+DEST=${DEST:-src/catok/pretrained}
+PYTHON=${PYTHON:-python}
+CATOK=${CATOK:-catok}
+TRAIN_ARGS=${TRAIN_ARGS:-}
+
+K=$("$PYTHON" -c "import sys; from catok.presets import get_preset; print(get_preset(sys.argv[1]).model.num_tokens)" "$PRESET")
+RUN="$RUNS/shipped-k$K"
+
+# shellcheck disable=SC2086  # TRAIN_ARGS is a list of words
+TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
+EVAL=("$CATOK" eval --tokenizer "$RUN" --data "$DATA" --episodes val --threads "$THREADS" --json "$RUN/eval.json")
+
+echo "+ ${TRAIN[*]}"
+"${TRAIN[@]}"
+echo "+ ${EVAL[*]}"
+"${EVAL[@]}"
+
+COMMAND="bash scripts/train_shipped.sh $PRESET $NAME   # = ${TRAIN[*]} && ${EVAL[*]}"
+"$PYTHON" - "$RUN" "$DEST/$NAME" "$DATA" "$COMMAND" <<'EOF'
+import sys
+
+from catok.processor import CATokProcessor
+
+run, dest, data, command = sys.argv[1:]
+proc = CATokProcessor.from_pretrained(run)  # picks up run/eval.json as the card's metrics
+path = proc.save_pretrained(dest, data=data, command=command)
+print(f"shipped {proc.tokenizer!r} -> {path}")
+EOF
