@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import catok.pretrained
-from catok.baselines import make_tokenizer
+from catok.baselines import load_tokenizer, make_tokenizer
 from catok.baselines.catok_adapter import CATokAdapter
 from catok.baselines.protocol import UndecodableTokensError
 from catok.card import model_card, write_model_card
@@ -313,6 +313,7 @@ def test_shipped_tokenizers_by_name(folder, tok, chunks, tmp_path, monkeypatch):
         CATokTokenizer.from_pretrained("mini-mt10").encode(chunks), tok.encode(chunks)
     )
     assert CATokProcessor.from_pretrained("mini-mt10")(chunks) == tok.encode(chunks).tolist()
+    assert load_tokenizer("mini-mt10")(chunks) == tok.encode(chunks).tolist()
     with pytest.raises(FileNotFoundError, match=r"Did you mean 'mini-mt10'\? Shipped tokenizers: mini-mt10"):
         CATokTokenizer.from_pretrained("mini-mt1")
     with pytest.raises(FileNotFoundError, match="Did you mean 'mini-mt10'"):

@@ -375,7 +375,11 @@ def expect_type(config: dict[str, Any], name: str, path: str | Path) -> None:
 
 
 def load_tokenizer(path: str | Path) -> ActionTokenizer:
-    """Load any tokenizer folder, dispatching on ``tokenizer_type`` in its config.json."""
+    """Load any tokenizer folder (or a shipped name, ``catok.pretrained``), dispatching on
+    ``tokenizer_type`` in its config.json."""
+    from ..pretrained import resolve
+
+    path = resolve(path)
     config = read_config(path)
     name = config.get("tokenizer_type")
     if name is None and config.get("model_type") == "catok":
