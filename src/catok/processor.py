@@ -220,7 +220,8 @@ class CATokProcessor(ProcessorMixin):
         """Warn or raise, naming each dim, if x (B, H, D) lies beyond the fitted range by > tolerance."""
         norm = self.tokenizer.normalizer
         center, half = norm._center_scale()
-        z = (x.double().numpy() - center) / half  # (B, H, D) normalized, unclipped
+        raw_x = x.detach().cpu().double().numpy()  # (B, H, D)
+        z = (raw_x - center) / half  # (B, H, D) normalized, unclipped
         beyond = np.abs(z).max(axis=(0, 1)) - 1.0  # (D,)
         dims = np.flatnonzero(beyond > self.range_tolerance)
         if not dims.size:
@@ -229,7 +230,7 @@ class CATokProcessor(ProcessorMixin):
         for d in dims[:8]:
             flat = z[..., d].reshape(-1)
             i = int(np.abs(flat).argmax())
-            raw = float(x[..., d].reshape(-1)[i])
+            raw = float(raw_x[..., d].reshape(-1)[i])
             lo, hi = float(norm.q_low[d]), float(norm.q_high[d])
             parts.append(
                 f"dim {d} reaches {raw:.4g}, {beyond[d] * float(half[d]):.3g} beyond its fitted range "
