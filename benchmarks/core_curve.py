@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -37,7 +38,9 @@ def write_results(path_json: Path, result: dict) -> None:
         "",
         f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
         f"{result['batch_size']}, warm-up then cosine decay laid over the wall-clock budget. "
-        f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes.",
+        f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes. Seed "
+        f"{result.get('seed', 0)}; load average {result['loadavg_start'][0]:.2f} at the start"
+        + (f", {result['loadavg_end'][0]:.2f} at the end." if "loadavg_end" in result else "."),
         "",
         "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -106,6 +109,9 @@ def main() -> None:
         "threads": args.threads,
         "lr": train_cfg.lr,
         "batch_size": train_cfg.batch_size,
+        "seed": train_cfg.seed,
+        "ema_decay": train_cfg.ema_decay,
+        "loadavg_start": os.getloadavg(),
         "curve": [],
         "machine": machine_info(),
     }
@@ -124,7 +130,9 @@ def main() -> None:
         if val_eps is None:
             from catok.data.episodes import split_episodes
 
-            _, val_eps = split_episodes(data.num_episodes, train_cfg.val_fraction, train_cfg.seed)
+            _, val_eps = split_episodes(
+                data.num_episodes, train_cfg.val_fraction, train_cfg.seed, groups=data.episode_source
+            )
             state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
@@ -147,6 +155,9 @@ def main() -> None:
             vrr_steps10=report["steps10"]["vrr"],
             val_chunks=len(state["val"]),
             val_episodes=len(val_eps),
+            split={"val": [int(e) for e in val_eps], "seed": train_cfg.seed,
+                   "val_fraction": train_cfg.val_fraction},
+            loadavg_now=os.getloadavg(),
         )
         logging.info(
             "milestone %.1f min (step %d): MSE %.5f VRR@0.02 %.3f (1 step) %.3f (10 steps), %d codes",
@@ -171,6 +182,7 @@ def main() -> None:
         "batch256_steps10": tp["decode_batch256_steps10"],
     }
     result["final_step"] = res.steps
+    result["loadavg_end"] = os.getloadavg()
     write_results(out_json, result)
     logging.info("wrote %s", out_json)
 

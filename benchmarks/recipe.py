@@ -110,6 +110,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, patch_dims=1)), t),
         2.5,
     ),
+    "xpred": ("the flow network predicts x_1 (data), the solver turns it into a velocity",
+              lambda m, t: (_dec(m, prediction="data"), t), 1.0),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),

@@ -67,11 +67,18 @@ class DecoderConfig:
     # "flow": the flow-matching decoder of the paper. "direct": the same MMDiT network used as a
     # plain VQ-VAE decoder (input x_t = 0 at t = 0, predicts the chunk in one pass) -- ablations C/D.
     objective: Literal["flow", "direct"] = "flow"
+    # What the flow network outputs: "velocity" (the paper: v = x_1 - x_0, loss on v) or "data"
+    # (x-prediction: the network outputs x_1; the solver uses v = (x1_hat - x_t) / (1 - t) and the
+    # loss is on x1_hat, i.e. the velocity loss weighted by (1 - t)). With "data" one Euler step
+    # from x_0 returns x1_hat itself, and the network never has to cancel its input noise.
+    prediction: Literal["velocity", "data"] = "velocity"
     # Probability of masking each token at random during training when conditional annealing is
     # off (ablation C: "VQ-VAE + MMDiT + random masking").
     random_token_mask_prob: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.prediction not in ("velocity", "data"):
+            raise ValueError(f"decoder.prediction must be 'velocity' or 'data', got {self.prediction!r}")
         if self.objective not in ("flow", "direct"):
             raise ValueError(f"decoder.objective must be 'flow' or 'direct', got {self.objective!r}")
         if self.objective == "direct" and self.conditional_annealing:

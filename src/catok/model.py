@@ -64,6 +64,10 @@ class CATokModel(nn.Module):
             return self._direct(tokens)
         if x0 is None:
             x0 = tokens.new_zeros(indices.shape[0], self.config.horizon, self.config.action_dim)
+        if self.config.decoder.prediction == "data":  # v = (x1_hat - x_t) / (1 - t); t < 1 on the grid
+            return flow.euler(
+                lambda x, t: (self.decoder(x, t, tokens) - x) / (1 - t).reshape(-1, 1, 1), x0, num_steps
+            )
         return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
 
     def _direct(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -100,8 +104,11 @@ class CATokModel(nn.Module):
             t = self.sample_t(x1.shape[0], x1.device)  # (B,)
             x0 = torch.randn_like(x1)
             x_t = flow.interpolate(x0, x1, t)
-            target = flow.target_velocity(x0, x1)  # (B, H, D)
-            v = self.decoder(x_t, t, vq.quantized)
+            if self.config.decoder.prediction == "data":  # x-prediction: the loss is on x1_hat
+                v, target = self.decoder(x_t, t, vq.quantized), x1
+            else:
+                target = flow.target_velocity(x0, x1)  # (B, H, D)
+                v = self.decoder(x_t, t, vq.quantized)
         l_fm = (v - target).abs().mean()
         # DCT along time: (H, H) @ (B, H, D)
         l_smooth = (torch.einsum("kh,bhd->bkd", self.dct, v - target)).abs().mean()

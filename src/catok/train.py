@@ -248,8 +248,11 @@ def _run(
         if best["state"] is not None:
             save_file(best["state"], str(folder / BEST_NAME))
 
-    def user_callback(done: int) -> bool | None:
-        return callback(done, model, normalizer) if callback is not None else None
+    ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+
+    def user_callback(done: int) -> bool | None:  # sees the weights that would be published
+        with ema.applied(model) if ema is not None else contextlib.nullcontext(model):
+            return callback(done, model, normalizer) if callback is not None else None
 
     published: dict = {}
 
@@ -276,7 +279,7 @@ def _run(
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
         accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
         on_log=on_log, callback=user_callback if callback is not None else None,
-        before_step=before_step, progress=progress, desc="train", samples_per_step=cfg.batch_size,
+        before_step=before_step, progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
     )
     final_model = published.get("model", model.eval())
     tok = CATokTokenizer(model_config, normalizer, final_model)
@@ -309,7 +312,8 @@ def train(
             simulate an interruption; the schedule still runs to ``train_config.steps``.
         max_seconds: stop (with a checkpoint) once this much wall time has passed.
         callback: called as ``callback(step, model, normalizer)`` after every step on the main
-            process (e.g. for time-based evaluation); returning True stops training.
+            process (e.g. for time-based evaluation), with the EMA weights swapped in when the run
+            keeps an EMA; returning True stops training.
     """
     cfg = train_config
     if model_config.action_dim != data.action_dim:

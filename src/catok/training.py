@@ -264,6 +264,7 @@ def run_loop(
     progress: bool = True,
     desc: str = "train",
     samples_per_step: int | None = None,
+    ema: WeightEMA | None = None,
 ) -> LoopResult:
     """Train ``model`` with AdamW over ``param_groups`` and write checkpoints / the log under ``out``.
 
@@ -284,6 +285,8 @@ def run_loop(
         callback: ``callback(step)`` after every step on the main process; True stops training.
         before_step: ``before_step(step, progress)`` before each step (e.g. a restart policy).
         samples_per_step: global batch size, for the throughput column of the log.
+        ema: the caller's ``WeightEMA`` of ``model`` (so that its callbacks can use it); one is made
+            from ``cfg.ema_decay`` if None.
     """
     from accelerate import Accelerator
 
@@ -294,7 +297,8 @@ def run_loop(
         raise ValueError("resume needs an output folder")
     optimizer = torch.optim.AdamW(param_groups, lr=cfg.lr, betas=betas)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)  # the factor is set per step
-    ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    if ema is None and cfg.ema_decay > 0:
+        ema = WeightEMA(model, cfg.ema_decay)
     start_step = 0
     if resume:
         ckpt = find_checkpoint(out)
