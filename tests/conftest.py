@@ -56,6 +56,8 @@ def two_ranks(tmp_path):
             [*cmd, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300
         )
         assert proc.returncode == 0, proc.stderr[-3000:]
-        return out, torch.load(out / "vec0_of2.pt"), torch.load(out / "vec1_of2.pt")
+        return out, torch.load(out / "vec0_of2.pt", weights_only=True), torch.load(
+            out / "vec1_of2.pt", weights_only=True
+        )
 
     return run

@@ -151,7 +151,7 @@ def test_spec_errors():
         load_data("metaworld-mt10@0,4")
     with pytest.raises(FileNotFoundError, match="Did you mean the bundled dataset 'metaworld-mt10'"):
         load_data("metaworld-mt1")
-    with pytest.raises(FileNotFoundError, match="'nope.h5' is neither a bundled dataset"):
+    with pytest.raises(FileNotFoundError, match="'nope.h5' is neither a bundled or generated dataset"):
         load_data("metaworld-mt10:1,nope.h5:2")
 
 
