@@ -12,7 +12,7 @@ With images (a SigLIP vision tower in every policy; the data must carry camera i
 
 Same backbone (a random tiny Llama: hidden 128, 4 layers, 4 heads, intermediate 256), same bundled
 MT10 data, same steps, batch and seed for every tokenizer (``catok.policy.compare.run_compare``).
-CATok: the folder of the lead's 2-hour core run if it is finished (``runs/core_curve/run``), else a
+CATok: the folder of the 2-hour core-curve run if it is finished (``runs/core_curve/run``), else a
 snapshot of that run's latest checkpoint, else a small-preset CATok fitted here for 5 minutes.
 """
 

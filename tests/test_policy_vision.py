@@ -132,7 +132,7 @@ def test_vision_closed_loop_episode(bin_tok, image_data):
     pol = vision_policy(bin_tok, image_data)
     r = evaluate_policy(pol, ["reach-v3"], 1, max_steps=12, latency_chunks=2)
     assert r["robustness"]["chunks"] == 2 and r["rollout"]["render_s"] > 0
-    assert r["latency_ms"]["total"] > 0 and 0.0 <= r["success"]["mean"] <= 1.0
+    assert r["latency_ms"]["total"] > 0 and r["success"]["mean"] in (0.0, 1.0)  # one episode: 0 or 1
 
 
 def test_paligemma_folder_is_split_into_tower_projector_and_lm(bin_tok, image_data, tmp_path):

@@ -71,7 +71,9 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 def _overrides(args: argparse.Namespace, train_cfg):
     changes = {
-        k: getattr(args, k) for k in ("steps", "batch_size", "lr", "seed") if getattr(args, k) is not None
+        k: getattr(args, k)
+        for k in ("steps", "batch_size", "lr", "seed", "ema_decay")
+        if getattr(args, k, None) is not None
     }
     if changes.get("steps") is not None:
         changes.setdefault("eval_every", min(train_cfg.eval_every, changes["steps"]))
@@ -90,6 +92,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     if args.horizon:
         model_cfg = model_cfg.replace(horizon=args.horizon)
+    if args.num_tokens:
+        model_cfg = model_cfg.replace(num_tokens=args.num_tokens)
+    if args.codebook_size:
+        from dataclasses import replace
+
+        from .data.episodes import split_data
+        from .train import suggested_codebook_size
+
+        size = args.codebook_size
+        if size == "auto":  # the capacity rule on the training episodes of this split
+            split = split_data(data, preset.train.val_fraction, args.seed or preset.train.seed)
+            rows = int((data.episode_ends[split.train] - data.episode_starts[split.train]).sum())
+            size = min(suggested_codebook_size(rows, model_cfg.horizon, model_cfg.num_tokens),
+                       model_cfg.quantizer.codebook_size)
+            print(f"--codebook-size auto: {size} codes for {rows} training steps")
+        elif not size.isdigit() or int(size) < 2:
+            raise ValueError(f"--codebook-size must be an integer >= 2 or 'auto', got {size!r}")
+        model_cfg = model_cfg.replace(quantizer=replace(model_cfg.quantizer, codebook_size=int(size)))
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
     if result.split["val"] and args.eval and _is_main():
@@ -126,7 +146,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"{args.data} has {data.action_dim}-D actions but the tokenizer expects {tok.action_dim}"
         )
     episodes, split = None, None
-    split_file = Path(args.tokenizer) / "split.json"
+    from .pretrained import resolve
+
+    split_file = resolve(args.tokenizer) / "split.json"  # a folder, or a shipped tokenizer's
     if args.episodes == "val":
         if not split_file.is_file():
             raise FileNotFoundError(f"--episodes val needs {split_file}; use --episodes all")
@@ -225,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
     t.add_argument("--horizon", type=int, help="override the preset's H")
+    t.add_argument("--num-tokens", type=int, help="override the preset's K")
+    t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "
+                   "rule: at most (training steps / H) x K codes, a power of two)")
+    t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")
