@@ -160,3 +160,19 @@ def test_bench_holds_out_the_episodes_train_holds_out_on_a_mixture(tmp_path):
     assert set(data.episode_source[trained["val"]].tolist()) == {0, 1}  # each source holds out episodes
     # a split that ignores the sources holds out other episodes here: the test can tell them apart
     assert split_episodes(data.num_episodes, 0.1, trained["seed"])[1].tolist() != trained["val"]
+
+
+def test_bench_says_plainly_when_a_learned_tokenizer_is_worse_than_fast():
+    from catok.bench.report import fidelity_verdicts
+
+    def entry(vrr, mse, tokens):
+        return {"vrr": {"0.02": vrr}, "mse": mse, "tokens_per_chunk_mean": tokens}
+
+    result = {"tokenizers": {"fast": entry(0.99, 3e-4, 17.7), "catok": entry(0.62, 5e-3, 16.0),
+                             "oat": entry(0.995, 2e-4, 8.0), "bin": entry(0.5, 1e-2, 80.0)}}
+    verdicts = fidelity_verdicts(result)
+    assert len(verdicts) == 1  # oat is better than FAST, bin is not learned
+    assert verdicts[0].startswith("catok reconstructs worse than FAST") and "0.620" in verdicts[0]
+    assert "0.990" in verdicts[0]
+    del result["tokenizers"]["fast"]
+    assert fidelity_verdicts(result) == []

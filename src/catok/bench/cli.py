@@ -37,6 +37,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
               + ", ".join(f"{dec[k]:.2f}" for k in CORRUPTIONS))
     for t in result["targets"]:
         print(f"[{'met' if t['met'] else 'NOT met'}] {t['tokenizer']}: {t['target']}: {t['measured']}")
+    from .report import fidelity_verdicts
+
+    for verdict in fidelity_verdicts(result):
+        print(f"\n{verdict}")
     print(f"wrote {args.out}/results.json, results.md and figures")
     return 0
 

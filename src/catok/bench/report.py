@@ -125,6 +125,29 @@ def _f(v: Any, fmt: str = ".3f") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
+LEARNED = ("catok", "oat")
+
+
+def fidelity_verdicts(result: dict) -> list[str]:
+    """One plain sentence per learned tokenizer that reconstructs worse than FAST on this data."""
+    toks = result["tokenizers"]
+    fast = toks.get("fast")
+    if fast is None:
+        return []
+    out = []
+    for name, r in toks.items():
+        if not name.startswith(LEARNED) or r["vrr"]["0.02"] >= fast["vrr"]["0.02"]:
+            continue
+        out.append(
+            f"{name} reconstructs worse than FAST on this data: held-out VRR@0.02 {r['vrr']['0.02']:.3f} "
+            f"against FAST's {fast['vrr']['0.02']:.3f} (MSE {r['mse']:.2e} against {fast['mse']:.2e}), with "
+            f"{r['tokens_per_chunk_mean']:.1f} tokens per chunk against FAST's "
+            f"{fast['tokens_per_chunk_mean']:.1f}. Where precision matters more than sequence length, "
+            f"use FAST here, or give {name} more training time or data."
+        )
+    return out
+
+
 def results_markdown(result: dict) -> str:
     toks, d, sp = result["tokenizers"], result["data"], result["split"]
     v, m = result["versions"], result["machine"]
@@ -173,6 +196,9 @@ def results_markdown(result: dict) -> str:
         lines.append(f"| {n} | {r['tokens_per_chunk_mean']:.1f} ({r['tokens_per_chunk_max']}) | "
                      f"{r['cr']:.2f} | {r['mse']:.2e} | {r['mae']:.4f} | {r['mse_raw']:.2e} | "
                      + " | ".join(f"{r['vrr'][s]:.3f}" for s in sig) + f" | {r['vrr_x_cr']:.2f} | {how} |")
+    verdicts = fidelity_verdicts(result)
+    if verdicts:
+        lines += [""] + [f"**{v}**" for v in verdicts]
     multi = [(n, s, b) for n, r in toks.items() if len(r["by_decode_steps"]) > 1
              for s, b in r["by_decode_steps"].items()]
     if multi:
