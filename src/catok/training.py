@@ -276,7 +276,7 @@ def run_loop(
         publish: called once on the main process at the end with the EMA (or None) to write the
             finished folder.
         checkpoint_state: extra JSON saved in every checkpoint's ``state.json`` (e.g. the split).
-        resume: load model, optimizer, scheduler and EMA from ``out/checkpoint`` (the caller has
+        resume: load model, optimizer and EMA from ``out/checkpoint`` (the caller has
             already loaded the model weights it needs to rebuild; this loads them again, verified).
         stop_after: stop (with a checkpoint) after this many steps of this call.
         max_seconds: stop (with a checkpoint) once this much wall time has passed.
@@ -296,7 +296,6 @@ def run_loop(
     if resume and out is None:
         raise ValueError("resume needs an output folder")
     optimizer = torch.optim.AdamW(param_groups, lr=cfg.lr, betas=betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)  # the factor is set per step
     if ema is None and cfg.ema_decay > 0:
         ema = WeightEMA(model, cfg.ema_decay)
     start_step = 0
@@ -306,7 +305,6 @@ def run_loop(
         start_step = int(state["step"])
         opt_state = torch.load(ckpt / OPTIMIZER_NAME, weights_only=True)
         optimizer.load_state_dict(opt_state["optimizer"])
-        scheduler.load_state_dict(opt_state["scheduler"])
         if ema is not None:
             if not (ckpt / EMA_NAME).is_file():
                 raise CheckpointError(f"{ckpt} has no {EMA_NAME} but this run keeps a weight EMA")
@@ -331,8 +329,7 @@ def run_loop(
     def save(step: int) -> None:
         def write(tmp: Path) -> None:
             write_model(tmp)
-            torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()},
-                       tmp / OPTIMIZER_NAME)
+            torch.save({"optimizer": optimizer.state_dict()}, tmp / OPTIMIZER_NAME)
             if ema is not None:
                 save_file({k: v.contiguous() for k, v in ema.shadow.items()}, str(tmp / EMA_NAME))
 
@@ -364,7 +361,6 @@ def run_loop(
         if cfg.grad_clip is not None:
             grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
         optimizer.step()
-        scheduler.step()
         if ema is not None:
             ema.update(model)
         done = step + 1
