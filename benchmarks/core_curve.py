@@ -128,11 +128,9 @@ def main() -> None:
             return False
         pending.pop(0)
         if val_eps is None:
-            from catok.data.episodes import split_episodes
+            from catok.data.episodes import split_data
 
-            _, val_eps = split_episodes(
-                data.num_episodes, train_cfg.val_fraction, train_cfg.seed, groups=data.episode_source
-            )
+            _, val_eps = split_data(data, train_cfg.val_fraction, train_cfg.seed)
             state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)

@@ -24,7 +24,7 @@ from safetensors.torch import load_file, save_file
 from . import metrics
 from ._io import atomic_write_bytes, atomic_write_json
 from .config import CATokConfig, TrainConfig
-from .data.episodes import ChunkDataset, EpisodeData, split_episodes
+from .data.episodes import ChunkDataset, EpisodeData, split_data
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .tokenizer import CATokTokenizer
@@ -328,11 +328,9 @@ def train(
         train_eps, val_eps = np.asarray(split["train"], np.int64), np.asarray(split["val"], np.int64)
         normalizer = QuantileNormalizer.load(folder / "normalizer.json")
     else:
-        train_eps, val_eps = split_episodes(
-            data.num_episodes, cfg.val_fraction, cfg.seed, groups=data.episode_source
-        )
-        split = {"train": train_eps.tolist(), "val": val_eps.tolist(), "seed": cfg.seed,
-                 "val_fraction": cfg.val_fraction}
+        episode_split = split_data(data, cfg.val_fraction, cfg.seed)
+        train_eps, val_eps = episode_split.train, episode_split.val
+        split = episode_split.to_dict()
         normalizer = fit_normalizer(data, train_eps, cfg.seed)
     train_ds = ChunkDataset(data, train_eps, model_config.horizon, cfg.stride)
     val_ds = ChunkDataset(data, val_eps, model_config.horizon, cfg.stride) if len(val_eps) else None
