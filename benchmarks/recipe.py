@@ -59,7 +59,8 @@ def _deepen(cfg, depth):
 
 # name -> (description, f(model_cfg, train_cfg) -> (model_cfg, train_cfg), relative cost per step)
 VARIANTS: dict[str, tuple[str, object, float]] = {
-    "base": ("the `small` preset before this study", lambda m, t: (m, t), 1.0),
+    "base": ("the preset as it is", lambda m, t: (m, t), 1.0),
+    "old_lr": ("peak lr 1e-3 (the `small` preset before this study)", lambda m, t: (m, t.replace(lr=1e-3)), 1.0),
     "ema": (
         "weight EMA 0.999 for validation and publishing",
         lambda m, t: (m, t.replace(ema_decay=0.999)),
@@ -259,6 +260,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(RESULTS / "recipe_screen"))
+    ap.add_argument("--note", default="", help="a sentence for the head of the results (e.g. what base was)")
     ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--variant", help=argparse.SUPPRESS)
     ap.add_argument("--seed", type=int, help=argparse.SUPPRESS)

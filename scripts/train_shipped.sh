@@ -11,7 +11,9 @@
 #        3. the tokenizer folder + eval.json + model card (README.md) + processor files
 #           -> DEST/NAME (written atomically by CATokProcessor.save_pretrained)
 # Environment (all optional): DATA (metaworld-mt10), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
-# TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok).
+# TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok),
+# FROM_RUN (a folder that `catok train --data DATA --preset PRESET` already wrote, e.g. the main job's
+# runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -26,25 +28,34 @@ CATOK=${CATOK:-catok}
 TRAIN_ARGS=${TRAIN_ARGS:-}
 
 K=$("$PYTHON" -c "import sys; from catok.presets import get_preset; print(get_preset(sys.argv[1]).model.num_tokens)" "$PRESET")
-RUN="$RUNS/shipped-k$K"
+RUN="${FROM_RUN:-$RUNS/shipped-k$K}"
 
 # shellcheck disable=SC2086  # TRAIN_ARGS is a list of words
 TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
 EVAL=("$CATOK" eval --tokenizer "$RUN" --data "$DATA" --episodes val --threads "$THREADS" --json "$RUN/eval.json")
 
-echo "+ ${TRAIN[*]}"
-"${TRAIN[@]}"
+if [ -z "${FROM_RUN:-}" ]; then
+  echo "+ ${TRAIN[*]}"
+  "${TRAIN[@]}"
+else
+  TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN")
+  echo "shipping the existing run $RUN (made by: ${TRAIN[*]})"
+fi
 echo "+ ${EVAL[*]}"
 "${EVAL[@]}"
 
 COMMAND="bash scripts/train_shipped.sh $PRESET $NAME   # = ${TRAIN[*]} && ${EVAL[*]}"
 "$PYTHON" - "$RUN" "$DEST/$NAME" "$DATA" "$COMMAND" <<'EOF'
+import shutil
 import sys
+from pathlib import Path
 
 from catok.processor import CATokProcessor
 
 run, dest, data, command = sys.argv[1:]
 proc = CATokProcessor.from_pretrained(run)  # picks up run/eval.json as the card's metrics
 path = proc.save_pretrained(dest, data=data, command=command)
+# The held-out episodes, so that `catok eval --tokenizer NAME --episodes val` reproduces the card.
+shutil.copyfile(Path(run) / "split.json", Path(path) / "split.json")
 print(f"shipped {proc.tokenizer!r} -> {path}")
 EOF

@@ -55,6 +55,18 @@ _CPU_SMALL_MODEL = CATokConfig(
     decoder=DecoderConfig(depth=2, num_heads=4),
 )
 
+# The CPU training recipe (docs/recipe.md): peak lr 4e-3 (was 1e-3), warm-up 200 steps, cosine to
+# zero over 6000 steps, batch 64. The recipe study found the learning rate the lever at this scale.
+_CPU_TRAIN = TrainConfig(
+    steps=6000,
+    batch_size=64,
+    lr=4e-3,
+    weight_decay=1e-2,
+    warmup_steps=200,
+    eval_every=1000,
+    save_every=1000,
+)
+
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in (
@@ -64,16 +76,14 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "small",
             _CPU_SMALL_MODEL,
-            TrainConfig(
-                steps=6000,
-                batch_size=64,
-                lr=1e-3,
-                weight_decay=1e-2,
-                warmup_steps=200,
-                eval_every=1000,
-                save_every=1000,
-            ),
+            _CPU_TRAIN,
             "CPU main job: width 64, 2+2 layers, one encoder token per timestep, K=16, |C|=4096",
+        ),
+        Preset(
+            "k8",
+            _CPU_SMALL_MODEL.replace(num_tokens=8),
+            _CPU_TRAIN,
+            "the paper's CATok_8 at CPU size: the `small` preset with K=8",
         ),
         Preset(
             "tiny",
