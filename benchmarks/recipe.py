@@ -60,7 +60,7 @@ def _deepen(cfg, depth):
 # name -> (description, f(model_cfg, train_cfg) -> (model_cfg, train_cfg), relative cost per step)
 VARIANTS: dict[str, tuple[str, object, float]] = {
     "base": ("the preset as it is", lambda m, t: (m, t), 1.0),
-    "old_lr": ("peak lr 1e-3 (the `small` preset before this study)", lambda m, t: (m, t.replace(lr=1e-3)), 1.0),
+    "old_lr": ("peak lr 1e-3 (the `small` preset before this study)", lambda m, t: (m, t.replace(lr=1e-3)), 1.0),  # noqa: E501
     "ema": (
         "weight EMA 0.999 for validation and publishing",
         lambda m, t: (m, t.replace(ema_decay=0.999)),
@@ -206,7 +206,7 @@ def aggregate(runs: list[dict], variants: list[str], datas: list[str]) -> tuple[
         lines += [
             f"### {d}",
             "",
-            "| variant | steps | VRR@0.02 1 step | VRR@0.02 10 steps | MSE 1 step | Δ VRR@0.02 vs base (paired) | seeds |",
+            "| variant | steps | VRR@0.02 1 step | VRR@0.02 10 steps | MSE 1 step | Δ VRR@0.02 vs base (paired) | seeds |",  # noqa: E501
             "|---|---|---|---|---|---|---|",
         ]
         for v in variants:
@@ -236,7 +236,7 @@ def aggregate(runs: list[dict], variants: list[str], datas: list[str]) -> tuple[
                 else f"{np.mean(paired):+.3f} ({', '.join(f'{x:+.3f}' for x in paired)})"
             )
             lines.append(
-                f"| {v} | {int(np.mean(entry['steps']))} | {v1.mean():.3f} ± {v1.std():.3f} | {v10.mean():.3f} ± {v10.std():.3f} | "
+                f"| {v} | {int(np.mean(entry['steps']))} | {v1.mean():.3f} ± {v1.std():.3f} | {v10.mean():.3f} ± {v10.std():.3f} | "  # noqa: E501
                 f"{m1.mean():.5f} ± {m1.std():.5f} | {delta} | {len(rs)} |"
             )
         lines.append("")

@@ -1,0 +1,79 @@
+"""`catok bench` on every kind of generated action data, with FAST beside CATok.
+
+For each kind (``catok.data.synthetic``: joint-space targets, bimanual, human-like teleoperation,
+few episodes) it runs ``catok bench --data synthetic-KIND --tokenizers fast,catok`` with the given
+wall-clock budget for CATok, then writes a summary of held-out VRR@0.02, MSE and tokens per chunk,
+and whether CATok reaches at least 0.95 of FAST's VRR@0.02 with fewer tokens per chunk.
+
+    PYTHONPATH=src python benchmarks/suite.py --budget-minutes 3 --threads 2 --out benchmarks/results/suite
+
+Writes OUT/<kind>/results.{json,md} (the full bench of each kind) and OUT/summary.{json,md}.
+Run it alone: the budgets are wall clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KINDS = ("joint", "bimanual", "teleop", "small")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--kinds", default=",".join(KINDS))
+    ap.add_argument("--budget-minutes", type=float, default=3.0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "suite"))
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    rows, load0 = [], os.getloadavg()
+    for kind in args.kinds.split(","):
+        dest = out / kind
+        cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", f"synthetic-{kind}", "--tokenizers",
+               "fast,catok", "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
+               "--preset", args.preset, "--out", str(dest), "--no-plots", "--no-progress"]
+        print("+", " ".join(cmd), flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, env=env)
+        res = json.loads((dest / "results.json").read_text())
+        fast, cat = res["tokenizers"]["fast"], res["tokenizers"]["catok"]
+        ratio = cat["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
+        rows.append({
+            "kind": kind, "action_dim": res["data"]["action_dim"], "episodes": res["data"]["episodes"],
+            "steps": res["data"]["steps"], "fast_vrr": fast["vrr"]["0.02"], "catok_vrr": cat["vrr"]["0.02"],
+            "fast_mse": fast["mse"], "catok_mse": cat["mse"], "fast_tokens": fast["tokens_per_chunk_mean"],
+            "catok_tokens": cat["tokens_per_chunk_mean"], "ratio": ratio,
+            "met": bool(ratio >= 0.95 and cat["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"]),
+            "catok_fit": cat["fit"], "seconds": time.perf_counter() - t0,
+        })
+    summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "preset": args.preset,
+               "loadavg_start": load0, "loadavg_end": os.getloadavg(), "rows": rows}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    lines = [f"# CATok and FAST on generated data of other kinds ({args.budget_minutes:g}-minute CATok budget, "  # noqa: E501
+             f"{args.threads} threads)", "",
+             f"Load average {load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end. Held-out "
+             "episodes of each kind (the split `catok train` makes); full tables in each kind's results.md.",
+             "", "| data | D | episodes | FAST VRR@0.02 | CATok VRR@0.02 | CATok / FAST | FAST MSE | CATok MSE | "  # noqa: E501
+             "tokens FAST | tokens CATok | target (>= 0.95 x FAST, fewer tokens) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| [synthetic-{r['kind']}]({r['kind']}/results.md) | {r['action_dim']} | {r['episodes']} | "  # noqa: E501
+                     f"{r['fast_vrr']:.3f} | {r['catok_vrr']:.3f} | {r['ratio']:.2f} | {r['fast_mse']:.2e} | "
+                     f"{r['catok_mse']:.2e} | {r['fast_tokens']:.1f} | {r['catok_tokens']:.0f} | "
+                     f"{'met' if r['met'] else 'missed'} |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
