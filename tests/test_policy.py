@@ -420,3 +420,24 @@ def test_policy_with_catok_ablations(name, chunks, data, tmp_path):
     assert torch.equal(
         again.generate_ids(["reach"], _obs(data, 1)), pol.generate_ids(["reach"], _obs(data, 1))
     )
+
+
+def test_policy_presets_hold_the_papers_settings():
+    import argparse
+
+    from catok.policy.cli import _train_config
+    from catok.policy.presets import get_policy_preset
+
+    libero = get_policy_preset("libero").train
+    assert (libero.steps, libero.batch_size, libero.lr, libero.weight_decay) == (30_000, 32, 2.5e-5, 1e-10)
+    bridge = get_policy_preset("bridge").train
+    assert (bridge.steps, bridge.batch_size, bridge.lr, bridge.weight_decay) == (60_000, 64, 1e-5, 1e-8)
+    robotwin = get_policy_preset("robotwin").train
+    assert (robotwin.steps, robotwin.batch_size, robotwin.lr) == (40_000, 32, 1e-5)
+    with pytest.raises(ValueError, match="Did you mean 'libero'"):
+        get_policy_preset("libro")
+    args = argparse.Namespace(preset="bridge", steps=10, batch_size=None, lr=None, seed=3)
+    cfg = _train_config(args, 500)  # flags override the preset, the rest comes from it
+    assert (cfg.steps, cfg.batch_size, cfg.lr, cfg.weight_decay, cfg.seed) == (10, 64, 1e-5, 1e-8, 3)
+    plain = _train_config(argparse.Namespace(preset=None, steps=None, batch_size=None, lr=None, seed=0), 500)
+    assert (plain.steps, plain.batch_size, plain.lr) == (2000, 64, 1e-3)

@@ -16,14 +16,29 @@ def _threads(n: int | None) -> None:
 def _train_config(args: argparse.Namespace, save_every: int):
     from .train import PolicyTrainConfig
 
+    if getattr(args, "preset", None):  # a named setting; explicit flags still override it
+        from .presets import get_policy_preset
+
+        base = get_policy_preset(args.preset).train
+        steps = args.steps if args.steps is not None else base.steps
+        return base.replace(
+            steps=steps,
+            batch_size=args.batch_size if args.batch_size is not None else base.batch_size,
+            lr=args.lr if args.lr is not None else base.lr,
+            seed=args.seed,
+            warmup_steps=min(base.warmup_steps, max(steps // 10, 1)),
+            save_every=min(save_every, steps),
+            log_every=min(base.log_every, steps),
+        )
+    steps = args.steps if args.steps is not None else 2000
     return PolicyTrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
+        steps=steps,
+        batch_size=args.batch_size if args.batch_size is not None else 64,
+        lr=args.lr if args.lr is not None else 1e-3,
         seed=args.seed,
-        warmup_steps=min(100, max(args.steps // 10, 1)),
-        save_every=min(save_every, args.steps),
-        log_every=min(50, args.steps),
+        warmup_steps=min(100, max(steps // 10, 1)),
+        save_every=min(save_every, steps),
+        log_every=min(50, steps),
     )
 
 
@@ -123,7 +138,7 @@ def cmd_policy_compare(args: argparse.Namespace) -> int:
     for item in args.tokenizers.split(","):
         label, _, spec = item.partition("=")
         specs[label] = spec or label
-    cfg = _train_config(args, args.steps)
+    cfg = _train_config(args, 10**9)  # one checkpoint, at the end
     fractions = [float(f) for f in args.eval_at.split(",")]
     res = run_compare(
         specs,
@@ -165,9 +180,11 @@ def add_policy_parser(sub) -> argparse.ArgumentParser:
             help="image input through a vision tower: siglip-tiny, siglip-test or a vision config "
             "JSON (the data must carry images: catok data metaworld --image-size S)",
         )
-        q.add_argument("--steps", type=int, default=2000)
-        q.add_argument("--batch-size", type=int, default=64)
-        q.add_argument("--lr", type=float, default=1e-3)
+        q.add_argument("--steps", type=int, help="default 2000 (or the preset's)")
+        q.add_argument("--batch-size", type=int, help="default 64 (or the preset's)")
+        q.add_argument("--lr", type=float, help="default 1e-3 (or the preset's)")
+        q.add_argument("--preset", help="named training settings: libero, bridge, robotwin (the paper's, "
+                       "GPU-scale) or cpu; flags override it")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--horizon", type=int, default=20, help="H of tokenizers fitted here")
         q.add_argument("--n-execute", type=int, default=10, help="actions executed per chunk")
