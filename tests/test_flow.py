@@ -62,3 +62,24 @@ def test_dct_matrix_matches_scipy():
     x = np.random.default_rng(0).normal(size=(20, 4))
     ours = dct_matrix(20).double().numpy() @ x
     np.testing.assert_allclose(ours, scipy.fft.dct(x, type=2, norm="ortho", axis=0), atol=1e-5)
+
+
+def test_tail_dropout_keeps_a_prefix_in_training_only():
+    import dataclasses
+
+    from catok import get_preset
+    from catok.decoder import FlowDecoder
+
+    base = get_preset("tiny").model
+    cfg = base.replace(decoder=dataclasses.replace(base.decoder, tail_dropout_prob=1.0))
+    dec = FlowDecoder(cfg).train()
+    torch.manual_seed(0)
+    t = torch.zeros(256)  # annealing masks nothing at t = 0: only the tail dropout acts
+    active = dec.active_tokens(t)
+    kept = active.sum(1)
+    assert torch.equal(active, torch.arange(cfg.num_tokens)[None] < kept[:, None])  # prefixes
+    assert kept.min() == 1 and kept.max() == cfg.num_tokens and len(kept.unique()) == cfg.num_tokens
+    late = dec.active_tokens(torch.full((256,), 0.5))  # with annealing: the head is masked too
+    assert not late[:, : cfg.num_tokens // 2].any()
+    dec.eval()
+    assert dec.active_tokens(t).all()  # never at decode time

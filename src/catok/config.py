@@ -75,6 +75,11 @@ class DecoderConfig:
     # Probability of masking each token at random during training when conditional annealing is
     # off (ablation C: "VQ-VAE + MMDiT + random masking").
     random_token_mask_prob: float = 0.0
+    # Tail dropout (OAT's nested dropout, beyond the paper): in training, with this probability per
+    # chunk, keep a uniformly drawn prefix of k in 1..K tokens and zero the rest, on top of the
+    # annealing mask, so that decoding a prefix with a zeroed tail (anytime decoding) is in
+    # distribution. 0 = off (the paper).
+    tail_dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.prediction not in ("velocity", "data"):
@@ -85,6 +90,8 @@ class DecoderConfig:
             raise ValueError(
                 "decoder.objective='direct' (VQ-VAE) has no flow time: set conditional_annealing=False"
             )
+        if not 0.0 <= self.tail_dropout_prob <= 1.0:
+            raise ValueError(f"tail_dropout_prob must be in [0, 1], got {self.tail_dropout_prob}")
         if not 0.0 <= self.random_token_mask_prob < 1.0:
             raise ValueError(f"random_token_mask_prob must be in [0, 1), got {self.random_token_mask_prob}")
 

@@ -23,6 +23,7 @@ class FlowDecoder(nn.Module):
         self.num_tokens = config.num_tokens
         self.conditional_annealing = dec.conditional_annealing
         self.random_token_mask_prob = dec.random_token_mask_prob
+        self.tail_dropout_prob = dec.tail_dropout_prob
         self.x_in = nn.Linear(config.action_dim, config.width)
         self.x_pos = nn.Parameter(torch.randn(1, config.horizon, config.width) * 0.02)
         # Slot embeddings are added after masking, so a masked slot carries no token information.
@@ -59,11 +60,23 @@ class FlowDecoder(nn.Module):
     def active_tokens(self, t: torch.Tensor) -> torch.Tensor:
         """(B,) -> (B, K) bool: which token embeddings condition the velocity at time t."""
         if self.conditional_annealing:
-            return flow.annealing_mask(t, self.num_tokens)
+            active = flow.annealing_mask(t, self.num_tokens)
+            if self.training and self.tail_dropout_prob > 0:
+                active &= self.tail_keep(t.shape[0], t.device)
+            return active
         active = torch.ones(t.shape[0], self.num_tokens, dtype=torch.bool, device=t.device)
+        if self.training and self.tail_dropout_prob > 0:
+            active &= self.tail_keep(t.shape[0], t.device)
         if self.training and self.random_token_mask_prob > 0:  # seam for the VQ-VAE ablation C
             active &= torch.rand(active.shape, device=t.device) >= self.random_token_mask_prob
         return active
+
+    def tail_keep(self, batch: int, device: torch.device) -> torch.Tensor:
+        """(B, K) bool: True on a prefix of k ~ U{1..K} tokens for a ``tail_dropout_prob`` share of the
+        rows, all True elsewhere (training only)."""
+        k = torch.randint(1, self.num_tokens + 1, (batch,), device=device)
+        k = torch.where(torch.rand(batch, device=device) < self.tail_dropout_prob, k, self.num_tokens)
+        return torch.arange(self.num_tokens, device=device)[None] < k[:, None]
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """x_t (B, H, D), t (B,), tokens (B, K, W) = phi(e_c) -> velocity (B, H, D)."""
