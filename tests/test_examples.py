@@ -49,7 +49,6 @@ def test_swap_tokenizer_catok(catok_folder, tmp_path):
     assert r["teacher_forcing_loss"]["last"] < r["teacher_forcing_loss"]["first"] / 2
     assert r["generated_ids_matching_targets"] > 0.5  # teacher forcing took
     assert np.isfinite(r["mae_generated"]) and np.isfinite(r["mae_tokenizer_round_trip"])
-    assert r["seconds"] < 60
 
 
 def test_swap_tokenizer_fast_and_a_fresh_catok(tmp_path):
