@@ -139,10 +139,15 @@ def ablation_config(base: CATokConfig, variant: str, mask_prob: float = 0.5) -> 
     raise ValueError(f"unknown ablation {variant!r}; expected one of {sorted(ABLATIONS)}")
 
 
+def lookup(name: str, registry: dict, what: str = "preset"):
+    """``registry[name]``; an unknown name raises ValueError suggesting the nearest."""
+    if name in registry:
+        return registry[name]
+    close = difflib.get_close_matches(name, registry, n=1, cutoff=0.0)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise ValueError(f"unknown {what} {name!r}.{hint} Available: {', '.join(registry)}")
+
+
 def get_preset(name: str) -> Preset:
     """Look a preset up by name; an unknown name raises ValueError suggesting the nearest."""
-    if name in PRESETS:
-        return PRESETS[name]
-    close = difflib.get_close_matches(name, PRESETS, n=1, cutoff=0.0)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown preset {name!r}.{hint} Available: {', '.join(PRESETS)}")
+    return lookup(name, PRESETS)

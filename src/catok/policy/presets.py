@@ -7,9 +7,9 @@ package's CPU machines use (a random tiny Llama). Batch sizes are global.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass
 
+from ..presets import lookup
 from .train import PolicyTrainConfig
 
 
@@ -54,8 +54,4 @@ POLICY_PRESETS: dict[str, PolicyPreset] = {
 
 def get_policy_preset(name: str) -> PolicyPreset:
     """Look a policy preset up by name; an unknown name raises ValueError suggesting the nearest."""
-    if name in POLICY_PRESETS:
-        return POLICY_PRESETS[name]
-    close = difflib.get_close_matches(name, POLICY_PRESETS, n=1, cutoff=0.0)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown policy preset {name!r}.{hint} Available: {', '.join(POLICY_PRESETS)}")
+    return lookup(name, POLICY_PRESETS, "policy preset")
