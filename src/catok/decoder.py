@@ -2,10 +2,19 @@
 
 The action stream is x_t (one token per timestep); the context stream is the K token embeddings
 after conditional annealing (``flow.annealing_mask``): at time t the first floor(t K) are zeros.
+
+Decoding evaluates the network at a few fixed times (the Euler grid), so everything that depends on
+t alone -- the annealing mask, the timestep embedding and every adaLN modulation -- can be computed
+once per time (``step_constants``), and with x_0 = 0 so can the first block's action-stream
+queries, keys and values (``zero_start``); ``forward_step`` is ``forward`` reusing them, in eval
+mode. ``CATokModel`` keeps these per weight version.
+
 Axes: B batch, H horizon, D action dims, K tokens, W width.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -14,6 +23,33 @@ from torch import nn
 from . import flow
 from .config import CATokConfig
 from .mmdit import JointBlock, TimestepEmbedding, modulate
+
+
+class StepConstants(NamedTuple):
+    """What an evaluation at one time t computes from t alone (eval mode)."""
+
+    t: torch.Tensor  # (1,)
+    active: torch.Tensor | None  # (1, K) bool; None when every token is active
+    mods: tuple  # per block: (x-stream, c-stream) adaLN chunks, each (1, W)
+    final: tuple[torch.Tensor, torch.Tensor]  # shift, scale of the final layer, (1, W)
+
+
+def _joint_block(block: JointBlock, x, c, x_mod, c_mod, x_qkv=None):
+    """``JointBlock.forward`` with the modulations given, and optionally the action stream's
+    queries/keys/values (1, heads, H, W/heads) too: x (B or 1, H, W), c (B, K, W) -> (x, c)."""
+    if x_qkv is None:
+        xq, xk, xv = block._pre_attention(block.x_stream, x, x_mod)
+    else:
+        xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
+    cq, ck, cv = block._pre_attention(block.c_stream, c, c_mod)
+    attn = F.scaled_dot_product_attention(
+        torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
+    )  # (B, heads, H + K, W / heads)
+    x_attn, c_attn = attn.split([x.shape[1], c.shape[1]], dim=2)
+    return (
+        block._post_attention(block.x_stream, x, x_attn, x_mod),
+        block._post_attention(block.c_stream, c, c_attn, c_mod),
+    )
 
 
 class FlowDecoder(nn.Module):
@@ -86,4 +122,64 @@ class FlowDecoder(nn.Module):
         for block in self.blocks:
             x, cond = block(x, cond, temb)
         shift, scale = self.final_mod(F.silu(temb)).chunk(2, dim=-1)
+        return self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+
+    # ---- decoding at fixed times (eval mode) -------------------------------------------------------
+    def cached_tensors(self) -> list[torch.Tensor]:
+        """The tensors ``step_constants`` and ``zero_start`` read (a cache of theirs is valid while
+        none of these changes)."""
+        first = self.blocks[0].x_stream
+        out = [self.x_in.bias, self.x_pos, first.qkv.weight, first.qkv.bias, first.q_norm.weight]
+        out += [first.k_norm.weight, *self.t_embed.parameters(), *self.final_mod.parameters()]
+        for block in self.blocks:
+            for stream in (block.x_stream, block.c_stream):
+                if stream.modulation is not None:
+                    out += [stream.modulation.weight, stream.modulation.bias]
+        return [p for p in out if p is not None]
+
+    def step_constants(self, t: torch.Tensor) -> StepConstants:
+        """Everything ``forward`` computes from the time t (1,) alone: the annealing mask, the
+        timestep embedding's adaLN modulations of every block and of the final layer."""
+        assert not self.training, "step constants are for decoding (eval mode)"
+        active = self.active_tokens(t)  # (1, K)
+        temb = F.silu(self.t_embed(t))  # (1, W)
+        mods = []
+        for block in self.blocks:
+            pair = []
+            for stream in (block.x_stream, block.c_stream):
+                n = 2 if stream.pre_only else 6
+                pair.append(None if stream.modulation is None else list(stream.modulation(temb).chunk(n, -1)))
+            mods.append(tuple(pair))
+        shift, scale = self.final_mod(temb).chunk(2, dim=-1)
+        return StepConstants(t, None if bool(active.all()) else active, tuple(mods), (shift, scale))
+
+    def zero_start(self, step: StepConstants) -> tuple[torch.Tensor, tuple]:
+        """The embedded input x_in(0) + x_pos (1, H, W) and the first block's action-stream
+        queries, keys and values for x_t = 0 at the time of ``step``."""
+        x = self.x_in.bias + self.x_pos  # (1, H, W); x_in(0) is its bias, exactly
+        first = self.blocks[0]
+        return x, first._pre_attention(first.x_stream, x, step.mods[0][0])
+
+    def forward_step(
+        self,
+        x_t: torch.Tensor | None,
+        step: StepConstants,
+        context: torch.Tensor,
+        start: tuple[torch.Tensor, tuple] | None = None,
+    ) -> torch.Tensor:
+        """``forward`` at the time of ``step``: x_t (B, H, D) (None with ``start``, the zero input's
+        ``zero_start``), context = tokens + token_pos (B, K, W) -> velocity (B, H, D).
+
+        A masked token's context is its slot embedding alone, as in ``forward``
+        (``apply_token_mask`` then ``+ token_pos``)."""
+        cond = context
+        if step.active is not None:
+            cond = torch.where(step.active[..., None], context, self.token_pos)  # (B, K, W)
+        if start is None:
+            x, qkv = self.x_in(x_t) + self.x_pos, None  # (B, H, W)
+        else:
+            x, qkv = start  # (1, H, W)
+        for i, block in enumerate(self.blocks):
+            x, cond = _joint_block(block, x, cond, *step.mods[i], qkv if i == 0 else None)
+        shift, scale = step.final
         return self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)

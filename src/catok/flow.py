@@ -38,6 +38,14 @@ def apply_token_mask(tokens: torch.Tensor, active: torch.Tensor) -> torch.Tensor
     return torch.where(active[..., None], tokens, torch.zeros((), dtype=tokens.dtype, device=tokens.device))
 
 
+def euler_grid(num_steps: int) -> tuple[list[float], float]:
+    """The times t_i = i dt (i < num_steps) at which ``euler`` evaluates the velocity, and dt."""
+    if not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    dt = 1.0 / num_steps
+    return [i * dt for i in range(num_steps)], dt
+
+
 def euler(
     velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     x0: torch.Tensor,
@@ -47,11 +55,9 @@ def euler(
 
     ``velocity_fn(x, t)`` receives t as a (B,) tensor. The solver never sees the network.
     """
-    if not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    times, dt = euler_grid(num_steps)
     x = x0
-    dt = 1.0 / num_steps
-    for i in range(num_steps):
-        t = torch.full((x.shape[0],), i * dt, dtype=x.dtype, device=x.device)
+    for t_i in times:
+        t = torch.full((x.shape[0],), t_i, dtype=x.dtype, device=x.device)
         x = x + dt * velocity_fn(x, t)
     return x

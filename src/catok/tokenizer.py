@@ -36,6 +36,10 @@ class CATokTokenizer:
     ``decode`` is deterministic by default: the ODE starts from x_0 = 0 (the mean of the training
     noise), so the same tokens give the same actions on every call. Pass ``seed`` to draw
     x_0 ~ N(0, I) from a seeded generator instead.
+
+    Decoding takes the model's lean path by default (``CATokModel``: the code projections and the
+    decoder's per-time constants are computed once and reused while the weights stay the same);
+    ``decode(..., lean=False)`` or ``tokenizer.model.lean_decode = False`` runs the plain one.
     """
 
     def __init__(self, config: CATokConfig, normalizer: QuantileNormalizer, model: CATokModel | None = None):
@@ -84,18 +88,20 @@ class CATokTokenizer:
 
     @torch.inference_mode()
     def decode_normalized(
-        self, ids: torch.Tensor, num_steps: int = 1, seed: int | None = None
+        self, ids: torch.Tensor, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None
     ) -> torch.Tensor:
-        """(B, K) int64 -> normalized chunks (B, H, D), no checks."""
-        self.model.eval()
+        """(B, K) int64 -> normalized chunks (B, H, D), no checks (``lean``: see ``decode``)."""
+        lean = self.model.lean_decode if lean is None else lean
+        if not lean or self.model.training or self.model.decoder.training:
+            self.model.eval()  # the lean path skips this walk over every submodule when it is not needed
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
         out = []
         for part in ids.split(self.batch_size):
             x0 = None
             if gen is not None:
                 x0 = torch.randn(part.shape[0], self.horizon, self.action_dim, generator=gen).to(self.device)
-            out.append(self.model.decode(part.to(self.device), num_steps, x0).cpu())
-        return torch.cat(out)
+            out.append(self.model.decode(part.to(self.device), num_steps, x0, lean=lean).cpu())
+        return out[0] if len(out) == 1 else torch.cat(out)
 
     def encode(self, actions: ArrayLike) -> ArrayLike:
         """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K]."""
@@ -104,18 +110,22 @@ class CATokTokenizer:
         ids = ids if batched else ids[0]
         return ids.numpy() if was_numpy else ids
 
-    def decode(self, tokens: ArrayLike, num_steps: int = 1, seed: int | None = None) -> ArrayLike:
+    def decode(
+        self, tokens: ArrayLike, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None
+    ) -> ArrayLike:
         """Tokens [B, K] or [K] -> raw action chunks [B, H, D] or [H, D], same array type as given.
 
         Args:
             tokens: integer ids in [0, vocab_size).
             num_steps: Euler steps of the flow ODE; 1 is the single-step decoding used inside a VLA.
             seed: None for the deterministic x_0 = 0; an int draws x_0 ~ N(0, I) from that seed.
+            lean: the lean decode path (True) or the plain one (False); None: the model's
+                ``lean_decode`` (True unless changed). Both give the same actions up to float rounding.
         """
         if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
         ids, was_numpy, batched = check_tokens(tokens, self.num_tokens, self.vocab_size)
-        x = self.normalizer.unnormalize(self.decode_normalized(ids, num_steps, seed))
+        x = self.normalizer.unnormalize(self.decode_normalized(ids, num_steps, seed, lean=lean))
         x = x if batched else x[0]
         return x.numpy() if was_numpy else x
 

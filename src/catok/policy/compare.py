@@ -217,30 +217,41 @@ def interleaved_latency(
     samples: Sequence[Sample],
     num_steps: int = 1,
     prefix_tokens: Mapping[str, int] | None = None,
+    lean: Mapping[str, bool] | None = None,
 ) -> dict[str, dict]:
     """Per-chunk latency at batch 1 of several policies on the same states, measured round-robin
     (sample by sample, every policy in turn), so load changes on a shared machine hit all alike.
-    ``prefix_tokens[label]``: that entry generates only its first k tokens (anytime decoding)."""
-    prefix = dict(prefix_tokens or {})
-    times = {k: {"generate": [], "decode": [], "total": [], "tokens": []} for k in policies}
+    ``prefix_tokens[label]``: that entry generates only its first k tokens (anytime decoding);
+    ``lean[label]``: that entry's generation path (the policy's default where not given).
+
+    Each entry: medians (ms) of ``generate`` (= ``prefill`` + tokens x ``per_token``), ``decode``
+    (detokenization) and ``total``, the mean total and the tokens per chunk."""
+    prefix, paths = dict(prefix_tokens or {}), dict(lean or {})
+    keys = ("generate", "prefill", "per_token", "decode", "total", "tokens")
+    times = {k: {name: [] for name in keys} for k in policies}
     for k, pol in policies.items():  # warm-up
-        generate_one(pol, samples[0], num_steps, prefix.get(k))
+        generate_one(pol, samples[0], num_steps, prefix.get(k), paths.get(k))
     for sample in samples:
         for k, pol in policies.items():
             t = time.perf_counter()
-            o = generate_one(pol, sample, num_steps, prefix.get(k))
+            o = generate_one(pol, sample, num_steps, prefix.get(k), paths.get(k))
             times[k]["total"].append((time.perf_counter() - t) * 1e3)
             times[k]["generate"].append(o.generate_s * 1e3)
+            times[k]["prefill"].append(o.prefill_s * 1e3)
+            times[k]["per_token"].append(o.per_token_s * 1e3)
             times[k]["decode"].append(o.decode_s * 1e3)
             times[k]["tokens"].append(len(o.tokens[0]))
     return {
         k: {
             "generate": float(np.median(v["generate"])),
+            "prefill": float(np.median(v["prefill"])),
+            "per_token": float(np.median(v["per_token"])),
             "decode": float(np.median(v["decode"])),
             "total": float(np.median(v["total"])),
             "total_mean": float(np.mean(v["total"])),
             "tokens_per_chunk": float(np.mean(v["tokens"])),
             "chunks_timed": len(v["total"]),
+            "generation": "lean" if paths.get(k, policies[k].lean_generation) else "generate()",
             "statistic": "median over chunks, batch 1, round-robin over tokenizers",
         }
         for k, v in times.items()
@@ -372,17 +383,19 @@ def format_results(results: dict) -> str:
         "",
         "## Latency per chunk (batch 1, median ms) and tokens",
         "",
-        "| tokenizer | tokens/chunk (train) | tokens/chunk (generated) | generate | decode | total | "
-        "undecodable | train s | final loss |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| tokenizer | tokens/chunk (train) | tokens/chunk (generated) | generate | prefill | per token | "
+        "decode | total | undecodable | train s | final loss |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    nan = float("nan")
     for k, v in toks.items():
         lat = v["final"].get("latency_ms", {})
         rob = v["final"]["robustness"]
         lines.append(
-            f"| {k} | {v['tokens_per_chunk_train']:.1f} | {lat.get('tokens_per_chunk', float('nan')):.1f} | "
-            f"{lat.get('generate', float('nan')):.1f} | {lat.get('decode', float('nan')):.2f} | "
-            f"{lat.get('total', float('nan')):.1f} | {rob['undecodable']}/{rob['chunks']} | "
+            f"| {k} | {v['tokens_per_chunk_train']:.1f} | {lat.get('tokens_per_chunk', nan):.1f} | "
+            f"{lat.get('generate', nan):.1f} | {lat.get('prefill', nan):.1f} | "
+            f"{lat.get('per_token', nan):.2f} | {lat.get('decode', nan):.2f} | "
+            f"{lat.get('total', nan):.1f} | {rob['undecodable']}/{rob['chunks']} | "
             f"{v['train_seconds']:.0f} | {v['final_loss']:.3f} |"
         )
     for name, r in results.get("variants", {}).items():
@@ -400,14 +413,20 @@ def format_results(results: dict) -> str:
             "",
             "## End-to-end latency per chunk, round-robin on the same states (batch 1, median ms)",
             "",
-            "| tokenizer | tokens/chunk | generate | decode | total |",
-            "|---|---|---|---|---|",
+            "| tokenizer | tokens/chunk | generate | prefill | per token | decode | total |",
+            "|---|---|---|---|---|---|---|",
         ]
         for k, v in inter.items():
             lines.append(
-                f"| {k} | {v['tokens_per_chunk']:.1f} | {v['generate']:.1f} | {v['decode']:.2f} | "
+                f"| {k} | {v['tokens_per_chunk']:.1f} | {v['generate']:.1f} | "
+                f"{v.get('prefill', nan):.1f} | {v.get('per_token', nan):.2f} | {v['decode']:.2f} | "
                 f"{v['total']:.1f} |"
             )
+        lines += [
+            "",
+            "generate = prefill (text encoding, prefix embedding, the prefill forward) + generated ids "
+            "(the tokens, plus EOS for FAST) x per token; decode = detokenization.",
+        ]
     lines += [
         "",
         "## Training efficiency (success vs step)",

@@ -23,9 +23,12 @@ K action tokens, H horizon, D action dims, S state dims):
 * The action tokenizer is frozen: it only encodes training labels (precomputed once, under no_grad,
   ``policy.train.build_training_set``) and decodes generated ids; its parameters are never in the
   optimizer and have ``requires_grad=False`` (knowledge insulation by construction).
-* Generation: ``backbone.generate(inputs_embeds=...)`` with a logits processor that keeps only the
-  action ids (plus EOS for variable length), exactly K new tokens for fixed length, greedy by
-  default, with the KV cache; then detokenization (CATok with one flow step).
+* Generation (``policy.generation``): only the action ids (plus EOS for variable length) can be
+  generated, exactly K new tokens for fixed length, greedy by default, with the KV cache; then
+  detokenization (CATok with one flow step). The default lean path runs one prefill forward and a
+  hand-written loop that computes logits for the allowed ids only; ``lean=False`` (or
+  ``VLAPolicy.lean_generation = False``) uses ``backbone.generate`` with a logits processor, the
+  reference it is tested against.
 
 A policy folder: ``config.json`` (``PolicyConfig``), ``model.safetensors`` (backbone + state
 projection + state statistics), ``text_tokenizer/`` and ``tokenizer/`` (a copy of the action
@@ -66,7 +69,7 @@ from ..baselines.protocol import ActionTokenizer, Tokens
 from ..data.metaworld import DEFAULT_CAMERA
 from .config import BACKBONES, CONFIG_NAME, PolicyConfig, clean_spec, config_from_spec, resolve_spec
 from .folder import read_policy_folder, write_policy_files
-from .generation import ActionOutput, ActionRangeProcessor, generate_lm_ids
+from .generation import ActionOutput, ActionRangeProcessor, generate_lm_ids, generate_lm_ids_lean
 from .ids import check_tokenizer_matches, freeze_tokenizer, from_lm_ids, to_lm_ids, tokenizer_modules
 from .network import VLAModel
 from .text import PROMPT_PREFIX, PROMPT_SUFFIX, default_instructions, train_text_tokenizer
@@ -103,7 +106,12 @@ class VLAPolicy:
 
     Build one with ``VLAPolicy.build(backbone, tokenizer, state_mean=..., state_std=...)`` or load
     one with ``VLAPolicy.from_pretrained(folder)``.
+
+    ``lean_generation`` (default True): the generation path used when a call does not pass ``lean``
+    -- the lean loop over the KV cache, or (False) ``backbone.generate``, the reference.
     """
+
+    lean_generation: bool = True
 
     def __init__(
         self, config: PolicyConfig, model: VLAModel, text_tokenizer, action_tokenizer: ActionTokenizer
@@ -260,12 +268,25 @@ class VLAPolicy:
         do_sample: bool = False,
         temperature: float = 1.0,
         prefix_tokens: int | None = None,
+        lean: bool | None = None,
+        seed: int | None = None,
     ) -> torch.Tensor:
         """Constrained generation -> (B, T) LM ids (only action ids, EOS and, after EOS, PAD).
 
         ``prefix_tokens`` (fixed-length tokenizers): stop after the first k of the K tokens.
+        ``lean``: the lean path (True) or ``backbone.generate`` (False); None: ``lean_generation``.
+        ``seed``: with ``do_sample``, draw from a generator seeded with it (global RNG untouched).
         """
-        c, model = self.config, self.model.eval()
+        return self._generate(
+            instructions, states, images, do_sample, temperature, prefix_tokens, lean, seed
+        ).ids
+
+    @torch.inference_mode()
+    def _generate(self, instructions, states, images, do_sample, temperature, prefix_tokens, lean, seed):
+        c, model = self.config, self.model
+        lean = self.lean_generation if lean is None else bool(lean)
+        if not lean or model.training:
+            model.eval()  # a walk over every submodule, which the lean path skips when it is not needed
         n_new = c.max_new_tokens
         if prefix_tokens is not None:
             n_new = self._check_prefix(prefix_tokens)
@@ -274,10 +295,19 @@ class VLAPolicy:
         embeds = model.embed_prefix(
             self.encode_instructions(instructions).to(dev), states.to(dev), self.suffix_ids.to(dev), images
         )  # (B, P, W)
-        out = generate_lm_ids(
-            model.backbone, c, embeds, n_new, do_sample=do_sample, temperature=temperature
-        )
-        return out.cpu()  # (B, T'), T' <= max_new_tokens (new ids only)
+        if lean:
+            gen = torch.Generator(dev).manual_seed(seed) if seed is not None else None
+            out = generate_lm_ids_lean(
+                model.backbone, c, embeds, n_new, do_sample=do_sample, temperature=temperature, generator=gen
+            )
+        else:
+            with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else [], enabled=seed is not None):
+                if seed is not None:
+                    torch.manual_seed(seed)
+                out = generate_lm_ids(
+                    model.backbone, c, embeds, n_new, do_sample=do_sample, temperature=temperature
+                )
+        return out._replace(ids=out.ids.cpu())  # (B, T'), T' <= max_new_tokens (new ids only)
 
     def generate_actions(
         self,
@@ -289,6 +319,8 @@ class VLAPolicy:
         mode: str = "strict",
         do_sample: bool = False,
         prefix_tokens: int | None = None,
+        lean: bool | None = None,
+        seed: int | None = None,
     ) -> ActionOutput:
         """Generate action tokens and detokenize them into (B, H, D) raw actions.
 
@@ -300,12 +332,19 @@ class VLAPolicy:
         ``prefix_tokens`` = k < K (ordered tokenizers: CATok, OAT): anytime decoding, only the first
         k tokens are generated and the chunk is decoded from them with the tail masked
         (``prefix_decode``), trading detail for latency with the same trained policy.
+        ``lean``, ``seed``: as in ``generate_ids``. The output carries the latency breakdown
+        (``prefill_s``, ``per_token_s``, ``new_tokens``, ``decode_s``).
         """
         t0 = time.perf_counter()
-        lm_ids = self.generate_ids(
-            instructions, states, images, do_sample=do_sample, prefix_tokens=prefix_tokens
-        )
+        gen = self._generate(instructions, states, images, do_sample, 1.0, prefix_tokens, lean, seed)
+        lm_ids = gen.ids
         t1 = time.perf_counter()
+        n_new = int(lm_ids.shape[1])
+        timing = {
+            "prefill_s": gen.prefill_done - t0,
+            "per_token_s": (t1 - gen.prefill_done) / max(n_new, 1),
+            "new_tokens": n_new,
+        }
         if prefix_tokens is not None and prefix_tokens < self.config.num_action_tokens:
             full = torch.full(
                 (lm_ids.shape[0], self.config.num_action_tokens), self.config.action_offset, dtype=torch.long
@@ -315,12 +354,14 @@ class VLAPolicy:
             actions = self.action_tokenizer.prefix_decode(tokens, prefix_tokens, num_steps=num_steps)
             actions = np.asarray(actions, np.float32)
             valid = ok & np.isfinite(actions).all(axis=(1, 2))
-            return ActionOutput(actions, valid, tokens[:, :prefix_tokens], t1 - t0, time.perf_counter() - t1)
+            return ActionOutput(
+                actions, valid, tokens[:, :prefix_tokens], t1 - t0, time.perf_counter() - t1, **timing
+            )
         tokens, ok = self.from_lm_ids(lm_ids)
         out = self.action_tokenizer.decode_with_validity(tokens, mode=mode, num_steps=num_steps)
         actions = np.asarray(out.actions, np.float32)
         valid = ok & np.asarray(out.valid, bool) & np.isfinite(actions).all(axis=(1, 2))
-        return ActionOutput(actions, valid, tokens, t1 - t0, time.perf_counter() - t1)
+        return ActionOutput(actions, valid, tokens, t1 - t0, time.perf_counter() - t1, **timing)
 
     def _check_prefix(self, k: int) -> int:
         c = self.config
@@ -371,4 +412,3 @@ class VLAPolicy:
             f"K={c.num_action_tokens}{'' if c.fixed_length else ' (max)'}, H={c.horizon}, "
             f"n_execute={c.n_execute}, lm_vocab={c.lm_vocab_size})"
         )
-

@@ -247,14 +247,38 @@ class Sample(NamedTuple):
     image: np.ndarray | None = None
 
 
-def generate_one(policy: VLAPolicy, sample: Sample, num_steps: int = 1, prefix_tokens: int | None = None):
-    """``policy.generate_actions`` at batch 1 on ``sample`` (its image only if the policy has vision)."""
+def generate_one(
+    policy: VLAPolicy,
+    sample: Sample,
+    num_steps: int = 1,
+    prefix_tokens: int | None = None,
+    lean: bool | None = None,
+):
+    """``policy.generate_actions`` at batch 1 on ``sample`` (its image only if the policy has vision).
+
+    The returned ``ActionOutput`` carries the latency breakdown (``prefill_s``, ``per_token_s``,
+    ``new_tokens``, ``decode_s``); ``lean`` picks the generation path (None: the policy's default).
+    """
     image = sample.image[None] if policy.config.vision is not None else None
     if policy.config.vision is not None and sample.image is None:
         raise ValueError("a vision policy needs samples with images")
     return policy.generate_actions(
-        [sample.instruction], sample.state[None], image, num_steps=num_steps, prefix_tokens=prefix_tokens
+        [sample.instruction],
+        sample.state[None],
+        image,
+        num_steps=num_steps,
+        prefix_tokens=prefix_tokens,
+        lean=lean,
     )
+
+
+def latency_stats(values) -> dict:
+    """Median, mean and 90th percentile of a list of times."""
+    return {
+        "median": float(np.median(values)),
+        "mean": float(np.mean(values)),
+        "p90": float(np.percentile(values, 90)),
+    }
 
 
 def measure_latency(
@@ -265,31 +289,30 @@ def measure_latency(
     warmup: int = 2,
     prefix_tokens: int | None = None,
 ) -> dict:
-    """Per-chunk latency at batch 1 (ms): token generation, decoding and total, median/mean/p90."""
+    """Per-chunk latency at batch 1 (ms), median/mean/p90: token generation (split into the prefill
+    and the time per generated token), decoding and total."""
     if not samples:
         raise ValueError("measure_latency needs at least one (instruction, state) sample")
     for sample in list(samples)[:warmup]:
         generate_one(policy, sample, num_steps, prefix_tokens)
-    gen, dec, tot, ntok = [], [], [], []
+    times: dict[str, list[float]] = {k: [] for k in ("generate", "prefill", "per_token", "decode", "total")}
+    ntok = []
     for sample in samples:
         t = time.perf_counter()
         out = generate_one(policy, sample, num_steps, prefix_tokens)
-        tot.append((time.perf_counter() - t) * 1e3)
-        gen.append(out.generate_s * 1e3)
-        dec.append(out.decode_s * 1e3)
+        times["total"].append((time.perf_counter() - t) * 1e3)
+        times["generate"].append(out.generate_s * 1e3)
+        times["prefill"].append(out.prefill_s * 1e3)
+        times["per_token"].append(out.per_token_s * 1e3)
+        times["decode"].append(out.decode_s * 1e3)
         ntok.append(len(out.tokens[0]))
-
-    def stats(v):
-        return {"median": float(np.median(v)), "mean": float(np.mean(v)), "p90": float(np.percentile(v, 90))}
-
     return {
-        "generate": float(np.median(gen)),
-        "decode": float(np.median(dec)),
-        "total": float(np.median(tot)),
-        "detail": {"generate": stats(gen), "decode": stats(dec), "total": stats(tot)},
+        **{k: float(np.median(v)) for k, v in times.items()},
+        "detail": {k: latency_stats(v) for k, v in times.items()},
         "tokens_per_chunk": float(np.mean(ntok)),
-        "chunks_timed": len(tot),
+        "chunks_timed": len(times["total"]),
         "batch_size": 1,
+        "generation": "lean" if policy.lean_generation else "generate()",
         "statistic": "median over chunks",
     }
 
@@ -392,7 +415,9 @@ def format_eval(result: dict) -> str:
         lat = result["latency_ms"]
         lines += [
             "",
-            f"latency per chunk (batch 1, median ms): generate {lat['generate']:.1f}, decode "
-            f"{lat['decode']:.2f}, total {lat['total']:.1f}; {lat['tokens_per_chunk']:.1f} tokens/chunk",
+            f"latency per chunk (batch 1, median ms): generate {lat['generate']:.1f} (prefill "
+            f"{lat.get('prefill', float('nan')):.1f}, {lat.get('per_token', float('nan')):.2f} per token), "
+            f"decode {lat['decode']:.2f}, total {lat['total']:.1f}; "
+            f"{lat['tokens_per_chunk']:.1f} tokens/chunk",
         ]
     return "\n".join(lines) + "\n"
