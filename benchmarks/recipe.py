@@ -118,6 +118,11 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
               lambda m, t: (_dec(m, prediction="data"), t), 1.0),
     "tail_drop": ("tail dropout 0.5 (keep a random prefix of the tokens in training)",
                   lambda m, t: (_dec(m, tail_dropout_prob=0.5), t), 1.0),
+    "direct": (
+        "ablation D: VQ-VAE with the same MMDiT decoder (no flow), a diagnostic",
+        lambda m, t: (_dec(m, conditional_annealing=False, objective="direct"), t),
+        1.0,
+    ),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),
