@@ -4,7 +4,8 @@ Spec syntax (what ``--data`` and ``catok data info`` accept)::
 
     metaworld-mt10                      a bundled dataset
     synthetic-joint                     generated data (also -bimanual, -teleop, -small; see
-                                        ``catok.data.synthetic``)
+                                        ``catok.data.synthetic``); ``synthetic-joint-1000`` gives
+                                        1000 episodes instead of the kind's default
     demos.hdf5                          a path; the format is detected (override with format=...)
     lerobot_dir:1.0,replay.zarr:5.0     a mixture; the numbers are sampling ratios: a sampled chunk
                                         comes from a source with probability weight / sum(weights)
@@ -42,6 +43,17 @@ BUNDLED_DIR = Path(__file__).parent / "bundled"
 BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz"}
 # Generated on the fly from a seeded process (``catok.data.synthetic``): kinds unlike Meta-World.
 GENERATED = ("synthetic-joint", "synthetic-bimanual", "synthetic-teleop", "synthetic-small")
+_GENERATED_N_RE = re.compile(r"(synthetic-[a-z]+)-(\d+)")
+
+
+def _generated(path: str) -> tuple[str, int | None] | None:
+    """``synthetic-KIND`` or ``synthetic-KIND-N`` (N episodes) -> (kind, N); None for other names."""
+    if path in GENERATED:
+        return path.removeprefix("synthetic-"), None
+    m = _GENERATED_N_RE.fullmatch(path)
+    if m and m.group(1) in GENERATED:
+        return m.group(1).removeprefix("synthetic-"), int(m.group(2))
+    return None
 
 def display_source(source: str) -> str:
     """A bundled dataset's name instead of its install path (for reports); other sources unchanged."""
@@ -67,7 +79,7 @@ class SourceSpec:
 
 
 def _exists(s: str) -> bool:
-    return s in BUNDLED or s in GENERATED or Path(s).exists()
+    return s in BUNDLED or _generated(s) is not None or Path(s).exists()
 
 
 def _parse_dims(text: str, item: str) -> tuple[int, ...]:
@@ -151,10 +163,12 @@ def load_source(path: str, format: str | None = None, action_key: str | None = N
     """One source: a bundled name or a path (any supported format)."""
     if path in BUNDLED:
         return read_npz(BUNDLED[path], action_key=action_key or "actions", state_key=state_key)
-    if path in GENERATED:
+    generated = _generated(path) if not Path(path).exists() else None
+    if generated is not None:
         from .synthetic import generate
 
-        return generate(path.removeprefix("synthetic-"))
+        kind, n = generated
+        return generate(kind, num_episodes=n)
     if not Path(path).exists():
         raise _not_found(path)
     return read_dataset(path, format=format, action_key=action_key, state_key=state_key)
