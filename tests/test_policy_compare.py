@@ -96,3 +96,20 @@ def test_markdown_and_figures(tmp_path):
         "success_per_task.png",
     ):
         assert (tmp_path / name).stat().st_size > 0, name
+
+
+def test_targets_with_two_catok_tokenizers():
+    """K=16 and K=8 side by side: the more successful one is judged, against the baselines only."""
+    r = results()
+    r["tokenizers"]["catok16"] = _tok("catok", [(50, 0.9), (100, 0.95)], 0.95, 30.0)
+    r["latency_interleaved"]["catok16"] = {
+        "generate": 29.0, "decode": 1.0, "total": 30.0, "tokens_per_chunk": 16.0
+    }
+    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    assert t["catok_judged"] == "catok16"
+    assert t["catok_highest_mean_success"] == {"met": True, "catok": 0.95, "best_baseline": 0.6}
+    assert t["latency_vs_fast"]["fast_over_catok"] == 20.0 / 30.0 and not t["latency_vs_fast"]["met"]
+    # a curve that reaches the best baseline only after half of the steps misses the efficiency target
+    r["tokenizers"]["catok16"]["curve"] = [{"step": 50, "success": 0.5}, {"step": 100, "success": 0.95}]
+    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    assert not t["catok_steps_to_best_baseline"]["met"]

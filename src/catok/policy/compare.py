@@ -297,12 +297,16 @@ def check_targets(
     done = {k: v for k, v in tok_results.items() if v.get("final")}
     if not done:
         return {}
-    catok = next((k for k in done if done[k]["name"] == "catok"), None)
     succ = {k: v["final"]["success"]["mean"] for k, v in done.items()}
     out: dict[str, Any] = {"final_success": succ}
-    if catok is None:
+    catoks = [k for k in done if done[k]["name"] == "catok"]
+    if not catoks:
         return out
-    baselines = {k: s for k, s in succ.items() if k != catok}
+    # With several CATok tokenizers (K=16, K=8), the targets are judged for the most successful one,
+    # against the baselines only.
+    catok = max(catoks, key=succ.get)
+    out["catok_judged"] = catok
+    baselines = {k: s for k, s in succ.items() if k not in catoks}
     out["catok_highest_mean_success"] = {
         "met": bool(baselines) and succ[catok] > max(baselines.values()),
         "catok": succ[catok],
@@ -317,7 +321,7 @@ def check_targets(
             "level": level,
             "step": step,
             "fraction_of_steps": step / total_steps if step else None,
-            "met": step is not None and level > 0 and step <= 0.6 * total_steps,
+            "met": step is not None and level > 0 and step <= 0.5 * total_steps,
             "note": "curve points are coarse (few evaluation steps); a level of 0 is reached trivially",
         }
     fast = next((k for k in done if done[k]["name"] == "fast"), None)
@@ -446,12 +450,12 @@ def format_results(results: dict) -> str:
             t = tg["catok_highest_mean_success"]
             lines.append(
                 f"- CATok highest mean success: **{'met' if t['met'] else 'not met'}** "
-                f"(CATok {t['catok']:.3f}, best baseline {t['best_baseline']})"
+                f"({tg.get('catok_judged', 'catok')} {t['catok']:.3f}, best baseline {t['best_baseline']})"
             )
         if "catok_steps_to_best_baseline" in tg:
             t = tg["catok_steps_to_best_baseline"]
             lines.append(
-                f"- CATok reaches the best baseline ({t['best_baseline']}, {t['level']:.3f}) within ~half "
+                f"- CATok reaches the best baseline ({t['best_baseline']}, {t['level']:.3f}) within half "
                 f"the steps: **{'met' if t['met'] else 'not met'}** (first reached at step {t['step']}; "
                 f"{t['note']})"
             )
