@@ -7,7 +7,10 @@ episode split `catok train` makes, in one of these modes:
 
 - ``vq``: the factorized VQ of the preset (|C| = 4096, code dim 16, EMA codebook, restarts);
 - ``cont``: the same projections psi, l2-normalization and phi with the nearest-code step left
-  out (a continuous bottleneck, a diagnostic: it cannot make tokens).
+  out (a continuous bottleneck, a diagnostic: it cannot make tokens);
+- ``vq+CHANGE``: the VQ with one change (``VQ_CHANGES``: no commitment loss, a 10x lower
+  dead-code threshold, codebook EMA 0.9, no second assignment, code dim 4 or 8 without
+  l2-normalization, |C| = 512, query embeddings initialized at scale 1).
 
 Each mode may carry a learning rate (``vq@1e-3``). Every run records held-out MSE and VRR@0.02, the
 MSE per action dim, and for ``vq`` the bottleneck's state: distinct codes per token position on the
@@ -30,6 +33,7 @@ OUT.json with the same steps, seed and preset are kept, not run again.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -43,11 +47,27 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def parse_mode(mode: str, default_lr: float) -> tuple[str, float]:
-    kind, _, lr = mode.partition("@")
-    if kind not in ("vq", "cont"):
-        raise SystemExit(f"unknown mode {mode!r}: expected vq or cont, optionally @LR (vq@1e-3)")
-    return kind, float(lr) if lr else default_lr
+# Changes of the VQ for ``vq+NAME`` modes: (quantizer fields, loss fields, query init scale).
+VQ_CHANGES: dict[str, tuple[dict, dict, float | None]] = {
+    "beta0": ({}, {"beta": 0.0}, None),
+    "thresh_low": ({"dead_code_threshold": 0.003, "dead_code_reset_count": 0.0035}, {}, None),
+    "ema09": ({"ema_decay": 0.9}, {}, None),
+    "no_reassign": ({"reassign_after_update": False}, {}, None),
+    "cd4_nol2": ({"code_dim": 4, "l2_normalize": False}, {}, None),
+    "cd8_nol2": ({"code_dim": 8, "l2_normalize": False}, {}, None),
+    "cb512": ({"codebook_size": 512}, {}, None),
+    "queries1": ({}, {}, 1.0),
+}
+
+
+def parse_mode(mode: str, default_lr: float) -> tuple[str, str | None, float]:
+    """``vq``, ``cont`` or ``vq+CHANGE``, optionally ``@LR`` -> (kind, change, lr)."""
+    spec, _, lr = mode.partition("@")
+    kind, _, change = spec.partition("+")
+    if kind not in ("vq", "cont") or (change and (kind != "vq" or change not in VQ_CHANGES)):
+        raise SystemExit(f"unknown mode {mode!r}: expected vq, cont or vq+CHANGE (CHANGE one of "
+                         f"{', '.join(VQ_CHANGES)}), optionally @LR (vq@1e-3)")
+    return kind, change or None, float(lr) if lr else default_lr
 
 
 def run_one(args) -> dict:
@@ -65,9 +85,12 @@ def run_one(args) -> dict:
     from catok.training import LoopConfig, run_loop
 
     preset = get_preset(args.preset)
-    kind, lr = parse_mode(args.mode, preset.train.lr)
+    kind, change, lr = parse_mode(args.mode, preset.train.lr)
     data = load_data(args.data)
     cfg = ablation_config(preset.model.replace(action_dim=data.action_dim), "d")
+    q_fields, loss_fields, query_scale = VQ_CHANGES[change] if change else ({}, {}, None)
+    cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, **q_fields),
+                      loss=dataclasses.replace(cfg.loss, **loss_fields))
     split = split_data(data, 0.1, args.seed)
     norm = fit_normalizer(data, split.train, args.seed)
     train_ds = ChunkDataset(data, split.train, cfg.horizon)
@@ -77,6 +100,9 @@ def run_one(args) -> dict:
 
     torch.manual_seed(args.seed)
     model = CATokModel(cfg)
+    if query_scale is not None:
+        with torch.no_grad():
+            model.encoder.queries.normal_(0.0, query_scale)
     q = model.quantizer
     if kind == "cont":
         def continuous(latent):
@@ -114,6 +140,7 @@ def run_one(args) -> dict:
         "data": args.data,
         "spec": args.mode,
         "mode": kind,
+        "change": change,
         "lr": lr,
         "seed": args.seed,
         "steps": steps,
@@ -257,8 +284,9 @@ def format_md(result: dict, datas: list[str], modes: list[str]) -> str:
                 per = np.array(r["mse_per_dim"])
                 w = int(per.argmax())
                 vq = r["mode"] == "vq"
+                name = r["spec"].partition("@")[0]
                 lines.append(
-                    f"| {d} | {r['mode']} | {r['lr']:g} | {r['mse']:.4f} | {r['vrr_0.02']:.3f} | "
+                    f"| {d} | {name} | {r['lr']:g} | {r['mse']:.4f} | {r['vrr_0.02']:.3f} | "
                     f"{w} ({per[w] / per.sum():.0%}) | "
                     + (f"{np.mean(r['codes_per_position']):.0f} | {r['codes_total']} | "
                        f"{r['position_separation']:.3f} | {r['quantization_distance']:.3f} |" if vq
