@@ -364,6 +364,7 @@ def main() -> None:
     )
     result = {
         "budget": budget,
+        "note": args.note,
         "preset": args.preset,
         "seeds": seeds,
         "data": datas,
@@ -381,8 +382,12 @@ def main() -> None:
     head = [
         f"# Recipe study: {budget}, seeds {seeds}, {args.jobs} runs side by side, {args.threads} thread each",
         "",
-        f"Load average at start {started['loadavg'][0]:.2f}, at end {os.getloadavg()[0]:.2f}. "
-        "Held-out episodes (10% per seed). VRR in normalized units, 1 flow step unless said.",
+        *([args.note, ""] if args.note else []),
+        f"Load average at start {started['loadavg'][0]:.2f}, at end {os.getloadavg()[0]:.2f} "
+        f"(the runs' own: {min(r['loadavg_start'][0] for r in runs):.2f} to "
+        f"{max(r['loadavg_start'][0] for r in runs):.2f} at their starts, "
+        f"{min(r['loadavg_end'][0] for r in runs):.2f} to {max(r['loadavg_end'][0] for r in runs):.2f} "
+        "at their ends). Held-out episodes (10% per seed). VRR in normalized units, 1 flow step unless said.",
         "",
         "| variant | what it changes | relative cost per step |",
         "|---|---|---|",
