@@ -68,6 +68,11 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--episodes", type=int, default=3, help="episodes per task at the curve points")
     p.add_argument("--final-episodes", type=int, default=5)
+    p.add_argument(
+        "--eval-fractions",
+        default="0.125,0.25,0.375,0.5,0.75,1.0",
+        help="fractions of the training steps at which the training-efficiency curve is evaluated",
+    )
     p.add_argument("--tokenizers", default="catok,fast,bin,oat", help="NAME or LABEL=FOLDER, comma separated")
     p.add_argument("--tokenizer-budget-s", type=float, default=150.0)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "policy_mt10"))
@@ -170,6 +175,7 @@ def main() -> int:
         train_config=cfg,
         episodes=args.episodes,
         final_episodes=args.final_episodes,
+        eval_fractions=[float(f) for f in args.eval_fractions.split(",")],
         tokenizer_budget_s=args.tokenizer_budget_s,
         notes=notes,
     )
