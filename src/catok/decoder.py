@@ -34,24 +34,6 @@ class StepConstants(NamedTuple):
     final: tuple[torch.Tensor, torch.Tensor]  # shift, scale of the final layer, (1, W)
 
 
-def _joint_block(block: JointBlock, x, c, x_mod, c_mod, x_qkv=None):
-    """``JointBlock.forward`` with the modulations given, and optionally the action stream's
-    queries/keys/values (1, heads, H, W/heads) too: x (B or 1, H, W), c (B, K, W) -> (x, c)."""
-    if x_qkv is None:
-        xq, xk, xv = block._pre_attention(block.x_stream, x, x_mod)
-    else:
-        xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
-    cq, ck, cv = block._pre_attention(block.c_stream, c, c_mod)
-    attn = F.scaled_dot_product_attention(
-        torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
-    )  # (B, heads, H + K, W / heads)
-    x_attn, c_attn = attn.split([x.shape[1], c.shape[1]], dim=2)
-    return (
-        block._post_attention(block.x_stream, x, x_attn, x_mod),
-        block._post_attention(block.c_stream, c, c_attn, c_mod),
-    )
-
-
 class FlowDecoder(nn.Module):
     def __init__(self, config: CATokConfig) -> None:
         super().__init__()
@@ -180,6 +162,6 @@ class FlowDecoder(nn.Module):
         else:
             x, qkv = start  # (1, H, W)
         for i, block in enumerate(self.blocks):
-            x, cond = _joint_block(block, x, cond, *step.mods[i], qkv if i == 0 else None)
+            x, cond = block.modulated(x, cond, *step.mods[i], qkv if i == 0 else None)
         shift, scale = step.final
         return self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)

@@ -104,7 +104,16 @@ class JointBlock(nn.Module):
             c_mod = list(
                 self.c_stream.modulation(F.silu(temb)).chunk(2 if self.c_stream.pre_only else 6, dim=-1)
             )
-        xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
+        return self.modulated(x, c, x_mod, c_mod)
+
+    def modulated(self, x: torch.Tensor, c: torch.Tensor, x_mod, c_mod, x_qkv=None):
+        """The block with its adaLN modulations given (None: unconditioned), and optionally the
+        x stream's queries/keys/values (1, heads, Nx, W / heads) precomputed (lean decoding):
+        x (B or 1, Nx, W), c (B, Nc, W) -> (x, c)."""
+        if x_qkv is None:
+            xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
+        else:
+            xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
         cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
         attn = F.scaled_dot_product_attention(
             torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
