@@ -179,6 +179,7 @@ def run_one(args) -> None:
     result = train(data, model_cfg, train_cfg, args.workdir, progress=False)
     seconds = time.perf_counter() - start
     last = [h for h in result.history if "val_mse_steps1" in h][-1]
+    prefix = prefix_metrics(result, data, model_cfg)
     out = {
         "variant": args.variant,
         "description": desc,
@@ -198,11 +199,56 @@ def run_one(args) -> None:
         "vrr_10": last["val_vrr_steps10"],
         "train_mse_1": last.get("train_mse_steps1"),
         "codes_used": last["val_codes_used"],
+        "prefix": prefix,
         "model": model_cfg.to_dict(),
         "train": dataclasses.asdict(train_cfg),
         "machine": machine_info(),
     }
     print(json.dumps(out))
+
+
+def prefix_metrics(result, data, model_cfg, max_chunks: int = 1024) -> dict:
+    """Anytime decoding on the held-out chunks: VRR@0.02 and MSE (1 flow step) from the first k
+    tokens with the rest zeroed, for k = K/4, K/2, 3K/4 and K."""
+    import torch
+
+    from catok.data.episodes import ChunkDataset
+    from catok.metrics import reconstruction_metrics
+
+    tok = result.tokenizer
+    ds = ChunkDataset(data, np.asarray(result.split["val"]), model_cfg.horizon)
+    pick = np.linspace(0, len(ds) - 1, min(max_chunks, len(ds))).astype(np.int64)
+    x = tok.normalizer.normalize(torch.from_numpy(ds.chunks(pick)))
+    model, k_all = tok.model.eval(), model_cfg.num_tokens
+    out = {}
+    with torch.inference_mode():
+        ids = model.encode(x)
+        for k in sorted({max(1, k_all // 4), k_all // 2, 3 * k_all // 4, k_all}):
+            keep = (torch.arange(k_all)[None] < k).expand(ids.shape[0], -1)
+            m = reconstruction_metrics(model.decode(ids, 1, keep=keep).numpy(), x.numpy())
+            out[str(k)] = {"mse": m["mse"], "vrr_0.02": m["vrr"]["0.02"]}
+    return out
+
+
+def prefix_lines(runs: list[dict], variants: list[str], datas: list[str]) -> list[str]:
+    """A table of anytime decoding (runs that recorded it): VRR@0.02 from the first k tokens."""
+    lines = []
+    for d in datas:
+        rs = [r for r in runs if r["data"] == d and r.get("prefix")]
+        if not rs:
+            continue
+        ks = list(rs[0]["prefix"])
+        lines += [f"### {d}: anytime decoding (first k tokens, the rest zeroed; VRR@0.02 / MSE, "
+                  "mean over seeds)",
+                  "", "| variant | " + " | ".join(f"k = {k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
+        for v in variants:
+            vr = [r for r in rs if r["variant"] == v]
+            if vr:
+                cells = [f"{np.mean([r['prefix'][k]['vrr_0.02'] for r in vr]):.3f} / "
+                         f"{np.mean([r['prefix'][k]['mse'] for r in vr]):.4f}" for k in ks]
+                lines.append(f"| {v} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def aggregate(runs: list[dict], variants: list[str], datas: list[str]) -> tuple[dict, list[str]]:
@@ -393,6 +439,7 @@ def main() -> None:
         "|---|---|---|",
     ]
     head += [f"| {v} | {resolve(v)[0]} | {resolve(v)[2]:g} |" for v in variants]
+    lines += prefix_lines(runs, variants, datas)
     out.with_suffix(".md").write_text("\n".join(head + [""] + lines) + "\n")
     print("\n".join(lines))
 
