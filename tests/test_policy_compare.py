@@ -113,3 +113,12 @@ def test_targets_with_two_catok_tokenizers():
     r["tokenizers"]["catok16"]["curve"] = [{"step": 50, "success": 0.5}, {"step": 100, "success": 0.95}]
     t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
     assert not t["catok_steps_to_best_baseline"]["met"]
+
+
+def test_eval_fractions_outside_the_run_are_refused(tmp_path):
+    import pytest
+
+    from catok.policy.compare import run_compare
+
+    with pytest.raises(ValueError, match=r"eval_fractions must lie in \(0, 1\].*\[1\.5\]"):
+        run_compare({"bin": "bin"}, "metaworld-mt10", tmp_path, eval_fractions=(0.5, 1.5))

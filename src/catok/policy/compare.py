@@ -89,6 +89,9 @@ def run_compare(
             loop, ``episodes`` per task); the last point uses ``final_episodes`` and is the table.
     """
     cfg = train_config or PolicyTrainConfig()
+    bad = [f for f in eval_fractions if not 0 < f <= 1]
+    if bad:
+        raise ValueError(f"eval_fractions must lie in (0, 1] (fractions of the training steps), got {bad}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     task_names = resolve_tasks(tasks)
