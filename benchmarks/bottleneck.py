@@ -10,7 +10,11 @@ episode split `catok train` makes, in one of these modes:
   out (a continuous bottleneck, a diagnostic: it cannot make tokens);
 - ``vq+CHANGE``: the VQ with one change (``VQ_CHANGES``: no commitment loss, a 10x lower
   dead-code threshold, codebook EMA 0.9, no second assignment, code dim 4 or 8 without
-  l2-normalization, |C| = 512, query embeddings initialized at scale 1).
+  l2-normalization, |C| = 512, query embeddings initialized at scale 1);
+- ``vq+NET`` or ``cont+NET``: a change of the networks (``NET_CHANGES``): ``linq``, the encoder's
+  queries start from a linear read of the chunk (``EncoderConfig.linear_queries``); two
+  diagnostics that swap a network for a 3-layer MLP over the flattened input, ``mlpenc`` (the
+  encoder: chunk -> K x W) and ``mlpdec`` (the one-pass decoder: K x W -> chunk).
 
 Each mode may carry a learning rate (``vq@1e-3``). Every run records held-out MSE and VRR@0.02, the
 MSE per action dim, and for ``vq`` the bottleneck's state: distinct codes per token position on the
@@ -60,13 +64,18 @@ VQ_CHANGES: dict[str, tuple[dict, dict, float | None]] = {
 }
 
 
+NET_CHANGES = ("linq", "mlpenc", "mlpdec")
+
+
 def parse_mode(mode: str, default_lr: float) -> tuple[str, str | None, float]:
-    """``vq``, ``cont`` or ``vq+CHANGE``, optionally ``@LR`` -> (kind, change, lr)."""
+    """``vq``, ``cont``, ``vq+CHANGE`` or ``cont+NET``, optionally ``@LR`` -> (kind, change, lr)."""
     spec, _, lr = mode.partition("@")
     kind, _, change = spec.partition("+")
-    if kind not in ("vq", "cont") or (change and (kind != "vq" or change not in VQ_CHANGES)):
-        raise SystemExit(f"unknown mode {mode!r}: expected vq, cont or vq+CHANGE (CHANGE one of "
-                         f"{', '.join(VQ_CHANGES)}), optionally @LR (vq@1e-3)")
+    allowed = (*VQ_CHANGES, *NET_CHANGES) if kind == "vq" else NET_CHANGES
+    if kind not in ("vq", "cont") or (change and change not in allowed):
+        raise SystemExit(f"unknown mode {mode!r}: expected vq, cont, vq+CHANGE (CHANGE one of "
+                         f"{', '.join(VQ_CHANGES)}) or vq/cont+NET (NET one of {', '.join(NET_CHANGES)}), "
+                         "optionally @LR (vq@1e-3)")
     return kind, change or None, float(lr) if lr else default_lr
 
 
@@ -88,9 +97,11 @@ def run_one(args) -> dict:
     kind, change, lr = parse_mode(args.mode, preset.train.lr)
     data = load_data(args.data)
     cfg = ablation_config(preset.model.replace(action_dim=data.action_dim), "d")
-    q_fields, loss_fields, query_scale = VQ_CHANGES[change] if change else ({}, {}, None)
+    q_fields, loss_fields, query_scale = VQ_CHANGES.get(change, ({}, {}, None))
     cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, **q_fields),
                       loss=dataclasses.replace(cfg.loss, **loss_fields))
+    if change == "linq":
+        cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, linear_queries=True))
     split = split_data(data, 0.1, args.seed)
     norm = fit_normalizer(data, split.train, args.seed)
     train_ds = ChunkDataset(data, split.train, cfg.horizon)
@@ -103,6 +114,20 @@ def run_one(args) -> dict:
     if query_scale is not None:
         with torch.no_grad():
             model.encoder.queries.normal_(0.0, query_scale)
+    h, d, k, w = cfg.horizon, cfg.action_dim, cfg.num_tokens, cfg.width
+
+    def mlp(n_in: int, n_out: int) -> torch.nn.Module:
+        nn = torch.nn
+        return nn.Sequential(nn.Flatten(), nn.Linear(n_in, 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
+                             nn.Linear(512, n_out))
+
+    if change == "mlpenc":  # diagnostic: chunk -> K x W by an MLP, then the encoder's output norm
+        enc = model.encoder
+        enc.mlp = mlp(h * d, k * w)
+        enc.forward = lambda a: enc.out_norm(enc.mlp(a).view(-1, k, w))
+    if change == "mlpdec":  # diagnostic: the one-pass decoder as an MLP over the K x W tokens
+        model.mlp_decoder = mlp(k * w, h * d)
+        model._direct = lambda tokens: model.mlp_decoder(tokens).view(-1, h, d)
     q = model.quantizer
     if kind == "cont":
         def continuous(latent):
@@ -134,7 +159,15 @@ def run_one(args) -> dict:
             rec = model._direct(q.proj_out(projected))
         else:
             ids = q.nearest(projected.reshape(-1, projected.shape[-1])).view(projected.shape[:2])
-            rec = model.decode(ids)
+            rec = model._direct(q.lookup(ids))
+        # The training error on 512 training chunks: is the network underfit, or does it not generalize?
+        x_fit = norm.normalize(torch.from_numpy(train_ds.sample(np.random.default_rng(args.seed + 1), 512)))
+        p_fit = q.project(model.encoder(x_fit))
+        if kind == "cont":
+            rec_fit = model._direct(q.proj_out(p_fit))
+        else:
+            ids_fit = q.nearest(p_fit.reshape(-1, p_fit.shape[-1])).view(p_fit.shape[:2])
+            rec_fit = model._direct(q.lookup(ids_fit))
     err = (rec - x_val).numpy()
     out = {
         "data": args.data,
@@ -153,6 +186,7 @@ def run_one(args) -> dict:
         "mse": float((err**2).mean()),
         "vrr_0.02": float((chunk_errors(rec.numpy(), x_val.numpy()) < 0.02).mean()),
         "mse_per_dim": [float(v) for v in (err**2).mean(axis=(0, 1))],
+        "train_mse": float(((rec_fit - x_fit) ** 2).mean()),
         "var_per_dim": [float(v) for v in x_val.var(dim=(0, 1)).numpy()],
         "machine": machine_info(),
     }
@@ -270,11 +304,12 @@ def format_md(result: dict, datas: list[str], modes: list[str]) -> str:
         "at their ends. Held-out episodes (the split `catok train` makes). "
         "`cont` is a diagnostic continuous bottleneck (no nearest-code step). Position separation: the "
         "mean distance between the token positions' mean psi(q) on the unit sphere (0: every position "
-        "carries the same code). Worst dim: the action dim with the largest MSE, and its share of the MSE.",
+        "carries the same code). Worst dim: the action dim with the largest MSE, and its share of the MSE. "
+        "Train MSE: on 512 training chunks (underfitting when it is not below the held-out MSE).",
         "",
-        "| data | mode | lr | MSE | VRR@0.02 | worst dim (share) | codes per position (mean) | "
+        "| data | mode | lr | MSE | train MSE | VRR@0.02 | worst dim (share) | codes per position (mean) | "
         "codes in all | position separation | distance to code |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in datas:
         for mode in modes:
@@ -286,7 +321,9 @@ def format_md(result: dict, datas: list[str], modes: list[str]) -> str:
                 vq = r["mode"] == "vq"
                 name = r["spec"].partition("@")[0]
                 lines.append(
-                    f"| {d} | {name} | {r['lr']:g} | {r['mse']:.4f} | {r['vrr_0.02']:.3f} | "
+                    f"| {d} | {name} | {r['lr']:g} | {r['mse']:.4f} | "
+                    + (f"{r['train_mse']:.4f}" if "train_mse" in r else "-")
+                    + f" | {r['vrr_0.02']:.3f} | "
                     f"{w} ({per[w] / per.sum():.0%}) | "
                     + (f"{np.mean(r['codes_per_position']):.0f} | {r['codes_total']} | "
                        f"{r['position_separation']:.3f} | {r['quantization_distance']:.3f} |" if vq

@@ -123,6 +123,11 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         lambda m, t: (_dec(m, conditional_annealing=False, objective="direct"), t),
         1.0,
     ),
+    "linq": (
+        "queries start from a linear read of the chunk (encoder.linear_queries)",
+        lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, linear_queries=True)), t),
+        1.05,
+    ),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),

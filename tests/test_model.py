@@ -97,3 +97,24 @@ def test_config_dict_round_trip():
     assert CATokConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown fields"):
         CATokConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+
+
+def test_linear_queries_read_the_chunk_and_round_trip():
+    base = get_preset("tiny").model
+    cfg = base.replace(encoder=dataclasses.replace(base.encoder, linear_queries=True))
+    assert CATokConfig.from_dict(cfg.to_dict()) == cfg
+    torch.manual_seed(0)
+    model = CATokModel(cfg)
+    assert model.encoder.query_in.in_features == cfg.horizon * cfg.action_dim
+    x = torch.rand(8, cfg.horizon, cfg.action_dim) * 2 - 1
+    model.loss(x)  # the first training batch initializes the codebook from these very vectors
+    out = model.loss(torch.rand(8, cfg.horizon, cfg.action_dim) * 2 - 1)
+    out.loss.backward()
+    assert model.encoder.query_in.weight.grad.abs().sum() > 0  # the read is trained
+    # The read changes the latent: zeroing it gives a different encoding of the same chunks.
+    with torch.no_grad():
+        before = model.encoder(x)
+        model.encoder.query_in.weight.zero_()
+        model.encoder.query_in.bias.zero_()
+        assert not torch.allclose(before, model.encoder(x))
+    assert CATokModel(base).encoder.query_in is None  # off by default (the paper's encoder)

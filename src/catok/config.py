@@ -19,6 +19,12 @@ class EncoderConfig:
     ``patch_time`` timesteps x ``patch_dims`` action dims (``None`` = all dims) to form the action
     stream. ``patch_time=1, patch_dims=1`` is the paper's full-grid stream (H*D tokens);
     ``patch_dims=None`` gives one token per timestep (H tokens), the CPU presets' choice.
+
+    ``linear_queries``: each of the K queries starts from its learnable embedding plus a linear
+    read of the whole normalized chunk (one ``Linear(H*D, K*W)``), instead of the embedding alone
+    (the paper). A deviation (docs/deviations.md): with constant queries the small encoder's
+    attention is slow to give the K queries distinct, input-dependent content, and on data unlike
+    Meta-World it underfits (docs/recipe.md).
     """
 
     depth: int = 2
@@ -28,6 +34,7 @@ class EncoderConfig:
     cnn_layers: int = 2
     patch_time: int = 1
     patch_dims: int | None = None
+    linear_queries: bool = False
 
 
 @dataclass(frozen=True)

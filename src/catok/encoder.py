@@ -1,5 +1,6 @@
 """Dual-stream action encoder: 2D CNN (weight-normalized) over the [H, D] grid + K learnable queries
-joined by MMDiT blocks; the K query outputs are the latent.
+joined by MMDiT blocks; the K query outputs are the latent. Optionally (``linear_queries``) each
+query also starts from a linear read of the whole chunk.
 
 Axes: B batch, H horizon, D action dims, K queries, W width, C CNN channels.
 """
@@ -45,6 +46,11 @@ class DualStreamEncoder(nn.Module):
         self.action_pos = nn.Parameter(torch.randn(1, grid[0], grid[1], config.width) * 0.02)
         self.queries = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.query_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
+        self.query_in = (
+            nn.Linear(config.horizon * config.action_dim, config.num_tokens * config.width)
+            if enc.linear_queries
+            else None
+        )
         self.blocks = nn.ModuleList(
             JointBlock(
                 config.width,
@@ -65,6 +71,8 @@ class DualStreamEncoder(nn.Module):
         x = self.patch_proj(patches) + self.action_pos  # (B, H/ph, D/pd, W)
         x = rearrange(x, "b h d w -> b (h d) w")  # (B, N_patches, W)
         q = (self.queries + self.query_pos).expand(actions.shape[0], -1, -1)  # (B, K, W)
+        if self.query_in is not None:  # a linear read of the whole chunk per query
+            q = q + self.query_in(actions.flatten(1)).view_as(q)
         for block in self.blocks:
             x, q = block(x, q)
         return self.out_norm(q)  # (B, K, W)
