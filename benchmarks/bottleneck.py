@@ -8,9 +8,10 @@ episode split `catok train` makes, in one of these modes:
 - ``vq``: the factorized VQ of the preset (|C| = 4096, code dim 16, EMA codebook, restarts);
 - ``cont``: the same projections psi, l2-normalization and phi with the nearest-code step left
   out (a continuous bottleneck, a diagnostic: it cannot make tokens);
-- ``vq+CHANGE``: the VQ with one change (``VQ_CHANGES``: no commitment loss, a 10x lower
+- ``vq+CHANGE``: the VQ with a change (``VQ_CHANGES``: no commitment loss, a 10x lower
   dead-code threshold, codebook EMA 0.9, no second assignment, code dim 4 or 8 without
-  l2-normalization, |C| = 512, query embeddings initialized at scale 1);
+  l2-normalization, |C| = 512, query embeddings initialized at scale 1, psi(q) standardized per
+  dim over the batch before the l2-norm (``center``)); changes combine: ``vq+linq+center``;
 - ``vq+NET`` or ``cont+NET``: a change of the networks (``NET_CHANGES``): ``linq``, the encoder's
   queries start from a linear read of the chunk (``EncoderConfig.linear_queries``); two
   diagnostics that swap a network for a 3-layer MLP over the flattened input, ``mlpenc`` (the
@@ -61,6 +62,7 @@ VQ_CHANGES: dict[str, tuple[dict, dict, float | None]] = {
     "cd8_nol2": ({"code_dim": 8, "l2_normalize": False}, {}, None),
     "cb512": ({"codebook_size": 512}, {}, None),
     "queries1": ({}, {}, 1.0),
+    "center": ({"center": True}, {}, None),
 }
 
 
@@ -68,11 +70,12 @@ NET_CHANGES = ("linq", "mlpenc", "mlpdec")
 
 
 def parse_mode(mode: str, default_lr: float) -> tuple[str, str | None, float]:
-    """``vq``, ``cont``, ``vq+CHANGE`` or ``cont+NET``, optionally ``@LR`` -> (kind, change, lr)."""
+    """``vq``, ``cont``, ``vq+CHANGE[+CHANGE..]`` or ``cont+NET``, optionally ``@LR`` ->
+    (kind, changes joined by "+", lr)."""
     spec, _, lr = mode.partition("@")
     kind, _, change = spec.partition("+")
     allowed = (*VQ_CHANGES, *NET_CHANGES) if kind == "vq" else NET_CHANGES
-    if kind not in ("vq", "cont") or (change and change not in allowed):
+    if kind not in ("vq", "cont") or (change and any(c not in allowed for c in change.split("+"))):
         raise SystemExit(f"unknown mode {mode!r}: expected vq, cont, vq+CHANGE (CHANGE one of "
                          f"{', '.join(VQ_CHANGES)}) or vq/cont+NET (NET one of {', '.join(NET_CHANGES)}), "
                          "optionally @LR (vq@1e-3)")
@@ -97,10 +100,15 @@ def run_one(args) -> dict:
     kind, change, lr = parse_mode(args.mode, preset.train.lr)
     data = load_data(args.data)
     cfg = ablation_config(preset.model.replace(action_dim=data.action_dim), "d")
-    q_fields, loss_fields, query_scale = VQ_CHANGES.get(change, ({}, {}, None))
-    cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, **q_fields),
-                      loss=dataclasses.replace(cfg.loss, **loss_fields))
-    if change == "linq":
+    changes = change.split("+") if change else []
+    query_scale = None
+    for c in changes:
+        if c in VQ_CHANGES:
+            q_fields, loss_fields, scale = VQ_CHANGES[c]
+            cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, **q_fields),
+                              loss=dataclasses.replace(cfg.loss, **loss_fields))
+            query_scale = scale if scale is not None else query_scale
+    if "linq" in changes:
         cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, linear_queries=True))
     split = split_data(data, 0.1, args.seed)
     norm = fit_normalizer(data, split.train, args.seed)
@@ -121,11 +129,11 @@ def run_one(args) -> dict:
         return nn.Sequential(nn.Flatten(), nn.Linear(n_in, 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
                              nn.Linear(512, n_out))
 
-    if change == "mlpenc":  # diagnostic: chunk -> K x W by an MLP, then the encoder's output norm
+    if "mlpenc" in changes:  # diagnostic: chunk -> K x W by an MLP, then the encoder's output norm
         enc = model.encoder
         enc.mlp = mlp(h * d, k * w)
         enc.forward = lambda a: enc.out_norm(enc.mlp(a).view(-1, k, w))
-    if change == "mlpdec":  # diagnostic: the one-pass decoder as an MLP over the K x W tokens
+    if "mlpdec" in changes:  # diagnostic: the one-pass decoder as an MLP over the K x W tokens
         model.mlp_decoder = mlp(k * w, h * d)
         model._direct = lambda tokens: model.mlp_decoder(tokens).view(-1, h, d)
     q = model.quantizer

@@ -128,6 +128,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, linear_queries=True)), t),
         1.05,
     ),
+    "center": ("psi(q) standardized per dim over the batch before the l2-norm (quantizer.center)",
+               lambda m, t: (_q(m, center=True), t), 1.0),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),

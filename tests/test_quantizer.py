@@ -98,3 +98,24 @@ def test_l2_ema_update_renormalizes():
     vq.ema_update(z, torch.tensor([1, 1]))
     s1 = 0.9 * torch.tensor([1.0, 0.0]) + 0.1 * torch.tensor([1.6, 0.8])
     torch.testing.assert_close(vq.codebook[1], s1 / s1.norm())
+
+
+def test_center_standardizes_per_dim_and_uses_running_stats_in_eval():
+    cfg = QuantizerConfig(codebook_size=16, code_dim=4, center=True)
+    vq = FactorizedVQ(width=8, config=cfg)
+    torch.manual_seed(0)
+    # Latents that all share one direction plus a small spread: psi(q) piles up around one point.
+    latent = torch.randn(1, 1, 8) * 5 + 0.05 * torch.randn(64, 3, 8)
+    raw = torch.nn.functional.normalize(vq.proj_in(latent), dim=-1)
+    vq.train()
+    centered = vq.project(latent)
+    assert torch.allclose(centered.norm(dim=-1), torch.ones(64, 3), atol=1e-5)
+    # Centred, the directions spread over the sphere; uncentred they sit near their common mean.
+    spread = lambda p: (p - p.mean((0, 1))).norm(dim=-1).mean()  # noqa: E731
+    assert spread(centered) > 5 * spread(raw)
+    for _ in range(200):  # the running statistics converge to the batch's
+        vq.project(latent)
+    vq.eval()
+    assert torch.allclose(vq.project(latent), centered, atol=1e-2)
+    assert "center.running_mean" in vq.state_dict()
+    assert FactorizedVQ(8, QuantizerConfig(codebook_size=16, code_dim=4)).center is None

@@ -59,6 +59,11 @@ class QuantizerConfig:
     # Assign again against the codebook just updated by the EMA step (the assignment the decoder
     # and the commitment loss see); False keeps the assignment made before the update.
     reassign_after_update: bool = True
+    # Standardize psi(q) per code dim over the batch (a batch norm without affine parameters, its
+    # running statistics in eval mode) before the l2-normalization: latents that all share one
+    # direction (level-dominated chunks) are spread over the sphere instead of piling into a few
+    # codes. A deviation (docs/deviations.md).
+    center: bool = False
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,8 @@ class FactorizedVQ(nn.Module):
         self.config = config
         self.proj_in = nn.Linear(width, config.code_dim)  # psi
         self.proj_out = nn.Linear(config.code_dim, width)  # phi
+        # ``center``: batch statistics in training, running ones in eval mode.
+        self.center = nn.BatchNorm1d(config.code_dim, affine=False) if config.center else None
         self.register_buffer("codebook", torch.randn(config.codebook_size, config.code_dim) * 0.01)
         # All counts start at zero: every entry is "dead" before the first update, so the first
         # training batch initializes the codebook from data.
@@ -68,8 +70,11 @@ class FactorizedVQ(nn.Module):
         return self.proj_out(F.embedding(indices, self.codebook))
 
     def project(self, latent: torch.Tensor) -> torch.Tensor:
-        """psi: (B, K, W) -> (B, K, D'), on the unit sphere when ``l2_normalize``."""
+        """psi: (B, K, W) -> (B, K, D'), standardized per dim when ``center``, on the unit sphere
+        when ``l2_normalize``."""
         projected = self.proj_in(latent)
+        if self.center is not None:
+            projected = self.center(projected.reshape(-1, projected.shape[-1])).view_as(projected)
         return F.normalize(projected, dim=-1) if self.config.l2_normalize else projected
 
     def forward(self, latent: torch.Tensor) -> VQOutput:
