@@ -50,7 +50,11 @@ _CPU_SMALL_MODEL = CATokConfig(
     action_dim=4,
     num_tokens=16,
     width=64,
-    encoder=EncoderConfig(depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None),
+    # linear_queries: the queries start from a linear read of the chunk (docs/recipe.md, "Linear
+    # queries"); a deviation from the paper's constant queries, kept to the CPU presets.
+    encoder=EncoderConfig(
+        depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None, linear_queries=True
+    ),
     quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
     decoder=DecoderConfig(depth=2, num_heads=4),
 )
@@ -77,7 +81,8 @@ PRESETS: dict[str, Preset] = {
             "small",
             _CPU_SMALL_MODEL,
             _CPU_TRAIN,
-            "CPU main job: width 64, 2+2 layers, one encoder token per timestep, K=16, |C|=4096",
+            "CPU main job: width 64, 2+2 layers, one encoder token per timestep, linear queries, "
+            "K=16, |C|=4096",
         ),
         Preset(
             "k8",
