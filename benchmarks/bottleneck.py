@@ -13,7 +13,9 @@ episode split `catok train` makes, in one of these modes:
   l2-normalization, |C| = 512, query embeddings initialized at scale 1, psi(q) standardized per
   dim over the batch before the l2-norm (``center``)); changes combine: ``vq+linq+center``;
 - ``vq+NET`` or ``cont+NET``: a change of the networks (``NET_CHANGES``): ``linq``, the encoder's
-  queries start from a linear read of the chunk (``EncoderConfig.linear_queries``); two
+  queries start from a linear read of the chunk (``EncoderConfig.linear_queries``, which the
+  `small` preset now has on); ``constq``, the paper's constant queries (the preset before; the
+  runs in bottleneck.md and bottleneck_vq.md were made with it, so ``vq+constq`` reproduces them); two
   diagnostics that swap a network for a 3-layer MLP over the flattened input, ``mlpenc`` (the
   encoder: chunk -> K x W) and ``mlpdec`` (the one-pass decoder: K x W -> chunk).
 
@@ -66,7 +68,7 @@ VQ_CHANGES: dict[str, tuple[dict, dict, float | None]] = {
 }
 
 
-NET_CHANGES = ("linq", "mlpenc", "mlpdec")
+NET_CHANGES = ("linq", "constq", "mlpenc", "mlpdec")
 
 
 def parse_mode(mode: str, default_lr: float) -> tuple[str, str | None, float]:
@@ -108,8 +110,8 @@ def run_one(args) -> dict:
             cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, **q_fields),
                               loss=dataclasses.replace(cfg.loss, **loss_fields))
             query_scale = scale if scale is not None else query_scale
-    if "linq" in changes:
-        cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, linear_queries=True))
+    if "linq" in changes or "constq" in changes:
+        cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, linear_queries="linq" in changes))
     split = split_data(data, 0.1, args.seed)
     norm = fit_normalizer(data, split.train, args.seed)
     train_ds = ChunkDataset(data, split.train, cfg.horizon)

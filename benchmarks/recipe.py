@@ -124,9 +124,14 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         1.0,
     ),
     "linq": (
-        "queries start from a linear read of the chunk (encoder.linear_queries)",
+        "queries start from a linear read of the chunk (encoder.linear_queries; `small` has it on)",
         lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, linear_queries=True)), t),
         1.05,
+    ),
+    "constq": (
+        "the paper's constant queries (encoder.linear_queries off: `small` before the linq study)",
+        lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, linear_queries=False)), t),
+        1.0,
     ),
     "center": ("psi(q) standardized per dim over the batch before the l2-norm (quantizer.center)",
                lambda m, t: (_q(m, center=True), t), 1.0),

@@ -86,9 +86,13 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "k8",
-            _CPU_SMALL_MODEL.replace(num_tokens=8),
+            # Constant queries: with K=8, linear queries cost 0.10 VRR@0.02 on held-out MT10
+            # (benchmarks/results/k8_linear_queries/, docs/recipe.md).
+            _CPU_SMALL_MODEL.replace(
+                num_tokens=8, encoder=dataclasses.replace(_CPU_SMALL_MODEL.encoder, linear_queries=False)
+            ),
             _CPU_TRAIN,
-            "the paper's CATok_8 at CPU size: the `small` preset with K=8",
+            "the paper's CATok_8 at CPU size: the `small` preset with K=8 and constant queries",
         ),
         Preset(
             "tiny",
