@@ -15,9 +15,7 @@ episode split `catok train` makes, in one of these modes:
 - ``vq+NET`` or ``cont+NET``: a change of the networks (``NET_CHANGES``): ``linq``, the encoder's
   queries start from a linear read of the chunk (``EncoderConfig.linear_queries``, which the
   `small` preset now has on); ``constq``, the paper's constant queries (the preset before; the
-  runs in bottleneck.md and bottleneck_vq.md were made with it, so ``vq+constq`` reproduces them); two
-  diagnostics that swap a network for a 3-layer MLP over the flattened input, ``mlpenc`` (the
-  encoder: chunk -> K x W) and ``mlpdec`` (the one-pass decoder: K x W -> chunk).
+  runs in bottleneck.md and bottleneck_vq.md were made with it, so ``vq+constq`` reproduces them).
 
 Each mode may carry a learning rate (``vq@1e-3``). Every run records held-out MSE and VRR@0.02, the
 MSE per action dim, and for ``vq`` the bottleneck's state: distinct codes per token position on the
@@ -68,7 +66,7 @@ VQ_CHANGES: dict[str, tuple[dict, dict, float | None]] = {
 }
 
 
-NET_CHANGES = ("linq", "constq", "mlpenc", "mlpdec")
+NET_CHANGES = ("linq", "constq")
 
 
 def parse_mode(mode: str, default_lr: float) -> tuple[str, str | None, float]:
@@ -124,20 +122,6 @@ def run_one(args) -> dict:
     if query_scale is not None:
         with torch.no_grad():
             model.encoder.queries.normal_(0.0, query_scale)
-    h, d, k, w = cfg.horizon, cfg.action_dim, cfg.num_tokens, cfg.width
-
-    def mlp(n_in: int, n_out: int) -> torch.nn.Module:
-        nn = torch.nn
-        return nn.Sequential(nn.Flatten(), nn.Linear(n_in, 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
-                             nn.Linear(512, n_out))
-
-    if "mlpenc" in changes:  # diagnostic: chunk -> K x W by an MLP, then the encoder's output norm
-        enc = model.encoder
-        enc.mlp = mlp(h * d, k * w)
-        enc.forward = lambda a: enc.out_norm(enc.mlp(a).view(-1, k, w))
-    if "mlpdec" in changes:  # diagnostic: the one-pass decoder as an MLP over the K x W tokens
-        model.mlp_decoder = mlp(k * w, h * d)
-        model._direct = lambda tokens: model.mlp_decoder(tokens).view(-1, h, d)
     q = model.quantizer
     if kind == "cont":
         def continuous(latent):
@@ -163,21 +147,20 @@ def run_one(args) -> dict:
              write_model=lambda folder: None, progress=False)
     seconds = time.perf_counter() - start
     model.eval()
-    with torch.no_grad():
-        projected = q.project(model.encoder(x_val))  # (N, K, D')
+
+    def reconstruct(x):
+        """-> (one-pass reconstruction, psi(q), code ids or None for ``cont``)."""
+        projected = q.project(model.encoder(x))  # (N, K, D')
         if kind == "cont":
-            rec = model._direct(q.proj_out(projected))
-        else:
-            ids = q.nearest(projected.reshape(-1, projected.shape[-1])).view(projected.shape[:2])
-            rec = model._direct(q.lookup(ids))
+            return model._direct(q.proj_out(projected)), projected, None
+        ids = q.nearest(projected.reshape(-1, projected.shape[-1])).view(projected.shape[:2])
+        return model._direct(q.lookup(ids)), projected, ids
+
+    with torch.no_grad():
+        rec, projected, ids = reconstruct(x_val)
         # The training error on 512 training chunks: is the network underfit, or does it not generalize?
         x_fit = norm.normalize(torch.from_numpy(train_ds.sample(np.random.default_rng(args.seed + 1), 512)))
-        p_fit = q.project(model.encoder(x_fit))
-        if kind == "cont":
-            rec_fit = model._direct(q.proj_out(p_fit))
-        else:
-            ids_fit = q.nearest(p_fit.reshape(-1, p_fit.shape[-1])).view(p_fit.shape[:2])
-            rec_fit = model._direct(q.lookup(ids_fit))
+        rec_fit = reconstruct(x_fit)[0]
     err = (rec - x_val).numpy()
     out = {
         "data": args.data,

@@ -51,7 +51,7 @@ _CPU_SMALL_MODEL = CATokConfig(
     num_tokens=16,
     width=64,
     # linear_queries: the queries start from a linear read of the chunk (docs/recipe.md, "Linear
-    # queries"); a deviation from the paper's constant queries, kept to the CPU presets.
+    # queries"); a deviation from the paper's constant queries, in `small` only (`k8` turns it off).
     encoder=EncoderConfig(
         depth=2, num_heads=4, cnn_channels=32, patch_time=1, patch_dims=None, linear_queries=True
     ),
