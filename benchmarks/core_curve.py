@@ -3,7 +3,9 @@
 Trains for a wall-clock budget (default 120 minutes) with the cosine schedule laid over the whole
 budget (the step count is set from the measured step time), and evaluates the tokenizer on every
 chunk of the held-out episodes at the milestones (default 10, 30, 60, 120 minutes): VRR at each
-sigma, MSE, codebook usage, for 1 and 10 flow steps. Results are rewritten after every milestone:
+sigma, MSE, codebook usage, for 1 and 10 flow steps. The same is measured (1 flow step) on as many chunks
+of the training episodes, to tell underfitting from overfitting. Results are rewritten after every
+milestone:
 
     benchmarks/results/core.json, benchmarks/results/core.md
 
@@ -19,6 +21,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from catok import CATokTokenizer, get_preset
@@ -42,8 +45,9 @@ def write_results(path_json: Path, result: dict) -> None:
         f"{result.get('seed', 0)}; load average {result['loadavg_start'][0]:.2f} at the start"
         + (f", {result['loadavg_end'][0]:.2f} at the end." if "loadavg_end" in result else "."),
         "",
-        "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| minutes | step | decode steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | codes used |"
+        " training chunks: MSE | VRR@0.02 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in result["curve"]:
         for s in ("1", "10"):
@@ -51,7 +55,12 @@ def write_results(path_json: Path, result: dict) -> None:
             lines.append(
                 f"| {c['minutes']:.1f} | {c['step']} | {s} | {b['mse']:.5f} | "
                 + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05"))
-                + f" | {c['codes_used']} |"
+                + f" | {c['codes_used']} | "
+                + (
+                    f"{c['train_chunks']['mse']:.5f} | {c['train_chunks']['vrr']['0.02']:.3f} |"
+                    if "train_chunks" in c and s == "1"
+                    else "– | – |"
+                )
             )
     if "decode_chunks_per_s" in result:
         lines += [
@@ -61,7 +70,7 @@ def write_results(path_json: Path, result: dict) -> None:
                 [f"encode {k} {v:,.0f}" for k, v in result["encode_chunks_per_s"].items()]
                 + [f"decode {k} {v:,.0f}" for k, v in result["decode_chunks_per_s"].items()]
             )
-            + f" ({result['threads']} thread(s), on a machine shared with other benchmarks)",
+            + f" ({result['threads']} thread(s); load averages above)",
         ]
     m = result["machine"]
     lines += [
@@ -130,10 +139,19 @@ def main() -> None:
         if val_eps is None:
             from catok.data.episodes import split_data
 
-            _, val_eps = split_data(data, train_cfg.val_fraction, train_cfg.seed)
+            split = split_data(data, train_cfg.val_fraction, train_cfg.seed)
+            val_eps = split.val
             state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
+            # As many training chunks as held-out ones, fixed once: the gap between the two says
+            # whether the run is underfit (both low) or overfit (training far better).
+            train_chunks = ChunkDataset(data, split.train, model_cfg.horizon).chunks()
+            pick = np.random.default_rng(0).choice(
+                len(train_chunks), size=min(len(train_chunks), len(state["val"])), replace=False
+            )
+            state["train"] = train_chunks[np.sort(pick)]
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
+        report_train = evaluate_tokenizer(tok, state["train"], measure_speed=False)
         model.train()
         point = {
             "minutes": round(minutes, 2),
@@ -143,6 +161,7 @@ def main() -> None:
             "codes_used": report["codebook"]["codes_used"],
             "perplexity": report["codebook"]["perplexity"],
             "by_decode_steps": {"1": report["steps1"], "10": report["steps10"]},
+            "train_chunks": {"mse": report_train["steps1"]["mse"], "vrr": report_train["steps1"]["vrr"]},
         }
         result["curve"].append(point)
         result.update(
@@ -153,8 +172,11 @@ def main() -> None:
             vrr_steps10=report["steps10"]["vrr"],
             val_chunks=len(state["val"]),
             val_episodes=len(val_eps),
-            split={"val": [int(e) for e in val_eps], "seed": train_cfg.seed,
-                   "val_fraction": train_cfg.val_fraction},
+            split={
+                "val": [int(e) for e in val_eps],
+                "seed": train_cfg.seed,
+                "val_fraction": train_cfg.val_fraction,
+            },
             loadavg_now=os.getloadavg(),
         )
         logging.info(
