@@ -13,7 +13,9 @@
 # Environment (all optional): DATA (metaworld-mt10), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
 # TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok),
 # FROM_RUN (a folder that `catok train --data DATA --preset PRESET` already wrote, e.g. the main job's
-# runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command).
+# runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command),
+# MADE_BY (with FROM_RUN: the command that made that run, for the card, when it was not `catok train`,
+# e.g. "python benchmarks/core_curve.py --minutes 120 --threads 2").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -38,13 +40,21 @@ if [ -z "${FROM_RUN:-}" ]; then
   echo "+ ${TRAIN[*]}"
   "${TRAIN[@]}"
 else
-  TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN")
+  if [ -n "${MADE_BY:-}" ]; then
+    TRAIN=("$MADE_BY")
+  else
+    TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN")
+  fi
   echo "shipping the existing run $RUN (made by: ${TRAIN[*]})"
 fi
 echo "+ ${EVAL[*]}"
 "${EVAL[@]}"
 
-COMMAND="bash scripts/train_shipped.sh $PRESET $NAME   # = ${TRAIN[*]} && ${EVAL[*]}"
+if [ -z "${FROM_RUN:-}" ]; then
+  COMMAND="bash scripts/train_shipped.sh $PRESET $NAME   # = ${TRAIN[*]} && ${EVAL[*]}"
+else
+  COMMAND="${TRAIN[*]} && FROM_RUN=$RUN bash scripts/train_shipped.sh $PRESET $NAME   # = ${EVAL[*]} and shipping"
+fi
 "$PYTHON" - "$RUN" "$DEST/$NAME" "$DATA" "$COMMAND" <<'EOF'
 import shutil
 import sys
