@@ -12,10 +12,10 @@ from catok.data.episodes import ChunkDataset
 from catok.pretrained import resolve, shipped_names
 from catok.processor import CATokProcessor
 
-SHIPPED = {"metaworld-mt10": 16, "metaworld-mt10-k8": 8}
+SHIPPED = {"metaworld-mt10": 16, "metaworld-mt10-k8": 8, "metaworld-mt10-2h": 16}
 
 
-def test_both_tokenizers_ship():
+def test_every_tokenizer_ships():
     assert set(SHIPPED) <= set(shipped_names())
 
 
