@@ -144,11 +144,11 @@ def main() -> None:
             state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
             # As many training chunks as held-out ones, fixed once: the gap between the two says
             # whether the run is underfit (both low) or overfit (training far better).
-            train_chunks = ChunkDataset(data, split.train, model_cfg.horizon).chunks()
+            train_ds = ChunkDataset(data, split.train, model_cfg.horizon)
             pick = np.random.default_rng(0).choice(
-                len(train_chunks), size=min(len(train_chunks), len(state["val"])), replace=False
+                len(train_ds), size=min(len(train_ds), len(state["val"])), replace=False
             )
-            state["train"] = train_chunks[np.sort(pick)]
+            state["train"] = train_ds.chunks(np.sort(pick))  # reads only the chosen chunks
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
         report_train = evaluate_tokenizer(tok, state["train"], measure_speed=False)
