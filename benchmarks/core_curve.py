@@ -26,7 +26,7 @@ import torch
 
 from catok import CATokTokenizer, get_preset
 from catok.data import load_data
-from catok.data.episodes import ChunkDataset
+from catok.data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from catok.evaluate import evaluate_tokenizer, measure_throughput
 from catok.metrics import machine_info
 from catok.train import train
@@ -80,6 +80,45 @@ def write_results(path_json: Path, result: dict) -> None:
     path_json.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
+def add_training_episodes(
+    data: EpisodeData, split: EpisodeSplit, extra: EpisodeData
+) -> tuple[EpisodeData, EpisodeSplit, dict]:
+    """``data`` followed by all episodes of ``extra``, and ``split`` with those episodes added to its
+    training side. Raises if an extra episode repeats a held-out one (it would leak the held-out set
+    into training)."""
+    if extra.action_dim != data.action_dim:
+        raise ValueError(
+            f"--extra-train {extra.source} has {extra.action_dim}-D actions, "
+            f"{data.source} has {data.action_dim}-D"
+        )
+    a, b = np.asarray(data.actions, np.float32), np.asarray(extra.actions, np.float32)
+    held_out = {
+        a[s:e].tobytes()
+        for s, e in zip(data.episode_starts[split.val], data.episode_ends[split.val], strict=True)
+    }
+    leaked = [
+        k
+        for k, (s, e) in enumerate(zip(extra.episode_starts, extra.episode_ends, strict=True))
+        if b[s:e].tobytes() in held_out
+    ]
+    if leaked:
+        raise ValueError(
+            f"--extra-train {extra.source}: episodes {leaked[:10]} repeat held-out episodes of {data.source}"
+        )
+    merged = EpisodeData(
+        actions=np.concatenate([a, b]),
+        episode_ends=np.concatenate([data.episode_ends, extra.episode_ends + len(a)]),
+        source=f"{data.source} + {extra.source} (training only)",
+    )
+    added = np.arange(data.num_episodes, merged.num_episodes, dtype=np.int64)
+    new_split = EpisodeSplit(np.concatenate([split.train, added]), split.val, split.seed, split.val_fraction)
+    return (
+        merged,
+        new_split,
+        {"source": extra.source, "episodes": int(extra.num_episodes), "steps": int(len(b))},
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=120.0)
@@ -94,11 +133,21 @@ def main() -> None:
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--out", default=str(RESULTS / "core.json"))
     ap.add_argument("--work", default="runs/core_curve")
+    ap.add_argument(
+        "--extra-train",
+        default=None,
+        help="a data spec whose episodes are all added to the training episodes; the held-out episodes "
+        "stay those of --data, so the curve is scored on the same chunks as without it",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
     preset = get_preset(args.preset)
     data = load_data(args.data)
+    split = split_data(data, preset.train.val_fraction, preset.train.seed)
+    extra_info = None
+    if args.extra_train:
+        data, split, extra_info = add_training_episodes(data, split, load_data(args.extra_train))
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     work = Path(args.work)
     budget_s = args.minutes * 60
@@ -120,6 +169,8 @@ def main() -> None:
         "batch_size": train_cfg.batch_size,
         "seed": train_cfg.seed,
         "ema_decay": train_cfg.ema_decay,
+        "extra_train": extra_info,
+        "train_episodes": int(len(split.train)),
         "loadavg_start": os.getloadavg(),
         "curve": [],
         "machine": machine_info(),
@@ -137,9 +188,6 @@ def main() -> None:
             return False
         pending.pop(0)
         if val_eps is None:
-            from catok.data.episodes import split_data
-
-            split = split_data(data, train_cfg.val_fraction, train_cfg.seed)
             val_eps = split.val
             state["val"] = ChunkDataset(data, val_eps, model_cfg.horizon).chunks()
             # As many training chunks as held-out ones, fixed once: the gap between the two says
@@ -191,7 +239,7 @@ def main() -> None:
         write_results(out_json, result)
         return not pending
 
-    res = train(data, model_cfg, train_cfg, work / "run", progress=False, callback=callback)
+    res = train(data, model_cfg, train_cfg, work / "run", progress=False, callback=callback, split=split)
     x = res.tokenizer.normalizer.normalize(torch.from_numpy(state["val"][:256])).numpy()
     tp = measure_throughput(res.tokenizer, x)
     result["encode_chunks_per_s"] = {"batch1": tp["encode_batch1"], "batch256": tp["encode_batch256"]}

@@ -109,6 +109,16 @@ def test_workers_give_identical_arrays() -> None:
     np.testing.assert_array_equal(alone["actions"], serial["actions"][serial["episode_ends"][1] :])
 
 
+def test_more_than_50_episodes_are_all_distinct() -> None:
+    # A benchmark seed holds 50 variants and the scripted policy is deterministic: past 50 attempts
+    # the generator must draw new variants, or it would record the same episodes again.
+    run, _ = mwdata.generate_metaworld("reach-v3", 53, seed=0, progress=False)
+    ends = run["episode_ends"]
+    starts = np.concatenate([[0], ends[:-1]])
+    episodes = {run["actions"][s:e].tobytes() for s, e in zip(starts, ends, strict=True)}
+    assert len(ends) == 53 and len(episodes) == 53
+
+
 def test_generate_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError):
         mwdata.generate_metaworld("reach", 0, progress=False)

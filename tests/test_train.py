@@ -8,6 +8,7 @@ import torch
 
 from catok import CATokTokenizer, get_preset
 from catok.data import EpisodeData
+from catok.data.episodes import EpisodeSplit
 from catok.train import train
 from catok.training import LoopConfig, lr_factor, schedule_progress
 
@@ -88,6 +89,27 @@ def test_action_dim_mismatch_errors(mt10, tmp_path):
     preset = get_preset("tiny")
     with pytest.raises(ValueError, match="action_dim=7"):
         train(mt10, preset.model.replace(action_dim=7), preset.train, tmp_path, progress=False)
+
+
+def test_explicit_split_is_used_and_checked(mt10, tmp_path):
+    preset = get_preset("tiny")
+    cfg = preset.train.replace(steps=4, eval_every=4, save_every=4, log_every=4)
+    given = EpisodeSplit(np.array([5, 1, 3]), np.array([0, 2]), seed=0, val_fraction=0.0)
+    res = train(mt10, preset.model, cfg, tmp_path / "run", progress=False, split=given, stop_after=2)
+    assert res.split["train"] == [1, 3, 5] and res.split["val"] == [0, 2]
+    assert json.loads((tmp_path / "run/split.json").read_text())["val"] == [0, 2]
+    resumed = train(mt10, preset.model, cfg, tmp_path / "run", resume=True, progress=False, split=given)
+    assert resumed.steps == 4
+    other = EpisodeSplit(np.array([1, 3]), np.array([0, 2]), seed=0, val_fraction=0.0)
+    with pytest.raises(ValueError, match="another episode split"):
+        train(mt10, preset.model, cfg, tmp_path / "run", resume=True, progress=False, split=other)
+    for bad, match in (
+        (EpisodeSplit(np.array([1, 2]), np.array([2]), 0, 0.0), r"episodes \[2\] are both"),
+        (EpisodeSplit(np.array([1, 10_000]), np.array([0]), 0, 0.0), "outside 0..199"),
+        (EpisodeSplit(np.array([], np.int64), np.array([0]), 0, 0.0), "nothing"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            train(mt10, preset.model, cfg, tmp_path / "bad", progress=False, split=bad)
 
 
 def test_validation_metrics_logged(tiny_trained):

@@ -24,7 +24,7 @@ from safetensors.torch import load_file, save_file
 from . import metrics
 from ._io import atomic_write_bytes, atomic_write_json
 from .config import CATokConfig, TrainConfig
-from .data.episodes import ChunkDataset, EpisodeData, split_data
+from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .tokenizer import CATokTokenizer
@@ -286,6 +286,25 @@ def _run(
     return TrainResult(tok, out, result.steps, result.history, split, published.get("best_step"))
 
 
+def _check_split(split: EpisodeSplit, data: EpisodeData) -> EpisodeSplit:
+    """``split`` with sorted int64 ids; raises unless it names disjoint, in-range episodes of ``data``
+    with some to train on."""
+    tr = np.sort(np.asarray(split.train, np.int64).reshape(-1))
+    va = np.sort(np.asarray(split.val, np.int64).reshape(-1))
+    for name, ids in (("train", tr), ("val", va)):
+        if ids.size and (ids.min() < 0 or ids.max() >= data.num_episodes):
+            raise ValueError(
+                f"split.{name} names episode ids outside 0..{data.num_episodes - 1} of {data.source}: "
+                f"{ids.min()}..{ids.max()}"
+            )
+    if tr.size == 0:
+        raise ValueError(f"split.train is empty: there is nothing of {data.source} to train on")
+    both = np.intersect1d(tr, va)
+    if both.size:
+        raise ValueError(f"split: episodes {both[:10].tolist()} are both trained on and held out")
+    return EpisodeSplit(tr, va, int(split.seed), float(split.val_fraction), bool(split.by_source))
+
+
 def train(
     data: EpisodeData,
     model_config: CATokConfig,
@@ -297,6 +316,7 @@ def train(
     stop_after: int | None = None,
     max_seconds: float | None = None,
     callback: Callable[[int, CATokModel, QuantileNormalizer], bool | None] | None = None,
+    split: EpisodeSplit | None = None,
 ) -> TrainResult:
     """Train on ``data`` and write the tokenizer folder to ``out_dir``.
 
@@ -314,6 +334,9 @@ def train(
         callback: called as ``callback(step, model, normalizer)`` after every step on the main
             process (e.g. for time-based evaluation), with the EMA weights swapped in when the run
             keeps an EMA; returning True stops training.
+        split: train on ``split.train`` and hold out ``split.val`` instead of the seeded split
+            ``split_data(data, val_fraction, seed)`` (e.g. to add training episodes while keeping a
+            fixed held-out set). On resume the stored split is used and must equal this one.
     """
     cfg = train_config
     if model_config.action_dim != data.action_dim:
@@ -322,13 +345,20 @@ def train(
             f"{data.action_dim}-D actions"
         )
     out = Path(out_dir)
+    given_split = split
+    if given_split is not None:
+        given_split = _check_split(given_split, data)
     if resume:
         folder, state = open_checkpoint(out)
         split = state["split"]
         train_eps, val_eps = np.asarray(split["train"], np.int64), np.asarray(split["val"], np.int64)
+        if given_split is not None and not (
+            np.array_equal(given_split.train, train_eps) and np.array_equal(given_split.val, val_eps)
+        ):
+            raise ValueError(f"{out}: the checkpoint was trained on another episode split than the one given")
         normalizer = QuantileNormalizer.load(folder / "normalizer.json")
     else:
-        episode_split = split_data(data, cfg.val_fraction, cfg.seed)
+        episode_split = split_data(data, cfg.val_fraction, cfg.seed) if given_split is None else given_split
         train_eps, val_eps = episode_split.train, episode_split.val
         split = episode_split.to_dict()
         normalizer = fit_normalizer(data, train_eps, cfg.seed)

@@ -26,7 +26,10 @@ truncated at ``env.max_path_length == 500``), so an episode is stopped at the fi
 
 Generation is fully deterministic: every task draws its Meta-World benchmark seed, the order in which
 its 50 task variants are visited and its action noise from ``np.random.SeedSequence([seed, k])``
-where ``k`` is the task's index in :data:`MT50_TASKS`. The data of a task therefore depends only on
+where ``k`` is the task's index in :data:`MT50_TASKS`. A benchmark seed holds only 50 variants, so
+beyond 50 attempts per task each further pass of 50 draws new variants from the benchmark seed
+``SeedSequence([seed, k, pass])``: without noise the same variant would give the same episode again.
+The data of a task therefore depends only on
 ``seed`` and the task itself, not on the other requested tasks nor on the number of workers.
 
 ``metaworld`` is an optional dependency (``pip install 'catok[metaworld]'``) imported lazily.
@@ -367,7 +370,15 @@ def _generate_task(
             # The scripted policies warn about their proportional gains on every call.
             warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
             while len(ep_act) < episodes_per_task and attempts < max_attempts:
-                env.set_task(variants[int(order[attempts % len(variants)])])
+                cycle, slot = divmod(attempts, len(variants))
+                if slot == 0 and cycle > 0:
+                    # A benchmark seed holds only 50 variants and the scripted policies are
+                    # deterministic, so a second pass over them would record the same episodes
+                    # again: each further pass draws a new set of variants.
+                    cycle_seed = np.random.SeedSequence([seed, MT50_TASKS.index(task), cycle])
+                    cycle_mt1 = metaworld.MT1(task, seed=int(cycle_seed.generate_state(1)[0]))
+                    variants = list(cycle_mt1.train_tasks)
+                env.set_task(variants[int(order[slot])])
                 attempts += 1
                 obs, _ = env.reset()
                 observations = np.empty((max_len, OBS_DIM), dtype=np.float32)
