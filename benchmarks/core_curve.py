@@ -41,7 +41,13 @@ def write_results(path_json: Path, result: dict) -> None:
         "",
         f"Budget {result['budget_minutes']} min, {result['threads']} threads, lr {result['lr']}, batch "
         f"{result['batch_size']}, warm-up then cosine decay laid over the wall-clock budget. "
-        f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes. Seed "
+        + (
+            f"Trained on {result['train_episodes']} episodes: the bundled training episodes plus all "
+            f"{result['extra_train']['episodes']} of `{result['extra_train']['source']}` (`--extra-train`). "
+            if result.get("extra_train")
+            else ""
+        )
+        + f"{result['val_chunks']} held-out chunks from {result['val_episodes']} episodes. Seed "
         f"{result.get('seed', 0)}; load average {result['loadavg_start'][0]:.2f} at the start"
         + (f", {result['loadavg_end'][0]:.2f} at the end." if "loadavg_end" in result else "."),
         "",

@@ -15,7 +15,8 @@
 # FROM_RUN (a folder that `catok train --data DATA --preset PRESET` already wrote, e.g. the main job's
 # runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command),
 # MADE_BY (with FROM_RUN: the command that made that run, for the card, when it was not `catok train`,
-# e.g. "python benchmarks/core_curve.py --minutes 120 --threads 2").
+# e.g. "python benchmarks/core_curve.py --minutes 120 --threads 2"), TRAINED_ON (the card's training data
+# when it is more than DATA, the data the held-out episodes come from).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -55,7 +56,7 @@ if [ -z "${FROM_RUN:-}" ]; then
 else
   COMMAND="${TRAIN[*]} && FROM_RUN=$RUN bash scripts/train_shipped.sh $PRESET $NAME   # = ${EVAL[*]} and shipping"
 fi
-"$PYTHON" - "$RUN" "$DEST/$NAME" "$DATA" "$COMMAND" <<'EOF'
+"$PYTHON" - "$RUN" "$DEST/$NAME" "${TRAINED_ON:-$DATA}" "$COMMAND" <<'EOF'
 import shutil
 import sys
 from pathlib import Path
