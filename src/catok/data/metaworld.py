@@ -29,8 +29,8 @@ its 50 task variants are visited and its action noise from ``np.random.SeedSeque
 where ``k`` is the task's index in :data:`MT50_TASKS`. A benchmark seed holds only 50 variants, so
 beyond 50 attempts per task each further pass of 50 draws new variants from the benchmark seed
 ``SeedSequence([seed, k, pass])``: without noise the same variant would give the same episode again.
-The data of a task therefore depends only on
-``seed`` and the task itself, not on the other requested tasks nor on the number of workers.
+The data of a task therefore depends only on ``seed`` and the task itself, not on the other
+requested tasks nor on the number of workers.
 
 ``metaworld`` is an optional dependency (``pip install 'catok[metaworld]'``) imported lazily.
 """
