@@ -146,3 +146,23 @@ def test_pad_sequences_to_a_fixed_length():
 
     ids, mask = pad_sequences([np.array([1, 2, 3]), np.array([4])], pad=9, length=2)
     assert ids.tolist() == [[1, 2], [4, 9]] and mask.tolist() == [[True, True], [True, False]]
+
+
+def test_split_keeps_saved_held_out_ids_when_training_ids_run_past_the_data(mt10):
+    """A tokenizer trained on the data plus added episodes (training ids past its end) is still
+    scored on its own held-out episodes; only a held-out id past the end falls back."""
+    from catok.analysis import _split_chunks
+
+    n = mt10.num_episodes
+    val = [3, 7]
+    saved = {"train": [0, 1, 2, n, n + 5], "val": val, "seed": 0, "val_fraction": 0.1}
+    _, val_chunks, record = _split_chunks(mt10, 20, saved)
+    assert record["from"] == "split.json"
+    assert record["val"] == val and record["train"] == [0, 1, 2]
+    assert record["train_ids_past_data"] == 2
+    from catok.data.episodes import ChunkDataset
+
+    assert np.array_equal(val_chunks, ChunkDataset(mt10, np.asarray(val), 20).chunks())
+
+    _, _, fallback = _split_chunks(mt10, 20, {**saved, "val": [3, n]})
+    assert fallback["from"] == "split_data"

@@ -250,14 +250,27 @@ def _split_chunks(
     seed: int = 0,
     stride: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """(train chunks, held-out chunks, the split's record): the tokenizer's own split (its
-    ``split.json``) when it fits ``data``, else ``split_data``."""
+    """(train chunks, held-out chunks, the split's record).
+
+    The tokenizer's own split (its ``split.json``) is used when its held-out ids fit ``data``.
+    Training ids past the end of ``data`` (a tokenizer trained on ``data`` plus added episodes)
+    are dropped, and the record counts them. When a held-out id does not fit (or nothing is left
+    to train on) the seeded ``split_data`` takes over."""
     from .data.episodes import ChunkDataset, split_data
 
-    if saved is not None and max(saved["train"] + saved["val"]) < data.num_episodes:
-        train_eps, val_eps = np.asarray(saved["train"], np.int64), np.asarray(saved["val"], np.int64)
-        record = {"from": "split.json", "seed": saved.get("seed"), "val_fraction": saved.get("val_fraction"),
-                  "train": train_eps.tolist(), "val": val_eps.tolist()}
+    n = data.num_episodes
+    all_train = np.asarray(saved["train"] if saved else [], np.int64)
+    val_eps = np.asarray(saved["val"] if saved else [], np.int64)
+    train_eps = all_train[all_train < n]
+    if val_eps.size and val_eps.max() < n and train_eps.size:
+        record = {
+            "from": "split.json",
+            "seed": saved.get("seed"),
+            "val_fraction": saved.get("val_fraction"),
+            "train": train_eps.tolist(),
+            "val": val_eps.tolist(),
+            "train_ids_past_data": int(len(all_train) - len(train_eps)),
+        }
     else:
         split = split_data(data, val_fraction, seed)
         train_eps, val_eps = split.train, split.val
@@ -531,6 +544,8 @@ def report_markdown(result: dict, figures: dict[str, str]) -> str:
         how = f"seeded split, seed {sp['seed']}"
         if sp["from"] == "split.json":
             how = "the tokenizer's `split.json`"
+            if sp.get("train_ids_past_data"):
+                how += f"; {sp['train_ids_past_data']} of its training episodes lie past this data"
         held_out = f" of {len(sp['val'])} held-out episodes ({how})"
     lines = [
         f"# Causality analysis of `{result['tokenizer']}`",
