@@ -101,6 +101,14 @@ def test_bench_json_has_every_field(bench):
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     md = (out / "results.md").read_text()
     assert "metaworld-mt10" in md and "Loaded, not trained in this run" in md
+    # where the errors sit: every held-out chunk in one group, the groups' misses adding up
+    for name, r in on_disk["tokenizers"].items():
+        eb = r["error_breakdown"]
+        assert eb["chunks"] == 192 and eb["vrr"] == pytest.approx(r["vrr"]["0.02"]), name
+        assert sum(g["chunks"] for g in eb["groups"].values()) == 192, name
+        if eb["vrr"] < 1:
+            assert sum(g["share_of_misses"] for g in eb["groups"].values()) == pytest.approx(1.0), name
+    assert "## Where the errors sit" in md
 
 
 def test_bench_numbers_are_sane(bench):

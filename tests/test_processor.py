@@ -20,7 +20,7 @@ from catok.baselines.catok_adapter import CATokAdapter
 from catok.baselines.protocol import UndecodableTokensError
 from catok.card import model_card, write_model_card
 from catok.data.episodes import ChunkDataset
-from catok.evaluate import evaluate_tokenizer
+from catok.evaluate import evaluate_tokenizer, format_report
 from catok.processor import ActionRangeWarning, CATokProcessor
 from catok.tokenizer import CATokTokenizer
 
@@ -275,6 +275,11 @@ def test_model_card_and_metrics(tok, chunks, folder, tmp_path):
     assert "time_horizon=20, action_dim=4" in card
 
     report = evaluate_tokenizer(tok, chunks, measure_speed=False)
+    eb = report["error_breakdown"]  # where the misses sit, on the same chunks as the VRR
+    assert eb["vrr"] == pytest.approx(report["vrr"]["0.02"])
+    assert sum(g["chunks"] for g in eb["groups"].values()) == len(chunks)
+    if eb["vrr"] < 1:
+        assert "misses of VRR@0.02 by chunk group: " in format_report(report)
     report["data"] = "metaworld-mt10"
     run = tok.save_pretrained(tmp_path / "run")
     (run / "eval.json").write_text(json.dumps(report))  # as `catok train` leaves it next to the tokenizer

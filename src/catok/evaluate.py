@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from . import metrics
+from .breakdown import error_breakdown
 from .tokenizer import CATokTokenizer
 
 
@@ -34,6 +35,8 @@ def evaluate_tokenizer(
     for steps in decode_steps:
         pred_norm = tok.decode_normalized(ids, num_steps=steps)
         block = metrics.reconstruction_metrics(pred_norm.numpy(), gt_norm, sigmas)
+        if steps == decode_steps[0]:
+            report["error_breakdown"] = error_breakdown(pred_norm.numpy(), gt_norm)
         raw_diff = tok.normalizer.unnormalize(pred_norm).numpy() - np.asarray(chunks, np.float64)
         block["mse_raw"] = float((raw_diff**2).mean())
         block["mae_raw"] = float(np.abs(raw_diff).mean())
@@ -87,6 +90,13 @@ def format_report(report: dict) -> str:
     lines.append(
         f"VRR x CR (sigma=0.02, {next(k for k in report if k.startswith('steps'))}): {report['vrr_x_cr']:.2f}"
     )
+    eb = report.get("error_breakdown")
+    if eb and eb["vrr"] < 1:
+        parts = [
+            f"{g} {r['share_of_misses']:.0%} (VRR {r['vrr']:.2f}, {r['share']:.0%} of chunks)"
+            for g, r in sorted(eb["groups"].items(), key=lambda kv: -kv[1]["share_of_misses"])
+        ]
+        lines.append(f"misses of VRR@{metrics.sigma_key(eb['sigma'])} by chunk group: " + ", ".join(parts))
     if "throughput" in report:
         t = report["throughput"]
         lines.append(

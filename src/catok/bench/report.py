@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from ..baselines import DECODE_MODES
+from ..breakdown import breakdown_markdown
 from .corruption import CORRUPTIONS
 from .fit import training_record
 
@@ -207,6 +208,15 @@ def results_markdown(result: dict) -> str:
                   "|---|---|---|" + "---|" * len(sig)]
         lines += [f"| {n} | {s} | {b['mse']:.2e} | " + " | ".join(f"{b['vrr'][x]:.3f}" for x in sig) + " |"
                   for n, s, b in multi]
+    broken = {n: r["error_breakdown"] for n, r in toks.items() if "error_breakdown" in r}
+    if broken:
+        lines += ["", "## Where the errors sit", "",
+                  "Every held-out chunk falls in one group, judged on its ground truth (normalized units): "
+                  "`step`, some dim jumps by at least 0.5 between two consecutive actions (a gripper that "
+                  "opens or closes, a switch between saturated sides); `saturated`, no step but an entry at "
+                  "the clip bound; `slow` / `middle` / `fast`, the other chunks in thirds by their mean "
+                  "change per step (`catok.breakdown`). Headline decode.", ""]
+        lines += breakdown_markdown(broken)
     fast_valid = toks.get("fast", {}).get("valid_fraction")
     if fast_valid is not None and fast_valid < 1:
         lines += ["", f"FAST (strict) decodes {fast_valid:.1%} of the *clean* held-out sequences; the rest "

@@ -20,6 +20,7 @@ import numpy as np
 from .. import metrics
 from .._io import atomic_write_json
 from ..baselines import ActionTokenizer
+from ..breakdown import error_breakdown
 from ..data import EpisodeData, load_data
 from ..normalize import QuantileNormalizer
 from ..presets import get_preset
@@ -54,6 +55,10 @@ def evaluate_one(tok: ActionTokenizer, val_chunks: np.ndarray, scorer: Scorer, *
     for s in steps:
         pred, valid = decode_all(tok, ids, "strict", s)
         blocks[str(s)] = {**scorer.score(pred, val_chunks, sigmas), "valid_fraction": float(valid.mean())}
+        if s == decode_steps[0]:
+            res["error_breakdown"] = error_breakdown(
+                scorer.unclipped(pred), scorer.target(val_chunks), HEADLINE_SIGMA
+            )
     head = blocks[str(decode_steps[0])]
     key = metrics.sigma_key(HEADLINE_SIGMA)
     res.update(decode_steps=decode_steps[0], mse=head["mse"], mae=head["mae"], mse_raw=head["mse_raw"],
