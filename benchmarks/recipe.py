@@ -135,6 +135,10 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
     ),
     "center": ("psi(q) standardized per dim over the batch before the l2-norm (quantizer.center)",
                lambda m, t: (_q(m, center=True), t), 1.0),
+    "fsq": ("finite scalar quantization, levels 8 x 8 x 8 x 8 (4096 codes; quantizer.kind fsq)",
+            lambda m, t: (_q(m, kind="fsq", fsq_levels=(8, 8, 8, 8), codebook_size=4096), t), 1.0),
+    "fsq6": ("finite scalar quantization, levels 4 x 4 x 4 x 4 x 4 x 4 (4096 codes)",
+             lambda m, t: (_q(m, kind="fsq", fsq_levels=(4,) * 6, codebook_size=4096), t), 1.0),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),

@@ -1,3 +1,6 @@
+import json
+
+import pytest
 import torch
 
 from catok.config import QuantizerConfig
@@ -119,3 +122,63 @@ def test_center_standardizes_per_dim_and_uses_running_stats_in_eval():
     assert torch.allclose(vq.project(latent), centered, atol=1e-2)
     assert "center.running_mean" in vq.state_dict()
     assert FactorizedVQ(8, QuantizerConfig(codebook_size=16, code_dim=4)).center is None
+
+
+# ---- finite scalar quantization (QuantizerConfig.kind = "fsq") -----------------------------------
+def test_fsq_indices_and_lookup_agree_and_gradients_pass():
+    from catok.quantizer import FSQBottleneck
+
+    torch.manual_seed(0)
+    fsq = FSQBottleneck(width=8, config=QuantizerConfig(kind="fsq", fsq_levels=(3, 5, 4), codebook_size=60))
+    assert fsq.codebook.shape == (60, 3) and torch.unique(fsq.codebook, dim=0).shape[0] == 60
+    latent = torch.randn(5, 4, 8, requires_grad=True)
+    out = fsq.train()(latent)
+    assert out.indices.dtype == torch.int64 and out.indices.shape == (5, 4)
+    assert int(out.indices.min()) >= 0 and int(out.indices.max()) < 60
+    torch.testing.assert_close(fsq.lookup(out.indices), out.quantized, atol=1e-6, rtol=0)  # same grid point
+    assert float(out.commit_loss) == 0.0
+    out.quantized.sum().backward()  # straight-through: the encoder gets a gradient
+    assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
+    assert float(fsq.ema_count.sum()) == pytest.approx((1 - 0.99) * 20)  # usage only, in training
+    fsq.eval()(latent)
+    assert float(fsq.ema_count.sum()) == pytest.approx((1 - 0.99) * 20)
+
+
+def test_fsq_config_is_checked_and_round_trips():
+    from catok.config import CATokConfig
+
+    with pytest.raises(ValueError, match=r"fsq_levels \(8, 8\) give 64 codes but codebook_size is 4096"):
+        QuantizerConfig(kind="fsq", fsq_levels=(8, 8))
+    with pytest.raises(ValueError, match="fsq_levels must be ints >= 3"):
+        QuantizerConfig(kind="fsq", fsq_levels=(2, 8), codebook_size=16)
+    with pytest.raises(ValueError, match="kind must be 'vq' or 'fsq'"):
+        QuantizerConfig(kind="rvq")
+    cfg = CATokConfig(quantizer=QuantizerConfig(kind="fsq", fsq_levels=(4, 4, 4, 4, 4, 4)))
+    back = CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg and back.quantizer.fsq_levels == (4,) * 6
+
+
+def test_fsq_tokenizer_trains_saves_loads_and_decodes_lean(mt10, tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    preset = get_preset("tiny")
+    q = dataclasses.replace(preset.model.quantizer, kind="fsq", fsq_levels=(4, 4, 4, 4), codebook_size=256)
+    result = train(mt10, preset.model.replace(quantizer=q), preset.train.replace(steps=20, eval_every=20,
+                   save_every=20), tmp_path / "run", progress=False)
+    tok = CATokTokenizer.from_pretrained(result.out_dir)
+    assert tok.config.quantizer.kind == "fsq" and tok.vocab_size == 256
+    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
+    ids = tok.encode(chunks)
+    assert np.array_equal(ids, result.tokenizer.encode(chunks))  # the saved weights give the same ids
+    model = tok.model.eval()
+    with torch.no_grad():
+        plain = model.decode(torch.as_tensor(ids), 1, lean=False)
+        lean = model.decode(torch.as_tensor(ids), 1, lean=True)
+    assert float((plain - lean).abs().max()) < 1e-5
+    assert np.isfinite(tok.decode(ids)).all()

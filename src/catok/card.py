@@ -73,7 +73,11 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
                 "width, encoder + decoder depth",
                 f"{config.width}, {config.encoder.depth} + {config.decoder.depth}",
             ),
-            ("code dim", str(config.quantizer.code_dim)),
+            (
+                ("code dim", str(config.quantizer.code_dim))
+                if config.quantizer.kind == "vq"
+                else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
+            ),
             (
                 "decoder",
                 f"{config.decoder.objective}, conditional annealing "

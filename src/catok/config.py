@@ -7,6 +7,7 @@ K tokens per chunk, W model width, D' codebook dim (``code_dim``), C codebook si
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -64,6 +65,26 @@ class QuantizerConfig:
     # direction (level-dominated chunks) are spread over the sphere instead of piling into a few
     # codes. A deviation (docs/deviations.md).
     center: bool = False
+    # "vq": the paper's factorized VQ with an EMA codebook. "fsq": finite scalar quantization
+    # (Mentzer et al. 2023, as OAT uses): psi maps to len(fsq_levels) dims, each bounded and rounded
+    # to its levels; the codebook is the fixed grid of prod(fsq_levels) points, so no code can die
+    # and there is no commitment loss or EMA. A deviation (docs/deviations.md), off in every preset.
+    kind: Literal["vq", "fsq"] = "vq"
+    fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("vq", "fsq"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq' or 'fsq', got {self.kind!r}")
+        levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
+        object.__setattr__(self, "fsq_levels", levels)
+        if self.kind == "fsq":
+            if not levels or any(not isinstance(n, int) or n < 3 for n in levels):
+                raise ValueError(f"fsq_levels must be ints >= 3, got {levels!r}")
+            if math.prod(levels) != self.codebook_size:
+                raise ValueError(
+                    f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
+                    f"{self.codebook_size}; set codebook_size to their product"
+                )
 
 
 @dataclass(frozen=True)

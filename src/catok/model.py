@@ -26,7 +26,7 @@ from . import flow
 from .config import CATokConfig
 from .decoder import FlowDecoder, StepConstants
 from .encoder import DualStreamEncoder
-from .quantizer import FactorizedVQ
+from .quantizer import make_quantizer
 
 
 def dct_matrix(n: int) -> torch.Tensor:
@@ -63,7 +63,7 @@ class CATokModel(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = DualStreamEncoder(config)
-        self.quantizer = FactorizedVQ(config.width, config.quantizer)
+        self.quantizer = make_quantizer(config.width, config.quantizer)
         self.decoder = FlowDecoder(config)
         self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
         self.lean_decode = True

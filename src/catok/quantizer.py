@@ -127,3 +127,65 @@ class FactorizedVQ(nn.Module):
         self.ema_count.copy_(torch.where(dead, torch.full_like(self.ema_count, cfg.dead_code_reset_count),
                                          self.ema_count))
         self.ema_sum.copy_(torch.where(dead_col, new_codes * cfg.dead_code_reset_count, self.ema_sum))
+
+
+class FSQBottleneck(nn.Module):
+    """(B, K, W) -> VQOutput by finite scalar quantization (``QuantizerConfig.kind = "fsq"``).
+
+    psi: W -> L = len(levels) (linear), each dim bounded (tanh) and rounded to its levels with a
+    straight-through gradient, phi: L -> W; the index is the mixed-radix number of the levels.
+    vector-quantize-pytorch's ``FSQ`` does the rounding and indexing. The codebook is the fixed
+    grid (``codebook``, (C, L)), so no entry dies and there is no commitment loss; ``ema_count``
+    only tracks usage, for the same statistics as the VQ's.
+    """
+
+    def __init__(self, width: int, config: QuantizerConfig) -> None:
+        super().__init__()
+        from vector_quantize_pytorch import FSQ
+
+        self.config = config
+        self.fsq = FSQ(levels=list(config.fsq_levels), dim=width)
+        self.register_buffer("ema_count", torch.zeros(config.codebook_size))
+        self.restarts_enabled = False
+        self.last_num_restarts = torch.zeros((), dtype=torch.long)
+
+    @property
+    def codebook_size(self) -> int:
+        return self.config.codebook_size
+
+    @property
+    def codebook(self) -> torch.Tensor:
+        """(C, L) every grid point, in index order."""
+        return self.fsq.implicit_codebook
+
+    @property
+    def proj_out(self) -> nn.Module:
+        """phi, under FactorizedVQ's name (lean decoding reads it); one module, saved once."""
+        return self.fsq.project_out
+
+    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, W) phi(grid point)."""
+        return self.proj_out(F.embedding(indices, self.codebook))
+
+    def project(self, latent: torch.Tensor) -> torch.Tensor:
+        """psi: (B, K, W) -> (B, K, L), before bounding."""
+        return self.fsq.project_in(latent)
+
+    def forward(self, latent: torch.Tensor) -> VQOutput:
+        quantized, indices = self.fsq(latent)  # (B, K, W), (B, K)
+        indices = indices.long()
+        if self.training:
+            with torch.no_grad():
+                counts = torch.zeros_like(self.ema_count).scatter_add_(
+                    0, indices.flatten(), torch.ones(indices.numel(), device=indices.device)
+                )
+                if _distributed():
+                    dist.all_reduce(counts)
+                d = self.config.ema_decay
+                self.ema_count.mul_(d).add_(counts, alpha=1 - d)
+        return VQOutput(quantized, indices, latent.new_zeros(()), self.project(latent))
+
+
+def make_quantizer(width: int, config: QuantizerConfig) -> nn.Module:
+    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq") or ``FSQBottleneck`` ("fsq")."""
+    return FSQBottleneck(width, config) if config.kind == "fsq" else FactorizedVQ(width, config)
