@@ -100,9 +100,14 @@ class FactorizedVQ(nn.Module):
         entries with N_j < threshold get e_j <- a random z of the batch, N_j <- reset, S_j <- reset e_j.
         """
         cfg = self.config
-        onehot = F.one_hot(indices, cfg.codebook_size).to(flat.dtype)  # (N, C)
-        counts = onehot.sum(0)  # (C,)
-        sums = onehot.t() @ flat  # (C, D')
+        # A scatter-add, not a dense (N, C) one-hot matrix and its product: the same sums at a
+        # fraction of the cost (at N = 1024 and C = 4096 the one-hot product dominated the update).
+        counts = torch.zeros(cfg.codebook_size, dtype=flat.dtype, device=flat.device).index_add_(
+            0, indices, torch.ones_like(indices, dtype=flat.dtype)
+        )  # (C,)
+        sums = torch.zeros(cfg.codebook_size, flat.shape[1], dtype=flat.dtype, device=flat.device).index_add_(
+            0, indices, flat
+        )  # (C, D')
         if _distributed():
             dist.all_reduce(counts)
             dist.all_reduce(sums)
