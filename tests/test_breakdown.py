@@ -58,3 +58,16 @@ def test_breakdown_rejects_bad_input():
         chunk_groups(gt[:, :1])
     with pytest.raises(ValueError, match="step_threshold must be positive"):
         chunk_groups(gt, step_threshold=0)
+    nan_gt = gt.copy()
+    nan_gt[2, 4, 1] = np.nan
+    with pytest.raises(ValueError, match=r"non-finite value \(nan\) at chunk, step, dim \[2, 4, 1\]"):
+        chunk_groups(nan_gt)
+
+
+def test_a_nan_prediction_is_a_miss_as_vrr_counts_it():
+    gt = _chunks()
+    pred = gt.copy()
+    pred[7, 0, 0] = np.nan
+    res = error_breakdown(pred, gt)
+    assert res["vrr"] == pytest.approx(11 / 12) == metrics.vrr(pred, gt, (0.02,))["0.02"]
+    assert res["groups"]["slow"]["vrr"] == 0.5 and res["groups"]["slow"]["share_of_misses"] == 1.0

@@ -28,6 +28,9 @@ def chunk_groups(gt: np.ndarray, step_threshold: float = 0.5, saturation: float 
     gt = np.asarray(gt, np.float64)
     if gt.ndim != 3 or gt.shape[1] < 2:
         raise ValueError(f"gt must be (N, H, D) chunks with H >= 2, got shape {gt.shape}")
+    if not np.isfinite(gt).all():
+        bad = np.argwhere(~np.isfinite(gt))[0].tolist()
+        raise ValueError(f"gt holds a non-finite value ({gt[tuple(bad)]}) at chunk, step, dim {bad}")
     if not step_threshold > 0:
         raise ValueError(f"step_threshold must be positive, got {step_threshold!r}")
     delta = np.abs(np.diff(gt, axis=1))  # (N, H-1, D)
@@ -60,7 +63,7 @@ def error_breakdown(
         raise ValueError(f"pred has shape {pred.shape} but gt has {gt.shape}")
     err = metrics.chunk_errors(pred, gt)
     groups = chunk_groups(gt, **group_kwargs) if groups is None else np.asarray(groups)
-    miss = err >= sigma
+    miss = ~(err < sigma)  # as VRR counts: a non-finite prediction is a miss
     rows = {}
     for g in GROUPS:
         m = groups == g
