@@ -106,6 +106,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         1.0,
     ),
     "alpha0": ("no smoothness term (alpha 0)", lambda m, t: (_loss(m, alpha=0.0), t), 1.0),
+    "l2": ("squared-error flow loss (loss.norm l2; the paper's is l1)",
+           lambda m, t: (_loss(m, norm="l2"), t), 1.0),
     "beta1": ("commitment weight beta 1.0", lambda m, t: (_loss(m, beta=1.0), t), 1.0),
     "wide96": ("width 96", lambda m, t: (_widen(m, 96), t), 1.6),
     "deep3": ("3 + 3 layers", lambda m, t: (_deepen(m, 3), t), 1.45),

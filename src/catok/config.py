@@ -137,6 +137,10 @@ class LossConfig:
     tokens divided by the constant K*D', which ``beta`` absorbs).
     ``t_zero_fraction``: fraction of each batch trained at exactly t=0 (all tokens active), the
     point used by single-step decoding; 0 gives pure U[0, 1] flow times as in rectified flow.
+    ``norm``: the error norm of L_FM and L_smooth. ``"l1"`` is the paper's (Eq. 4 and 6);
+    ``"l2"`` is the squared error of standard flow matching (the velocity then regresses the
+    conditional mean, and a large error, such as a misplaced step, weighs more than many small
+    ones; with the orthonormal DCT, L_smooth then equals L_FM, so the total weight is 1 + alpha).
     """
 
     alpha: float = 0.5
@@ -148,8 +152,11 @@ class LossConfig:
     t_sampling: Literal["uniform", "logit_normal", "power"] = "uniform"
     t_loc: float = 0.0
     t_scale: float = 1.0
+    norm: Literal["l1", "l2"] = "l1"
 
     def __post_init__(self) -> None:
+        if self.norm not in ("l1", "l2"):
+            raise ValueError(f"loss.norm must be 'l1' or 'l2', got {self.norm!r}")
         if self.t_sampling not in ("uniform", "logit_normal", "power"):
             raise ValueError(
                 f"loss.t_sampling must be 'uniform', 'logit_normal' or 'power', got {self.t_sampling!r}"

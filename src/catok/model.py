@@ -220,9 +220,12 @@ class CATokModel(nn.Module):
             else:
                 target = flow.target_velocity(x0, x1)  # (B, H, D)
                 v = self.decoder(x_t, t, vq.quantized)
-        l_fm = (v - target).abs().mean()
-        # DCT along time: (H, H) @ (B, H, D)
-        l_smooth = (torch.einsum("kh,bhd->bkd", self.dct, v - target)).abs().mean()
+        err = v - target
+        spectral = torch.einsum("kh,bhd->bkd", self.dct, err)  # DCT along time: (H, H) @ (B, H, D)
+        if cfg.norm == "l2":
+            l_fm, l_smooth = err.square().mean(), spectral.square().mean()
+        else:
+            l_fm, l_smooth = err.abs().mean(), spectral.abs().mean()
         loss = l_fm + cfg.alpha * l_smooth + cfg.beta * vq.commit_loss
         with torch.no_grad():  # scatter_add, not bincount: no host sync on a GPU
             flat = vq.indices.flatten()
