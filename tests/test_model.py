@@ -118,3 +118,35 @@ def test_linear_queries_read_the_chunk_and_round_trip():
         model.encoder.query_in.bias.zero_()
         assert not torch.allclose(before, model.encoder(x))
     assert CATokModel(base).encoder.query_in is None  # off by default (the paper's encoder)
+
+
+def test_decode_clamps_to_the_normalized_range_and_never_adds_error():
+    model = tiny_model()
+    with torch.no_grad():  # a large output head: the unclamped decode leaves [-1, 1]
+        for p in model.decoder.parameters():
+            p.mul_(4.0)
+    ids = torch.randint(0, model.config.vocab_size, (64, model.config.num_tokens))
+    with torch.no_grad():
+        raw = model._decode(ids, 1, None, None, False)
+        out = model.decode(ids, 1, lean=False)
+        lean = model.decode(ids, 1, lean=True)
+    assert raw.abs().max() > 1.0  # the test is not vacuous
+    assert out.abs().max() <= 1.0
+    torch.testing.assert_close(lean, out, atol=1e-4, rtol=0)  # 4x weights: 4x the rounding
+    gt = torch.rand_like(out) * 2 - 1  # any chunk the normalizer can produce lies in [-1, 1]
+    assert ((out - gt).abs() <= (raw - gt).abs() + 1e-7).all()
+    off = CATokModel(model.config.replace(decode_clamp=False)).eval()
+    off.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(off.decode(ids, 1, lean=False), raw)
+
+
+def test_config_saved_before_decode_clamp_loads_without_it():
+    cfg = get_preset("small").model
+    assert cfg.decode_clamp
+    old = cfg.to_dict()
+    del old["decode_clamp"]
+    assert CATokConfig.from_dict(old).decode_clamp is False
+    assert CATokConfig.from_dict(cfg.to_dict()).decode_clamp is True
+    with pytest.raises(ValueError, match="decode_clamp must be a bool, got 'yes'"):
+        cfg.replace(decode_clamp="yes")

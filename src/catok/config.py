@@ -181,8 +181,14 @@ class CATokConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     # Decoding: x_0 used by the deterministic ODE solve. "zeros" (the mean of the training noise).
     decode_x0: Literal["zeros"] = "zeros"
+    # Clamp decoded normalized chunks to [-1, 1], the normalizer's range (beyond the paper). A
+    # config.json written before this field existed loads with False, so a saved tokenizer keeps
+    # the actions it decoded.
+    decode_clamp: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.decode_clamp, bool):
+            raise ValueError(f"CATokConfig.decode_clamp must be a bool, got {self.decode_clamp!r}")
         for name in ("horizon", "action_dim", "num_tokens", "width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
@@ -235,7 +241,7 @@ class CATokConfig:
             "decoder": DecoderConfig,
             "loss": LossConfig,
         }
-        kwargs: dict[str, Any] = {}
+        kwargs: dict[str, Any] = {"decode_clamp": False}  # absent from configs saved before it
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known
         if unknown:

@@ -100,7 +100,21 @@ class CATokModel(nn.Module):
         neutral value conditional annealing uses -- for prefix decoding and token removal.
         ``lean``: the lean path (True; it needs eval mode and no autograd, else the plain one runs)
         or the plain one (False); None: ``lean_decode``.
+        With ``config.decode_clamp`` the result is clamped to [-1, 1], the range of every
+        normalized chunk (the normalizer clips to it), so the clamp never moves a chunk away from
+        its ground truth.
         """
+        x = self._decode(indices, num_steps, x0, keep, lean)
+        return x.clamp(-1.0, 1.0) if self.config.decode_clamp else x
+
+    def _decode(
+        self,
+        indices: torch.Tensor,
+        num_steps: int,
+        x0: torch.Tensor | None,
+        keep: torch.Tensor | None,
+        lean: bool | None,
+    ) -> torch.Tensor:
         lean = self.lean_decode if lean is None else lean
         if lean and not (self.training or self.decoder.training) and not torch.is_grad_enabled():
             tables = self._lean_tables()
