@@ -31,6 +31,20 @@ def test_nearest_is_euclidean():
     assert vq.nearest(z).tolist() == [0, 1, 2, 3]
 
 
+def test_nearest_matches_brute_force_distances():
+    """The fused score (z . e - |e|^2 / 2) picks the entry of least Euclidean distance, codes of
+    any norm (with and without l2-normalization)."""
+    gen = torch.Generator().manual_seed(0)
+    for l2 in (True, False):
+        vq = FactorizedVQ(width=32, config=QuantizerConfig(codebook_size=512, code_dim=8, l2_normalize=l2))
+        with torch.no_grad():
+            vq.codebook.copy_(torch.randn(512, 8, generator=gen) * torch.rand(512, 1, generator=gen) * 3)
+        z = torch.randn(2000, 8, generator=gen)
+        dist = torch.cdist(z.double(), vq.codebook.double())  # (N, C)
+        picked = dist.gather(1, vq.nearest(z)[:, None])[:, 0]
+        torch.testing.assert_close(picked, dist.min(dim=1).values, atol=1e-5, rtol=0)
+
+
 def test_one_ema_update_by_hand():
     vq = make_vq()
     z = torch.tensor([[0.2, 0.0], [0.0, 0.2], [1.2, 0.0], [1.0, 0.4]])  # codes 0, 0, 1, 1

@@ -59,11 +59,17 @@ class FactorizedVQ(nn.Module):
         return self.config.codebook_size
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
-        """(N, D') -> (N,) index of the nearest codebook entry (Euclidean)."""
-        dist2 = (
-            z.pow(2).sum(-1, keepdim=True) - 2 * z @ self.codebook.t() + self.codebook.pow(2).sum(-1)[None]
-        )  # (N, C)
-        return dist2.argmin(dim=-1)
+        """(N, D') -> (N,) index of the nearest codebook entry (Euclidean).
+
+        argmin_j ||z - e_j||^2 = argmax_j (z . e_j - ||e_j||^2 / 2): ||z||^2 is the same for every j,
+        so one matrix product of [z, 1] with [e, -||e||^2 / 2] scores all entries, and ``max``
+        finds the best. On CPU the full distance, ``argmin`` and a broadcast bias (which ``addmm``
+        copies into its (N, C) output first) each cost several times more: together they were a
+        fifth of a training step.
+        """
+        codes = torch.cat([self.codebook, self.codebook.pow(2).sum(-1, keepdim=True).mul_(-0.5)], dim=1)
+        scores = torch.cat([z, z.new_ones(z.shape[0], 1)], dim=1) @ codes.t()  # (N, C)
+        return scores.max(dim=-1).indices
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, W) phi(e_c)."""
@@ -114,10 +120,11 @@ class FactorizedVQ(nn.Module):
         self.ema_count.mul_(cfg.ema_decay).add_(counts, alpha=1 - cfg.ema_decay)
         self.ema_sum.mul_(cfg.ema_decay).add_(sums, alpha=1 - cfg.ema_decay)
         dead = self.ema_count < cfg.dead_code_threshold  # (C,)
-        live = ~dead
-        self.codebook[live] = self.ema_sum[live] / self.ema_count[live, None].clamp_min(cfg.eps)
+        # Whole-tensor ops and a select, not boolean indexing (which finds the live rows first).
+        means = self.ema_sum / self.ema_count[:, None].clamp_min(cfg.eps)  # (C, D')
         if cfg.l2_normalize:  # spherical k-means step: the mean of unit vectors, renormalized
-            self.codebook[live] = F.normalize(self.codebook[live], dim=-1)
+            means = F.normalize(means, dim=-1)
+        self.codebook.copy_(torch.where(dead[:, None], self.codebook, means))
         if not self.restarts_enabled:
             self.last_num_restarts = torch.zeros((), dtype=torch.long, device=flat.device)
             return
