@@ -3,7 +3,7 @@
 # bundled Meta-World MT10 demonstrations and evaluate it on held-out episodes. The evaluation, with
 # the machine, threads, load average, steps, seed and versions, is written to
 # benchmarks/results/main_job.json (and .md).
-# Usage: bash scripts/main.sh [OUT_DIR]   (about 11 minutes on 2 quiet CPU cores)
+# Usage: bash scripts/main.sh [OUT_DIR]   (about 10 minutes on 2 quiet CPU cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${1:-runs/main}"

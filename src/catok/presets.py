@@ -60,7 +60,9 @@ _CPU_SMALL_MODEL = CATokConfig(
 )
 
 # The CPU training recipe (docs/recipe.md): peak lr 4e-3 (was 1e-3), warm-up 200 steps, cosine to
-# zero over 6000 steps, batch 64. The recipe study found the learning rate the lever at this scale.
+# zero, batch 64. The recipe study found the learning rate the lever at this scale. `k8` trains
+# 6000 steps (its shipped weights); `small` 8000, which the main job's 12 minutes on 2 cores hold
+# since the VQ's nearest-code search was made cheaper (the main job is limited by steps).
 _CPU_TRAIN = TrainConfig(
     steps=6000,
     batch_size=64,
@@ -80,7 +82,7 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "small",
             _CPU_SMALL_MODEL,
-            _CPU_TRAIN,
+            _CPU_TRAIN.replace(steps=8000),
             "CPU main job: width 64, 2+2 layers, one encoder token per timestep, linear queries, "
             "K=16, |C|=4096",
         ),
