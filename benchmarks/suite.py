@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--budget-minutes", type=float, default=3.0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--preset", default="small")
+    ap.add_argument("--encode-search", default="", help="also score CATok with encode-time search, e.g. 4")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "suite"))
     args = ap.parse_args()
     out = Path(args.out)
@@ -42,6 +43,8 @@ def main() -> None:
         cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", f"synthetic-{kind}", "--tokenizers",
                "fast,catok", "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
                "--preset", args.preset, "--out", str(dest), "--no-plots", "--no-progress"]
+        if args.encode_search:
+            cmd += ["--encode-search", args.encode_search]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, env=env)
@@ -56,6 +59,13 @@ def main() -> None:
             "met": bool(ratio >= 0.95 and cat["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"]),
             "catok_fit": cat["fit"], "seconds": time.perf_counter() - t0,
         })
+        for name, r in res["tokenizers"].items():  # encode-time search rows: the same trained weights
+            if "encode_search" in r:
+                rows[-1].setdefault("search", {})[name] = {
+                    "vrr": r["vrr"]["0.02"], "mse": r["mse"],
+                    "ratio": (r["vrr"]["0.02"] / fast["vrr"]["0.02"]
+                              if fast["vrr"]["0.02"] > 0 else float("inf")),
+                }
     summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "preset": args.preset,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -71,6 +81,14 @@ def main() -> None:
                      f"{r['fast_vrr']:.3f} | {r['catok_vrr']:.3f} | {r['ratio']:.2f} | {r['fast_mse']:.2e} | "
                      f"{r['catok_mse']:.2e} | {r['fast_tokens']:.1f} | {r['catok_tokens']:.0f} | "
                      f"{'met' if r['met'] else 'missed'} |")
+    searched = [(r["kind"], name, v) for r in rows for name, v in r.get("search", {}).items()]
+    if searched:
+        lines += ["", "The same trained CATok with encode-time search (`catok.search`; decoding "
+                  "unchanged):", "",
+                  "| data | tokenizer | VRR@0.02 | CATok / FAST | MSE |", "|---|---|---|---|---|"]
+        for kind, name, v in searched:
+            lines.append(f"| synthetic-{kind} | {name} | {v['vrr']:.3f} | {v['ratio']:.2f} | "
+                         f"{v['mse']:.2e} |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

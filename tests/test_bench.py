@@ -31,7 +31,8 @@ def bench(tmp_path_factory):
     result = run_bench("metaworld-mt10", "bin,fast,oat,catok,catok-2=" + str(out / "saved" / "catok"),
                        out / "run", budget_minutes=5, steps=3, sweep_k=(4,), preset="tiny",
                        max_eval_chunks=192, max_corrupt_chunks=96, max_prefix_chunks=48, min_seconds=0.02,
-                       tokenizer_kwargs={"oat": TINY_OAT}, save_tokenizers=out / "saved", plots=True)
+                       tokenizer_kwargs={"oat": TINY_OAT}, save_tokenizers=out / "saved", plots=True,
+                       encode_search=(2,))
     return result, out / "run"
 
 
@@ -150,6 +151,18 @@ def test_cli_parser():
     args = p.parse_args(["bench", "--data", "metaworld-mt10", "--out", "x", "--sweep-k", "8,32"])
     assert args.tokenizers == "bin,fast,oat,catok" and args.budget_minutes == 4.0 and args.sweep_k == "8,32"
     assert args.fn.__name__ == "cmd_bench"
+
+
+def test_encode_search_entry_scores_the_same_weights_and_never_worse(bench):
+    result, _ = bench
+    toks = result["tokenizers"]
+    plain, searched = toks["catok"], toks["catok+search2"]
+    assert searched["encode_search"] == {"candidates": 2, "sweeps": 1, "of": "catok"}
+    assert searched["fit"] == plain["fit"]  # no second training
+    assert "catok-2+search2" in toks and "fast+search2" not in toks  # every CATok entry, no baseline
+    assert searched["mse"] <= plain["mse"] * (1 + 1e-6)
+    assert searched["tokens_per_chunk_mean"] == plain["tokens_per_chunk_mean"]
+    assert any(t["tokenizer"] == "catok+search2" for t in result["targets"])
 
 
 def test_bench_holds_out_the_episodes_train_holds_out_on_a_mixture(tmp_path):

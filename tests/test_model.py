@@ -150,3 +150,21 @@ def test_config_saved_before_decode_clamp_loads_without_it():
     assert CATokConfig.from_dict(cfg.to_dict()).decode_clamp is True
     with pytest.raises(ValueError, match="decode_clamp must be a bool, got 'yes'"):
         cfg.replace(decode_clamp="yes")
+
+
+def test_loss_norm_l2_is_the_squared_error_and_bad_norms_are_refused():
+    cfg = get_preset("tiny").model
+    x = torch.rand(8, cfg.horizon, cfg.action_dim) * 2 - 1
+    losses = {}
+    for norm in ("l1", "l2"):
+        torch.manual_seed(0)
+        model = CATokModel(cfg.replace(loss=dataclasses.replace(cfg.loss, norm=norm)))
+        torch.manual_seed(1)
+        losses[norm] = model.loss(x).metrics
+    # the same draws of t and x_0: l2's L_FM is the mean square of the errors whose mean |.| is l1's
+    assert losses["l2"]["l_fm"] >= losses["l1"]["l_fm"] ** 2 - 1e-6
+    # the DCT is orthonormal, so under l2 the spectral term equals the time-domain one
+    torch.testing.assert_close(losses["l2"]["l_smooth"], losses["l2"]["l_fm"], rtol=1e-5, atol=0)
+    assert not torch.isclose(losses["l1"]["l_smooth"], losses["l1"]["l_fm"])
+    with pytest.raises(ValueError, match="loss.norm must be 'l1' or 'l2', got 'huber'"):
+        dataclasses.replace(cfg.loss, norm="huber")

@@ -161,7 +161,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     chunks = ds.chunks()
     if args.max_chunks and len(chunks) > args.max_chunks:
         chunks = chunks[np.linspace(0, len(chunks) - 1, args.max_chunks).astype(np.int64)]
-    report = evaluate_tokenizer(tok, chunks, measure_speed=not args.no_speed)
+    report = evaluate_tokenizer(
+        tok, chunks, measure_speed=not args.no_speed, search=args.search, sweeps=args.sweeps
+    )
     report["data"] = str(args.data)
     report["episodes"] = args.episodes
     report["split"] = split
@@ -272,6 +274,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json")
     e.add_argument("--threads", type=int)
     e.add_argument("--no-speed", action="store_true", help="skip throughput measurement")
+    e.add_argument(
+        "--search",
+        type=int,
+        default=0,
+        help="encode-time search (catok.search): M >= 2 candidate codes per token, chosen by decoded "
+        "error; 0 (default): the VQ's nearest codes",
+    )
+    e.add_argument("--sweeps", type=int, default=1, help="with --search: passes over the K positions")
     e.set_defaults(fn=cmd_eval)
 
     d = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)

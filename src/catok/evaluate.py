@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -18,11 +19,21 @@ def evaluate_tokenizer(
     sigmas: Sequence[float] = metrics.SIGMAS,
     decode_steps: Sequence[int] = (1, 10),
     measure_speed: bool = True,
+    search: int = 0,
+    sweeps: int = 1,
 ) -> dict:
-    """chunks: raw (N, H, D). Returns a JSON-ready dict (``steps{n}`` blocks per decode setting)."""
+    """chunks: raw (N, H, D). Returns a JSON-ready dict (``steps{n}`` blocks per decode setting).
+
+    ``search``: 0 for the VQ's nearest codes; M >= 2 encodes by encode-time search over M candidate
+    codes per token (``catok.search``, ``sweeps`` passes); its settings and encode time are recorded.
+    """
+    if not isinstance(search, int) or isinstance(search, bool) or search < 0 or search == 1:
+        raise ValueError(f"search must be 0 (off) or an int >= 2 (candidates per token), got {search!r}")
     x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
     gt_norm = x.numpy()
-    ids = tok.encode_normalized(x)
+    t0 = time.perf_counter()
+    ids = tok.search_normalized(x, search, sweeps) if search else tok.encode_normalized(x)
+    encode_seconds = time.perf_counter() - t0
     report: dict = {
         "num_chunks": int(len(chunks)),
         "horizon": tok.horizon,
@@ -31,6 +42,8 @@ def evaluate_tokenizer(
         "vocab_size": tok.vocab_size,
         "cr": metrics.compression_rate(tok.horizon, tok.action_dim, tok.num_tokens),
         "codebook": metrics.codebook_stats(ids.numpy(), tok.vocab_size),
+        "encode_search": {"candidates": search, "sweeps": sweeps} if search else None,
+        "encode_seconds": encode_seconds,
     }
     for steps in decode_steps:
         pred_norm = tok.decode_normalized(ids, num_steps=steps)
@@ -79,6 +92,12 @@ def format_report(report: dict) -> str:
         f"codebook: {report['codebook']['codes_used']} codes used, "
         f"perplexity {report['codebook']['perplexity']:.1f}",
     ]
+    if report.get("encode_search"):
+        es = report["encode_search"]
+        lines.append(
+            f"encoder: search over {es['candidates']} candidate codes per token, {es['sweeps']} sweep(s), "
+            f"{report['encode_seconds']:.1f} s for all chunks"
+        )
     sig = list(report["vrr"])
     lines.append("decode   " + "  ".join(["MSE(norm)", "MAE(norm)", "MSE(raw)"] + [f"VRR@{s}" for s in sig]))
     for key in [k for k in report if k.startswith("steps")]:

@@ -103,10 +103,31 @@ class CATokTokenizer:
             out.append(self.model.decode(part.to(self.device), num_steps, x0, lean=lean).cpu())
         return out[0] if len(out) == 1 else torch.cat(out)
 
-    def encode(self, actions: ArrayLike) -> ArrayLike:
-        """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K]."""
+    @torch.inference_mode()
+    def search_normalized(self, x: torch.Tensor, candidates: int = 4, sweeps: int = 1) -> torch.Tensor:
+        """Normalized chunks (B, H, D) -> (B, K) int64 by encode-time search (``catok.search``)."""
+        from .search import search_ids
+
+        self.model.eval()
+        # each trial decodes ``candidates`` copies of a part
+        step = max(1, self.batch_size // candidates)
+        out = [search_ids(self.model, part.to(self.device), candidates, sweeps) for part in x.split(step)]
+        return torch.cat(out).cpu()
+
+    def encode(self, actions: ArrayLike, *, search: int = 0, sweeps: int = 1) -> ArrayLike:
+        """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K].
+
+        Args:
+            search: 0 (the default) for the VQ's nearest codes; M >= 2 for encode-time search
+                (``catok.search``): each token position tries its M nearest codes and keeps the one
+                whose 1-step decoding is closest to the chunk (about K * M * sweeps decodes per chunk).
+            sweeps: passes of that search over the K positions.
+        """
+        if not isinstance(search, int) or isinstance(search, bool) or search < 0 or search == 1:
+            raise ValueError(f"search must be 0 (off) or an int >= 2 (candidates per token), got {search!r}")
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
-        ids = self.encode_normalized(self.normalizer.normalize(x))
+        x = self.normalizer.normalize(x)
+        ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
         ids = ids if batched else ids[0]
         return ids.numpy() if was_numpy else ids
 

@@ -83,6 +83,8 @@ class CATokAdapter(ActionTokenizer):
         self.tokenizer = tokenizer
         self.normalizer = tokenizer.normalizer if tokenizer is not None else None
         self.fit_info: dict[str, Any] = {}
+        # Encode-time search (``catok.search``): 0 for the VQ's nearest codes, M >= 2 candidates.
+        self.encode_search, self.encode_sweeps = 0, 1
 
     @classmethod
     def from_tokenizer(cls, tokenizer: CATokTokenizer,
@@ -152,7 +154,11 @@ class CATokAdapter(ActionTokenizer):
     def encode(self, chunks: ArrayLike) -> np.ndarray:
         tok = self._require_tokenizer()
         x, batched = self._normalized_chunks(chunks)
-        ids = tok.encode_normalized(torch.from_numpy(x)).numpy()
+        x = torch.from_numpy(x)
+        if self.encode_search:
+            ids = tok.search_normalized(x, self.encode_search, self.encode_sweeps).numpy()
+        else:
+            ids = tok.encode_normalized(x).numpy()
         return ids if batched else ids[0]
 
     def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",

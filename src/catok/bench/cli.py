@@ -26,12 +26,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         sweep_k=_ints(args.sweep_k), preset=args.preset, horizon=args.horizon, val_fraction=args.val_fraction,
         seed=args.seed, decode_steps=_ints(args.decode_steps), max_eval_chunks=args.max_eval_chunks,
         max_corrupt_chunks=args.max_corrupt_chunks, max_prefix_chunks=args.max_prefix_chunks,
-        save_tokenizers=args.save_tokenizers, plots=not args.no_plots, progress=not args.no_progress)
-    print(f"{'tokenizer':12s} {'tokens':>7s} {'CR':>6s} {'MSE':>9s} {'VRR@.02':>8s} {'VRRxCR':>7s} "
+        save_tokenizers=args.save_tokenizers, plots=not args.no_plots, progress=not args.no_progress,
+        encode_search=_ints(args.encode_search))
+    print(f"{'tokenizer':16s} {'tokens':>7s} {'CR':>6s} {'MSE':>9s} {'VRR@.02':>8s} {'VRRxCR':>7s} "
           f"{'dec256/s':>9s}  decodability (strict: drop_last, replace_one, random)")
     for name, r in result["tokenizers"].items():
         dec = r["decodability"]
-        print(f"{name:12s} {r['tokens_per_chunk_mean']:7.1f} {r['cr']:6.2f} {r['mse']:9.2e} "
+        print(f"{name:16s} {r['tokens_per_chunk_mean']:7.1f} {r['cr']:6.2f} {r['mse']:9.2e} "
               f"{r['vrr']['0.02']:8.3f} {r['vrr_x_cr']:7.2f} "
               f"{r['decode_chunks_per_s'].get('batch256', float('nan')):9,.0f}  "
               + ", ".join(f"{dec[k]:.2f}" for k in CORRUPTIONS))
@@ -69,6 +70,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     b.add_argument("--max-corrupt-chunks", type=int, default=1024, help="chunks of the decodability test")
     b.add_argument("--max-prefix-chunks", type=int, default=1024, help="chunks of the prefix-decoding curve")
     b.add_argument("--save-tokenizers", help="save every fitted tokenizer to DIR/NAME")
+    b.add_argument("--encode-search", default="",
+                   help="also score every CATok with encode-time search over M candidates per token "
+                        "(catok.search), e.g. 4 or 2,8; reported as NAME+searchM")
     b.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     b.add_argument("--no-plots", action="store_true")
     b.add_argument("--no-progress", action="store_true")

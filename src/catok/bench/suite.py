@@ -20,6 +20,7 @@ import numpy as np
 from .. import metrics
 from .._io import atomic_write_json
 from ..baselines import ActionTokenizer
+from ..baselines.catok_adapter import CATokAdapter
 from ..breakdown import error_breakdown
 from ..data import EpisodeData, load_data
 from ..normalize import QuantileNormalizer
@@ -129,7 +130,7 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
               max_eval_chunks: int = 0, max_corrupt_chunks: int = 1024, max_prefix_chunks: int = 1024,
               throughput_batches: Sequence[int] = (1, 256), min_seconds: float = 0.5,
               tokenizer_kwargs: dict[str, dict] | None = None, save_tokenizers: str | Path | None = None,
-              plots: bool = True, progress: bool = False) -> dict:
+              plots: bool = True, progress: bool = False, encode_search: Sequence[int] = ()) -> dict:
     """Fit (or load) every tokenizer, measure everything, write ``results.json``, ``results.md``, PNGs.
 
     Args:
@@ -146,12 +147,17 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         tokenizer_kwargs: constructor kwargs per entry name or registry name (``model_config``
             replaces the preset's architecture of CATok variants).
         save_tokenizers: a folder to save every fitted tokenizer in (``DIR/NAME``, with its fit record).
+        encode_search: for every CATok entry, also score the same trained tokenizer with encode-time
+            search over M candidates per token (``catok.search``), once per M, as ``NAME+searchM``.
     """
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not budget_minutes > 0:
         raise ValueError(f"budget_minutes must be positive, got {budget_minutes!r}")
+    encode_search = [int(m) for m in encode_search]
+    if any(m < 2 for m in encode_search):
+        raise ValueError(f"encode_search: candidates per token must be ints >= 2, got {encode_search!r}")
     decode_steps = [int(s) for s in decode_steps]
     if not decode_steps or min(decode_steps) < 1:
         raise ValueError(f"decode_steps must be positive ints, got {decode_steps!r}")
@@ -192,9 +198,26 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         if spec.num_tokens is not None:
             res["sweep_k"] = spec.num_tokens
         result["tokenizers"][spec.name] = res
-        logger.info("%s: %.1f tokens/chunk, MSE %.5f, VRR@0.02 %.3f, VRR x CR %.2f, decodability %s",
-                    spec.name, res["tokens_per_chunk_mean"], res["mse"], res["vrr"]["0.02"], res["vrr_x_cr"],
-                    res["decodability"])
+        searched = encode_search if isinstance(tok, CATokAdapter) else []
+        for m in searched:  # the same trained weights; only the choice of ids changes
+            tok.encode_search = m
+            t0 = time.perf_counter()
+            try:
+                extra = evaluate_one(tok, val_chunks, scorer, sigmas=sigmas, decode_steps=decode_steps,
+                                     seed=seed, max_corrupt_chunks=max_corrupt_chunks,
+                                     max_prefix_chunks=max_prefix_chunks,
+                                     throughput_batches=throughput_batches, min_seconds=min_seconds)
+            finally:
+                tok.encode_search = 0
+            extra.update(fit=record, eval_seconds=time.perf_counter() - t0,
+                         load_average_after_eval=_load_average(),
+                         encode_search={"candidates": m, "sweeps": tok.encode_sweeps, "of": spec.name})
+            result["tokenizers"][f"{spec.name}+search{m}"] = extra
+        for name in [spec.name] + [f"{spec.name}+search{m}" for m in searched]:
+            r = result["tokenizers"][name]
+            logger.info("%s: %.1f tokens/chunk, MSE %.5f, VRR@0.02 %.3f, VRR x CR %.2f, decodability %s",
+                        name, r["tokens_per_chunk_mean"], r["mse"], r["vrr"]["0.02"], r["vrr_x_cr"],
+                        r["decodability"])
         atomic_write_json(out / "results.json", _clean(result))  # partial results survive a crash
     result["sweep"] = token_budget_sweep(result, specs)
     result["targets"] = check_targets(result)
