@@ -391,3 +391,15 @@ def test_undecodable_fast_sequences_raise_instead_of_zeros(every_tokenizer, chun
         proc.decode(broken)
     assert proc.decode(ids[2]).shape == (1, H, D)  # one sequence: a batch of one
     assert "variable, at most" in (folder / "README.md").read_text()
+
+
+def test_encode_time_search_through_the_processor(proc, tok, chunks):
+    ids = proc(chunks[:6], return_tensors="np", search=2)
+    np.testing.assert_array_equal(ids, tok.encode(chunks[:6], search=2))
+    plain = proc(chunks[:6], return_tensors="np")
+    norm = tok.normalizer.normalize(torch.as_tensor(chunks[:6], dtype=torch.float32))
+    err = {k: ((tok.decode_normalized(torch.as_tensor(v)) - norm) ** 2).sum(dim=(1, 2)) for k, v in
+           (("plain", plain), ("search", ids))}
+    assert (err["search"] <= err["plain"] + 1e-6).all()
+    with pytest.raises(ValueError, match="search must be 0 .* got 1"):
+        proc(chunks[:2], search=1)

@@ -193,6 +193,7 @@ class CATokProcessor(ProcessorMixin):
         actions: ArrayLike,
         return_tensors: str | None = None,
         out_of_range: str | None = None,
+        search: int = 0,
         **kwargs: Any,
     ) -> list[list[int]] | np.ndarray | torch.Tensor:
         """Raw action chunks [B, H, D] (or one [H, D], a batch of one) -> token ids.
@@ -201,6 +202,9 @@ class CATokProcessor(ProcessorMixin):
             actions: numpy array, torch tensor or nested list, raw units.
             return_tensors: None (a list of B lists of ints), ``"np"`` or ``"pt"`` (int64 (B, K)).
             out_of_range: overrides the processor's ``out_of_range`` for this call.
+            search: 0 for the VQ's nearest codes; M >= 2 for encode-time search over M candidate
+                codes per token (``catok.search``): more precise ids for a dataset a policy will
+                train on, at about K * M decodes per chunk. CATok tokenizers only.
         """
         if kwargs:
             raise TypeError(
@@ -211,7 +215,9 @@ class CATokProcessor(ProcessorMixin):
         if policy != "ignore":
             self._check_range(x, policy)
         if isinstance(self.tokenizer, CATokTokenizer):
-            ids = self.tokenizer.encode(x).numpy()  # (B, K)
+            ids = self.tokenizer.encode(x, search=search).numpy()  # (B, K)
+        elif search:
+            raise ValueError(f"search={search!r} needs a CATok tokenizer; this processor wraps {self.name!r}")
         else:
             ids = self.tokenizer.encode(x)  # (B, K) or a list of B arrays
         return format_ids(ids, return_tensors, self.name)
