@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
+
 from catok.policy.compare import check_targets, format_results, write_results
 
 TASKS = ["reach-v3", "push-v3"]
@@ -122,3 +125,22 @@ def test_eval_fractions_outside_the_run_are_refused(tmp_path):
 
     with pytest.raises(ValueError, match=r"eval_fractions must lie in \(0, 1\].*\[1\.5\]"):
         run_compare({"bin": "bin"}, "metaworld-mt10", tmp_path, eval_fractions=(0.5, 1.5))
+
+
+def test_a_catok_folder_with_encode_time_search(tmp_path):
+    from catok import get_preset
+    from catok.baselines.catok_adapter import CATokAdapter
+    from catok.model import CATokModel
+    from catok.normalize import QuantileNormalizer
+    from catok.policy.compare import get_tokenizer
+    from catok.tokenizer import CATokTokenizer
+
+    cfg = get_preset("tiny").model
+    norm = QuantileNormalizer(np.full(4, -1.0, np.float32), np.ones(4, np.float32))
+    CATokTokenizer(cfg, norm, CATokModel(cfg)).save_pretrained(tmp_path / "tok")
+    tok, info = get_tokenizer(f"{tmp_path / 'tok'}@search3", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
+    assert isinstance(tok, CATokAdapter) and tok.encode_search == 3 and info["encode_search"] == 3
+    plain, _ = get_tokenizer(str(tmp_path / "tok"), 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
+    assert plain.encode_search == 0
+    with pytest.raises(ValueError, match="expected FOLDER@searchM with M >= 2, got @search1"):
+        get_tokenizer(f"{tmp_path / 'tok'}@search1", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)

@@ -31,7 +31,20 @@ logger = logging.getLogger(__name__)
 def get_tokenizer(
     spec: str, horizon: int, action_dim: int, train_chunks: np.ndarray, out: Path, budget_s: float, seed: int
 ):
-    """A registry name (fitted here on ``train_chunks``, saved under ``out``) or a tokenizer folder."""
+    """A registry name (fitted here on ``train_chunks``, saved under ``out``) or a tokenizer folder.
+
+    ``FOLDER@searchM`` loads a CATok folder whose encoder uses encode-time search over M candidate
+    codes per token (``catok.search``) when the policy's training set is tokenized.
+    """
+    folder, sep, option = spec.rpartition("@")
+    if sep and Path(folder).is_dir():
+        if not (option.startswith("search") and option[6:].isdigit() and int(option[6:]) >= 2):
+            raise ValueError(f"tokenizer {spec!r}: expected FOLDER@searchM with M >= 2, got @{option}")
+        tok = load_tokenizer(folder)
+        if not hasattr(tok, "encode_search"):
+            raise ValueError(f"tokenizer {spec!r}: encode-time search needs a CATok tokenizer")
+        tok.encode_search = int(option[6:])
+        return tok, {"source": str(folder), "encode_search": tok.encode_search}
     if Path(spec).is_dir():
         return load_tokenizer(spec), {"source": str(spec)}
     t = time.perf_counter()
