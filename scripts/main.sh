@@ -14,10 +14,6 @@ python3 -m venv .venv-main
 .venv-main/bin/pip install -q -c constraints.txt -e .
 TRAIN_START=$(date +%s)
 .venv-main/bin/catok train --data metaworld-mt10 --preset small --out "$OUT" --threads 2
-# The same tokenizer with encode-time search (catok.search): 4 candidate codes per token, chosen by
-# decoded error; decoding unchanged.
-.venv-main/bin/catok eval --tokenizer "$OUT" --data metaworld-mt10 --episodes val --threads 2 --no-speed \
-    --search 4 --json "$OUT/eval_search4.json" > "$OUT/eval_search4.txt"
 END=$(date +%s)
 .venv-main/bin/python - "$OUT" "$START" "$TRAIN_START" "$END" "$LOAD_START" <<'PY'
 import json, os, sys
@@ -25,7 +21,6 @@ from pathlib import Path
 
 out, start, train_start, end, load_start = sys.argv[1], *map(float, sys.argv[2:])
 run = json.load(open(Path(out) / "eval.json"))
-searched = json.load(open(Path(out) / "eval_search4.json"))
 log = [json.loads(line) for line in open(Path(out) / "log.jsonl")]
 split = json.load(open(Path(out) / "split.json"))
 result = {
@@ -41,7 +36,6 @@ result = {
     "loadavg_start": load_start,
     "loadavg_end": os.getloadavg()[0],
     "eval": run,
-    "eval_search4": searched,
 }
 path = Path("benchmarks/results/main_job.json")
 path.parent.mkdir(parents=True, exist_ok=True)
@@ -60,15 +54,12 @@ md = [
     "| flow steps | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 |",
     "|---|---|---|---|---|---|",
 ]
-for name, b in (("1", s1), ("10", s10), ("1, encode-time search (4 candidates)", searched["steps1"])):
+for name, b in (("1", s1), ("10", s10)):
     md.append(f"| {name} | {b['mse']:.5f} | " + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05")) + " |")
-md += ["", f"Encode-time search (`catok eval --search 4`, the same weights and decoder): "
-       f"{searched['encode_seconds']:.1f} s to encode the {searched['num_chunks']} held-out chunks."]
 m = run["machine"]
 md += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}, catok {m.get('catok')}."]
 path.with_suffix(".md").write_text("\n".join(md) + "\n")
 print(f"\nMain job: held-out MSE {s1['mse']:.5f}, VRR@0.02 {s1['vrr']['0.02']:.3f} (1 flow step), "
-      f"{s10['vrr']['0.02']:.3f} (10 flow steps), {searched['steps1']['vrr']['0.02']:.3f} with encode-time "
-      f"search; {result['minutes_total']:.1f} min in all. "
+      f"{s10['vrr']['0.02']:.3f} (10 flow steps); {result['minutes_total']:.1f} min in all. "
       f"Written to {path}")
 PY
