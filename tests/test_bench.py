@@ -68,7 +68,8 @@ def test_corruptions_by_hand():
 def test_bench_json_has_every_field(bench):
     result, out = bench
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk["tokenizers"]) == {"bin", "fast", "oat", "catok", "catok-k4", "catok-2"}
+    assert set(on_disk["tokenizers"]) == {"bin", "fast", "oat", "catok", "catok-k4", "catok-2",
+                                          "catok+search2", "catok-k4+search2", "catok-2+search2"}
     for key in ("data", "machine", "split", "versions", "targets", "sweep"):
         assert key in on_disk
     assert on_disk["machine"]["torch_threads"] >= 1 and on_disk["data"]["episodes"] == 200
