@@ -198,3 +198,24 @@ def test_bench_says_plainly_when_a_learned_tokenizer_is_worse_than_fast():
     assert "0.990" in verdicts[0]
     del result["tokenizers"]["fast"]
     assert fidelity_verdicts(result) == []
+
+
+def test_budget_line_says_when_no_learned_tokenizer_was_trained_here():
+    from catok.bench.report import _trained_here
+
+    loaded = {"fit": {"fitted_here": False}, "variant": "catok"}
+    fitted = {"fit": {"fitted_here": True}, "variant": "catok"}
+    fast = {"fit": {"fitted_here": True}, "variant": "fast"}
+    assert not _trained_here({"tokenizers": {"fast": fast, "catok": loaded}})
+    assert _trained_here({"tokenizers": {"fast": fast, "catok": loaded, "oat": {**fitted, "variant": "oat"}}})
+
+
+def test_bench_report_of_loaded_tokenizers_names_no_training_budget(bench):
+    from catok.bench.report import results_markdown
+
+    result, _ = bench
+    text = results_markdown(result)
+    assert "wall-clock minutes per learned tokenizer" in text  # catok, oat, catok-k4 trained here
+    only_loaded = {**result, "tokenizers": {k: v for k, v in result["tokenizers"].items()
+                                            if k in ("fast", "catok-2")}}
+    assert "no learned tokenizer was trained in this run" in results_markdown(only_loaded)

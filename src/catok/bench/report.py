@@ -149,6 +149,12 @@ def fidelity_verdicts(result: dict) -> list[str]:
     return out
 
 
+def _trained_here(result: dict) -> bool:
+    """Whether any learned tokenizer (not BIN or FAST) was fitted in this run."""
+    return any(r.get("variant") not in ("bin", "fast") and (r.get("fit") or {}).get("fitted_here", True)
+               for r in result["tokenizers"].values())
+
+
 def results_markdown(result: dict) -> str:
     toks, d, sp = result["tokenizers"], result["data"], result["split"]
     v, m = result["versions"], result["machine"]
@@ -163,10 +169,13 @@ def results_markdown(result: dict) -> str:
              f"({sp['train_chunks']} chunks), {sp['val_episodes']} held-out episodes ({sp['val_chunks']} "
              f"chunks, {sp['val_chunks_scored']} scored); "
              f"H = {result['horizon']}, stride {sp['stride']}.",
-             f"- **Budgets**: {result['budget_minutes']:g} wall-clock minutes per learned tokenizer "
-             f"(OAT, CATok variants)"
-             + (f", at most {result['step_cap']} steps" if result["step_cap"] else "")
-             + f"; CATok variants use the `{result['preset']}` preset; BIN and FAST fit in seconds.",
+             (f"- **Budgets**: {result['budget_minutes']:g} wall-clock minutes per learned tokenizer "
+              f"(OAT, CATok variants)"
+              + (f", at most {result['step_cap']} steps" if result["step_cap"] else "")
+              + f"; CATok variants use the `{result['preset']}` preset; BIN and FAST fit in seconds."
+              if _trained_here(result) else
+              "- **Budgets**: no learned tokenizer was trained in this run (each was loaded); BIN and "
+              "FAST fit in seconds."),
              f"- **Units**: one q01/q99 normalizer fitted on the training chunks' rows scores every "
              f"tokenizer (target clipped to [-1, 1], prediction not). VRR = fraction of chunks with "
              f"||A_hat - A||_2 / H < sigma; CR = H x D / mean tokens per chunk; CATok decodes with "
