@@ -57,6 +57,16 @@ def test_train_then_eval_end_to_end(tmp_path, capsys):
     held_out = json.loads((out / "split.json").read_text())["val"]
     assert report["split"]["val"] == held_out  # the episodes it was scored on, recorded
     assert json.loads((out / "eval.json").read_text())["split"]["val"] == held_out
+    # the same chunks with encode-time search: recorded, and never worse
+    searched_path = tmp_path / "eval_search.json"
+    argv = ["eval", "--tokenizer", str(out), "--data", "metaworld-mt10", "--max-chunks", "128", "--no-speed"]
+    assert main([*argv, "--search", "2", "--json", str(searched_path)]) == 0
+    assert "search over 2 candidate codes per token" in capsys.readouterr().out
+    searched = json.loads(searched_path.read_text())
+    assert searched["encode_search"] == {"candidates": 2, "sweeps": 1} and report["encode_search"] is None
+    assert searched["steps1"]["mse"] <= report["steps1"]["mse"] * (1 + 1e-6)
+    assert main([*argv, "--search", "1"]) == 2
+    assert "search must be 0 (off) or an int >= 2 (candidates per token), got 1" in capsys.readouterr().err
     # resume continues the same run for more steps
     assert (
         main(
