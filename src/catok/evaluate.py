@@ -10,6 +10,7 @@ import torch
 
 from . import metrics
 from .breakdown import error_breakdown
+from .search import check_search
 from .tokenizer import CATokTokenizer
 
 
@@ -27,8 +28,7 @@ def evaluate_tokenizer(
     ``search``: 0 for the VQ's nearest codes; M >= 2 encodes by encode-time search over M candidate
     codes per token (``catok.search``, ``sweeps`` passes); its settings and encode time are recorded.
     """
-    if not isinstance(search, int) or isinstance(search, bool) or search < 0 or search == 1:
-        raise ValueError(f"search must be 0 (off) or an int >= 2 (candidates per token), got {search!r}")
+    check_search(search)
     x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
     gt_norm = x.numpy()
     t0 = time.perf_counter()

@@ -58,18 +58,20 @@ class FactorizedVQ(nn.Module):
     def codebook_size(self) -> int:
         return self.config.codebook_size
 
-    def nearest(self, z: torch.Tensor) -> torch.Tensor:
-        """(N, D') -> (N,) index of the nearest codebook entry (Euclidean).
+    def scores(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, D') -> (N, C) scores whose order is the order of nearness (highest = nearest).
 
         argmin_j ||z - e_j||^2 = argmax_j (z . e_j - ||e_j||^2 / 2): ||z||^2 is the same for every j,
-        so one matrix product of [z, 1] with [e, -||e||^2 / 2] scores all entries, and ``max``
-        finds the best. On CPU the full distance, ``argmin`` and a broadcast bias (which ``addmm``
-        copies into its (N, C) output first) each cost several times more: together they were a
-        fifth of a training step.
+        so one matrix product of [z, 1] with [e, -||e||^2 / 2] scores all entries. On CPU the full
+        distance, ``argmin`` and a broadcast bias (which ``addmm`` copies into its (N, C) output
+        first) each cost several times more: together they were a fifth of a training step.
         """
         codes = torch.cat([self.codebook, self.codebook.pow(2).sum(-1, keepdim=True).mul_(-0.5)], dim=1)
-        scores = torch.cat([z, z.new_ones(z.shape[0], 1)], dim=1) @ codes.t()  # (N, C)
-        return scores.max(dim=-1).indices
+        return torch.cat([z, z.new_ones(z.shape[0], 1)], dim=1) @ codes.t()  # (N, C)
+
+    def nearest(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, D') -> (N,) index of the nearest codebook entry (Euclidean)."""
+        return self.scores(z).max(dim=-1).indices
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, W) phi(e_c)."""

@@ -28,6 +28,13 @@ from .model import CATokModel
 from .quantizer import FactorizedVQ
 
 
+def check_search(search: object) -> int:
+    """``search`` as given to an encoder: 0 (off) or M >= 2 candidates per token; else ValueError."""
+    if not isinstance(search, int) or isinstance(search, bool) or search < 0 or search == 1:
+        raise ValueError(f"search must be 0 (off) or an int >= 2 (candidates per token), got {search!r}")
+    return search
+
+
 def candidate_ids(model: CATokModel, x: torch.Tensor, candidates: int) -> torch.Tensor:
     """Normalized chunks (B, H, D) -> (B, K, candidates) ids, nearest entry first."""
     quantizer = model.quantizer
@@ -39,10 +46,7 @@ def candidate_ids(model: CATokModel, x: torch.Tensor, candidates: int) -> torch.
     if not 1 <= candidates <= quantizer.codebook_size:
         raise ValueError(f"candidates must be in [1, {quantizer.codebook_size}], got {candidates!r}")
     z = quantizer.project(model.encoder(x))  # (B, K, D')
-    flat = z.reshape(-1, z.shape[-1])
-    codes = quantizer.codebook
-    scores = flat @ codes.t() - 0.5 * codes.pow(2).sum(-1)  # (B*K, C); argmax = nearest entry
-    top = scores.topk(candidates, dim=-1).indices  # (B*K, candidates), best first
+    top = quantizer.scores(z.reshape(-1, z.shape[-1])).topk(candidates, dim=-1).indices  # nearest first
     return top.view(*z.shape[:2], candidates)
 
 

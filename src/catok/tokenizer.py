@@ -123,8 +123,9 @@ class CATokTokenizer:
                 whose 1-step decoding is closest to the chunk (about K * M * sweeps decodes per chunk).
             sweeps: passes of that search over the K positions.
         """
-        if not isinstance(search, int) or isinstance(search, bool) or search < 0 or search == 1:
-            raise ValueError(f"search must be 0 (off) or an int >= 2 (candidates per token), got {search!r}")
+        from .search import check_search
+
+        check_search(search)
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
         x = self.normalizer.normalize(x)
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)

@@ -25,6 +25,7 @@ from ..breakdown import error_breakdown
 from ..data import EpisodeData, load_data
 from ..normalize import QuantileNormalizer
 from ..presets import get_preset
+from ..search import check_search
 from .corruption import CORRUPTIONS, decodability
 from .fit import FIT_INFO_NAME, TokenizerSpec, build_and_fit, describe, parse_tokenizers, training_record
 from .report import bench_figures, results_markdown
@@ -155,8 +156,8 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
     out.mkdir(parents=True, exist_ok=True)
     if not budget_minutes > 0:
         raise ValueError(f"budget_minutes must be positive, got {budget_minutes!r}")
-    encode_search = [int(m) for m in encode_search]
-    if any(m < 2 for m in encode_search):
+    encode_search = [check_search(m) for m in encode_search]
+    if 0 in encode_search:
         raise ValueError(f"encode_search: candidates per token must be ints >= 2, got {encode_search!r}")
     decode_steps = [int(s) for s in decode_steps]
     if not decode_steps or min(decode_steps) < 1:
