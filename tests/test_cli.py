@@ -199,3 +199,27 @@ def test_presets_listed(capsys):
     out = capsys.readouterr().out
     for name in ("libero", "bridge", "robotwin", "small", "tiny"):
         assert name in out
+
+
+@pytest.mark.parametrize(
+    "variant,annealing,objective,mask",
+    [("b", False, "flow", 0.0), ("D", False, "direct", 0.0), ("c", False, "direct", 0.5)],
+)
+def test_train_ablation_writes_the_variant(tmp_path, variant, annealing, objective, mask):
+    from catok import CATokTokenizer
+    from catok.baselines.catok_adapter import CATokAdapter
+
+    out = tmp_path / variant
+    argv = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "4",
+            "--no-progress", "--no-eval", "--threads", "1", "--ablation", variant]
+    assert main(argv) == 0
+    dec = CATokTokenizer.from_pretrained(out).config.decoder
+    got = (dec.conditional_annealing, dec.objective, dec.random_token_mask_prob)
+    assert got == (annealing, objective, mask)
+    assert CATokAdapter.from_pretrained(out).name == f"catok-{variant.lower()}"
+
+
+def test_train_ablation_rejects_unknown_variant(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", "x", "--ablation", "e"])
+    assert "invalid choice: 'e'" in capsys.readouterr().err

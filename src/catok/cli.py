@@ -110,6 +110,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         elif not size.isdigit() or int(size) < 2:
             raise ValueError(f"--codebook-size must be an integer >= 2 or 'auto', got {size!r}")
         model_cfg = model_cfg.replace(quantizer=replace(model_cfg.quantizer, codebook_size=int(size)))
+    if args.ablation:
+        from .presets import ablation_config
+
+        model_cfg = ablation_config(model_cfg, args.ablation)
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
     if result.split["val"] and args.eval and _is_main():
@@ -253,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "
                    "rule: at most (training steps / H) x K codes, a power of two)")
     t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")
+    t.add_argument("--ablation", choices=("a", "b", "c", "d"), type=str.lower,
+                   help="the paper's Table 3 variant of the preset: a (CATok, the default), b (no "
+                   "conditional annealing), c (one-pass decoder with random token masking), "
+                   "d (one-pass decoder)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")
