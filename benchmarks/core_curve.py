@@ -10,6 +10,19 @@ milestone:
     benchmarks/results/core.json, benchmarks/results/core.md
 
 Usage: python benchmarks/core_curve.py [--minutes 120] [--milestones 10,30,60,120] [--threads 1]
+           [--encode-search 4]
+
+`--encode-search M[,M2]` also scores every milestone with encode-time search over M candidate codes
+per token (`catok.search`; the same weights, only the encoding differs). Its evaluation time counts
+against the wall-clock budget, like the plain evaluation's.
+
+`--rescore FOLDER` trains nothing: it scores a tokenizer saved by a curve's run (its published or its
+last-step weights) on the held-out episodes recorded in `--out`, plain and with every
+`--encode-search` setting, and records that under `rescored` in the same file, so that a curve run
+before the search existed carries its searched figures in its own result file:
+
+    python benchmarks/core_curve.py --rescore runs/last/k8-2h-last --encode-search 4,8 \
+        --out benchmarks/results/core_k8.json --threads 2
 """
 
 from __future__ import annotations
@@ -29,6 +42,7 @@ from catok.data import load_data
 from catok.data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from catok.evaluate import evaluate_tokenizer, measure_throughput
 from catok.metrics import machine_info
+from catok.search import check_search
 from catok.train import train
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -78,6 +92,38 @@ def write_results(path_json: Path, result: dict) -> None:
             )
             + f" ({result['threads']} thread(s); load averages above)",
         ]
+    if "rescored" in result:
+        r = result["rescored"]
+        f = r["final_milestone"]
+        lines += [
+            "",
+            f"## Rescored: `{r['folder']}`, with encode-time search",
+            "",
+            f"`{r['command']}` ({r['threads']} threads, load average {r['loadavg_start'][0]:.2f} at the "
+            f"start, "
+            f"{r['loadavg_end'][0]:.2f} at the end). The same held-out chunks, 1 flow step; the curve's last "
+            f"milestone (step {f['step']}) had VRR@0.02 {f['vrr']['0.02']:.3f}, MSE {f['mse']:.5f}.",
+            "",
+            "| encoding | MSE | VRR@0.005 | VRR@0.01 | VRR@0.02 | VRR@0.05 | encode s |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        rows = [("nearest codes", r["plain"])] + [
+            (f"search, {k} candidates", b) for k, b in r["search"].items()
+        ]
+        for name, b in rows:
+            lines.append(
+                f"| {name} | {b['mse']:.5f} | "
+                + " | ".join(f"{b['vrr'][k]:.3f}" for k in ("0.005", "0.01", "0.02", "0.05"))
+                + f" | {b.get('encode_seconds', float('nan')):.1f} |"
+            )
+    if any("search" in c for c in result["curve"]):
+        lines += ["", "Milestones with encode-time search (1 flow step):", ""]
+        for c in result["curve"]:
+            for k, b in c.get("search", {}).items():
+                lines.append(
+                    f"- {c['minutes']:.1f} min, {k} candidates: MSE {b['mse']:.5f}, "
+                    f"VRR@0.02 {b['vrr']['0.02']:.3f}"
+                )
     m = result["machine"]
     lines += [
         "",
@@ -145,9 +191,21 @@ def main() -> None:
         help="a data spec whose episodes are all added to the training episodes; the held-out episodes "
         "stay those of --data, so the curve is scored on the same chunks as without it",
     )
+    ap.add_argument("--encode-search", default="", help="M[,M2]: also score with encode-time search")
+    ap.add_argument(
+        "--rescore", default=None, help="no training: score this saved tokenizer of the curve in --out"
+    )
     args = ap.parse_args()
+    searches = [int(m) for m in args.encode_search.split(",") if m.strip()]
+    for m in searches:
+        check_search(m)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(args.threads)
+    if args.rescore:
+        if not searches:
+            raise SystemExit("--rescore needs --encode-search M (the plain score is in the curve already)")
+        rescore(Path(args.rescore), Path(args.out), searches, args.threads)
+        return
     preset = get_preset(args.preset)
     data = load_data(args.data)
     split = split_data(data, preset.train.val_fraction, preset.train.seed)
@@ -206,6 +264,10 @@ def main() -> None:
         tok = CATokTokenizer(model_cfg, normalizer, model)
         report = evaluate_tokenizer(tok, state["val"], measure_speed=False)
         report_train = evaluate_tokenizer(tok, state["train"], measure_speed=False)
+        searched = {
+            str(m): _block(evaluate_tokenizer(tok, state["val"], measure_speed=False, search=m))
+            for m in searches
+        }
         model.train()
         point = {
             "minutes": round(minutes, 2),
@@ -217,6 +279,8 @@ def main() -> None:
             "by_decode_steps": {"1": report["steps1"], "10": report["steps10"]},
             "train_chunks": {"mse": report_train["steps1"]["mse"], "vrr": report_train["steps1"]["vrr"]},
         }
+        if searched:
+            point["search"] = searched
         result["curve"].append(point)
         result.update(
             train_minutes=point["minutes"],
@@ -259,6 +323,54 @@ def main() -> None:
     result["loadavg_end"] = os.getloadavg()
     write_results(out_json, result)
     logging.info("wrote %s", out_json)
+
+
+def _block(report: dict) -> dict:
+    b = report["steps1"]
+    out = {"mse": b["mse"], "vrr": b["vrr"]}
+    if "encode_seconds" in report:
+        out["encode_seconds"] = report["encode_seconds"]
+    return out
+
+
+def rescore(folder: Path, out_json: Path, searches: list[int], threads: int) -> None:
+    """Score a saved tokenizer of the curve in ``out_json`` on its held-out chunks, plain and searched."""
+    result = json.loads(out_json.read_text())
+    tok = CATokTokenizer.from_pretrained(folder)
+    split_file = folder / "split.json"
+    if split_file.is_file():
+        val_saved = [int(e) for e in json.loads(split_file.read_text())["val"]]
+        if val_saved != result["split"]["val"]:
+            raise ValueError(
+                f"{folder} was trained on another split than {out_json} (held-out episodes "
+                f"{val_saved[:5]}... "
+                f"against {result['split']['val'][:5]}...): rescore the weights of this curve's own run"
+            )
+    if tok.num_tokens != result["num_tokens"]:
+        raise ValueError(f"{folder} has K={tok.num_tokens}, {out_json} is a K={result['num_tokens']} curve")
+    load_start = os.getloadavg()
+    data = load_data(result["data"])
+    val = ChunkDataset(data, np.asarray(result["split"]["val"]), tok.horizon).chunks()
+    plain = evaluate_tokenizer(tok, val, measure_speed=False)
+    final = result["curve"][-1]
+    entry = {
+        "command": f"python benchmarks/core_curve.py --rescore {folder} --encode-search "
+        f"{','.join(map(str, searches))} --out {out_json.as_posix()} --threads {threads}",
+        "folder": str(folder),
+        "threads": threads,
+        "loadavg_start": load_start,
+        "plain": _block(plain),
+        "final_milestone": {"step": final["step"], "vrr": final["vrr"], "mse": final["mse"]},
+        "search": {},
+    }
+    for m in searches:
+        entry["search"][str(m)] = _block(evaluate_tokenizer(tok, val, measure_speed=False, search=m))
+        logging.info("search %d: VRR@0.02 %.3f", m, entry["search"][str(m)]["vrr"]["0.02"])
+    entry["loadavg_end"] = os.getloadavg()
+    entry["machine"] = machine_info()
+    result["rescored"] = entry
+    write_results(out_json, result)
+    logging.info("rescored %s into %s: plain VRR@0.02 %.3f", folder, out_json, entry["plain"]["vrr"]["0.02"])
 
 
 if __name__ == "__main__":

@@ -92,8 +92,8 @@ def main() -> int:
     p.add_argument(
         "--catok-prefix",
         default="",
-        help="with --latency-only: also evaluate and time the finished CATok policy generating only "
-        "its first k tokens (anytime decoding), e.g. 8,12",
+        help="with --latency-only: also evaluate and time every finished CATok policy (labels "
+        "starting with 'catok') generating only its first k tokens (anytime decoding), e.g. 8,12",
     )
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -102,7 +102,14 @@ def main() -> int:
     if args.latency_only:
         results = json.loads((Path(args.out) / "results.json").read_text())
         folders = {k: work / "policies" / k for k in results["tokenizers"]}
-        prefix = {f"catok@{k}": ("catok", int(k)) for k in args.catok_prefix.split(",") if k}
+        # Every CATok policy of the run (labels starting with "catok") with more than k tokens.
+        prefix = {
+            f"{base}@{k}": (base, int(k))
+            for k in args.catok_prefix.split(",")
+            if k
+            for base, r in results["tokenizers"].items()
+            if base.startswith("catok") and int(k) < r["tokens_per_chunk_train"]
+        }
         add_interleaved_latency(
             results, folders, load_data(results["setup"]["data"]), args.latency_chunks, prefix
         )
@@ -116,7 +123,7 @@ def main() -> int:
                 prefix_tokens=k,
             )
             k_full = results["tokenizers"][base]["tokens_per_chunk_train"]
-            name = f"{label}: catok generating only its first {k} of {k_full:.0f} tokens (same policy)"
+            name = f"{label}: {base} generating only its first {k} of {k_full:.0f} tokens (same policy)"
             r.update(latency_key=label, label=label, anytime=True)  # for the latency-vs-success plot
             results.setdefault("variants", {})[name] = r
         if args.fast_relaxed and "fast" in folders:

@@ -223,3 +223,15 @@ def test_train_ablation_rejects_unknown_variant(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", "x", "--ablation", "e"])
     assert "invalid choice: 'e'" in capsys.readouterr().err
+
+
+def test_train_tail_dropout_is_recorded_and_checked(tmp_path, capsys):
+    from catok import CATokTokenizer
+
+    out = tmp_path / "td"
+    base = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--steps", "4", "--no-progress",
+            "--no-eval", "--threads", "1"]
+    assert main(base + ["--out", str(out), "--tail-dropout", "0.5"]) == 0
+    assert CATokTokenizer.from_pretrained(out).config.decoder.tail_dropout_prob == 0.5
+    assert main(base + ["--out", str(tmp_path / "bad"), "--tail-dropout", "1.5"]) == 2
+    assert "tail_dropout_prob must be in [0, 1], got 1.5" in capsys.readouterr().err

@@ -114,6 +114,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         from .presets import ablation_config
 
         model_cfg = ablation_config(model_cfg, args.ablation)
+    if args.tail_dropout is not None:
+        from dataclasses import replace
+
+        model_cfg = model_cfg.replace(decoder=replace(model_cfg.decoder, tail_dropout_prob=args.tail_dropout))
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
     if result.split["val"] and args.eval and _is_main():
@@ -261,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's Table 3 variant of the preset: a (CATok, the default), b (no "
                    "conditional annealing), c (one-pass decoder with random token masking), "
                    "d (one-pass decoder)")
+    t.add_argument("--tail-dropout", type=float, metavar="P",
+                   help="for a share P of the training rows keep a random prefix of the tokens and zero the "
+                   "rest (anytime decoding from the first k tokens; off in every preset)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")
