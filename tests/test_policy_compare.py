@@ -144,3 +144,19 @@ def test_a_catok_folder_with_encode_time_search(tmp_path):
     assert plain.encode_search == 0
     with pytest.raises(ValueError, match="expected FOLDER@searchM with M >= 2, got @search1"):
         get_tokenizer(f"{tmp_path / 'tok'}@search1", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
+
+
+def test_ablations_are_not_baselines_and_no_baseline_gives_no_verdict():
+    r = results()
+    r["tokenizers"] = {
+        "catok8": _tok("catok", [(50, 0.5), (100, 0.6)], 0.6, 10.0),
+        "catok8c": _tok("catok-c", [(50, 0.5), (100, 0.64)], 0.64, 10.0),
+    }
+    t = check_targets(r["tokenizers"], 100, {})
+    assert t["catok_highest_mean_success"] == {"met": None, "catok": 0.6, "best_baseline": None}
+    assert "catok_steps_to_best_baseline" not in t
+    r["targets"] = t
+    assert "no baseline (BIN, FAST, OAT) in this run (catok8 0.600)" in format_results(r)
+    r["tokenizers"]["oat"] = _tok("oat", [(50, 0.5), (100, 0.62)], 0.62, 10.0)
+    t = check_targets(r["tokenizers"], 100, {})
+    assert t["catok_highest_mean_success"] == {"met": False, "catok": 0.6, "best_baseline": 0.62}

@@ -322,9 +322,11 @@ def check_targets(
     # against the baselines only.
     catok = max(catoks, key=succ.get)
     out["catok_judged"] = catok
-    baselines = {k: s for k, s in succ.items() if k not in catoks}
+    # CATok's own Table 3 ablations (catok-b, -c, -d) are neither the method nor a baseline.
+    ablations = {k for k in done if str(done[k]["name"]).startswith("catok-")}
+    baselines = {k: s for k, s in succ.items() if k not in catoks and k not in ablations}
     out["catok_highest_mean_success"] = {
-        "met": bool(baselines) and succ[catok] > max(baselines.values()),
+        "met": succ[catok] > max(baselines.values()) if baselines else None,
         "catok": succ[catok],
         "best_baseline": max(baselines.values(), default=None),
     }
@@ -464,10 +466,15 @@ def format_results(results: dict) -> str:
         lines += ["", "## Targets", ""]
         if "catok_highest_mean_success" in tg:
             t = tg["catok_highest_mean_success"]
-            lines.append(
-                f"- CATok highest mean success: **{'met' if t['met'] else 'not met'}** "
-                f"({tg.get('catok_judged', 'catok')} {t['catok']:.3f}, best baseline {t['best_baseline']})"
-            )
+            judged = f"{tg.get('catok_judged', 'catok')} {t['catok']:.3f}"
+            if t["best_baseline"] is None:
+                lines.append(f"- CATok highest mean success: no baseline (BIN, FAST, OAT) in this run "
+                             f"({judged})")
+            else:
+                lines.append(
+                    f"- CATok highest mean success: **{'met' if t['met'] else 'not met'}** "
+                    f"({judged}, best baseline {t['best_baseline']:.3f})"
+                )
         if "catok_steps_to_best_baseline" in tg:
             t = tg["catok_steps_to_best_baseline"]
             lines.append(
