@@ -335,6 +335,10 @@ def _block(report: dict) -> dict:
 
 def rescore(folder: Path, out_json: Path, searches: list[int], threads: int) -> None:
     """Score a saved tokenizer of the curve in ``out_json`` on its held-out chunks, plain and searched."""
+    if not out_json.is_file():
+        raise FileNotFoundError(
+            f"--out {out_json} does not exist: --rescore adds to the result file of a finished curve"
+        )
     result = json.loads(out_json.read_text())
     tok = CATokTokenizer.from_pretrained(folder)
     split_file = folder / "split.json"

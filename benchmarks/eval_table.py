@@ -25,6 +25,13 @@ from catok.config import CATokConfig  # noqa: E402
 
 
 def row(label: str, folder: Path) -> dict:
+    for name in ("eval.json", "config.json"):
+        if not (folder / name).is_file():
+            raise SystemExit(
+                f"{label}={folder}: no {name} there; expected a folder written by `catok train` (without "
+                f"--no-eval), or one given an eval.json by "
+                f"`catok eval --episodes val --json {folder}/eval.json`"
+            )
     report = json.loads((folder / "eval.json").read_text())
     config = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
     out = {

@@ -55,3 +55,8 @@ def test_rescore_refuses_another_split_or_k(tiny_trained, tmp_path):
     out = _curve_file(tmp_path / "core2.json", tok_dir, tiny_trained.tokenizer.num_tokens + 1)
     with pytest.raises(ValueError, match="K="):
         _core_curve().rescore(tok_dir, out, [2], threads=1)
+
+
+def test_rescore_without_a_curve_file_names_it(tiny_trained, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_such.json does not exist"):
+        _core_curve().rescore(Path(tiny_trained.out_dir), tmp_path / "no_such.json", [2], threads=1)

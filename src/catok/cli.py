@@ -82,6 +82,8 @@ def _overrides(args: argparse.Namespace, train_cfg):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from .evaluate import evaluate_tokenizer, format_report
     from .presets import get_preset
     from .train import train
@@ -95,8 +97,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.num_tokens:
         model_cfg = model_cfg.replace(num_tokens=args.num_tokens)
     if args.codebook_size:
-        from dataclasses import replace
-
         from .data.episodes import split_data
         from .train import suggested_codebook_size
 
@@ -115,8 +115,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         model_cfg = ablation_config(model_cfg, args.ablation)
     if args.tail_dropout is not None:
-        from dataclasses import replace
-
         model_cfg = model_cfg.replace(decoder=replace(model_cfg.decoder, tail_dropout_prob=args.tail_dropout))
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
