@@ -75,6 +75,16 @@ def main() -> int:
     )
     p.add_argument("--tokenizers", default="catok,fast,bin,oat", help="NAME or LABEL=FOLDER, comma separated")
     p.add_argument("--tokenizer-budget-s", type=float, default=150.0)
+    p.add_argument(
+        "--tokenizer-steps",
+        type=int,
+        help="fit OAT for this many steps instead of --tokenizer-budget-s seconds (load-independent)",
+    )
+    p.add_argument(
+        "--tasks",
+        help="Meta-World tasks of the closed-loop evaluation (mt10, mt50 or names); "
+        "default: the tasks the data's episodes name",
+    )
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "policy_mt10"))
     p.add_argument("--work", default=str(ROOT / "runs" / "policy_mt10"))
     p.add_argument(
@@ -163,7 +173,9 @@ def main() -> int:
         else:
             specs[name] = name
     if specs.get("oat") == "oat":
-        notes.append(f"OAT: CPU-sized config fitted here for {args.tokenizer_budget_s:.0f} s")
+        steps, seconds = args.tokenizer_steps, args.tokenizer_budget_s
+        budget = f"{steps} steps" if steps else f"{seconds:.0f} s"
+        notes.append(f"OAT: CPU-sized config fitted here for {budget}")
     cfg = PolicyTrainConfig(
         steps=args.steps,
         seed=args.seed,
@@ -184,6 +196,8 @@ def main() -> int:
         final_episodes=args.final_episodes,
         eval_fractions=[float(f) for f in args.eval_fractions.split(",")],
         tokenizer_budget_s=args.tokenizer_budget_s,
+        tokenizer_steps=args.tokenizer_steps,
+        tasks=args.tasks,
         notes=notes,
     )
     # Move the bulky per-tokenizer folders out of the results folder into the scratch one.

@@ -160,3 +160,29 @@ def test_ablations_are_not_baselines_and_no_baseline_gives_no_verdict():
     r["tokenizers"]["oat"] = _tok("oat", [(50, 0.5), (100, 0.62)], 0.62, 10.0)
     t = check_targets(r["tokenizers"], 100, {})
     assert t["catok_highest_mean_success"] == {"met": False, "catok": 0.6, "best_baseline": 0.62}
+
+
+def test_a_learned_baseline_fitted_for_a_step_budget(tmp_path):
+    """``steps`` replaces the wall-clock budget, so that runs under different load fit alike."""
+    import pytest
+
+    from catok.policy.compare import get_tokenizer
+
+    chunks = np.random.default_rng(0).uniform(-1, 1, (64, 20, 4)).astype(np.float32)
+    _, info = get_tokenizer("oat", 20, 4, chunks, tmp_path / "oat", 1e6, 0, steps=3)
+    assert info["steps"] == 3 and info["source"] == "fitted here (3 steps)"
+    with pytest.raises(ValueError, match=r"'oat': steps must be a positive integer, got 0"):
+        get_tokenizer("oat", 20, 4, chunks, tmp_path / "oat0", 1e6, 0, steps=0)
+
+
+def test_evaluated_tasks_default_to_the_datas_tasks():
+    """Data of other Meta-World tasks are evaluated on those tasks, not on MT10."""
+    from types import SimpleNamespace
+
+    from catok.data.metaworld import resolve_tasks
+    from catok.policy.compare import evaluated_tasks
+
+    hard = SimpleNamespace(task_names=np.array(["stick-pull-v3", "assembly-v3", "stick-pull-v3"]))
+    assert evaluated_tasks(hard) == ["stick-pull-v3", "assembly-v3"]
+    assert evaluated_tasks(hard, "reach") == ["reach-v3"]
+    assert evaluated_tasks(SimpleNamespace(task_names=None)) == resolve_tasks("mt10")

@@ -154,6 +154,7 @@ def cmd_policy_compare(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         n_execute=args.n_execute,
         tokenizer_budget_s=args.tokenizer_budget_s,
+        tokenizer_steps=args.tokenizer_steps,
         seed=args.seed,
         progress=not args.no_progress,
     )
@@ -228,7 +229,10 @@ def add_policy_parser(sub) -> argparse.ArgumentParser:
     c = ps.add_parser("compare", help="same backbone/data/steps/seed for each tokenizer: table and figures")
     c.add_argument("--tokenizers", default="catok,fast,bin,oat", help="NAME or LABEL=FOLDER, comma separated")
     c.add_argument("--out", required=True)
-    c.add_argument("--tasks", default="mt10")
+    c.add_argument("--tasks", help="evaluated tasks (mt10, mt50 or names; default: the data's tasks)")
+    c.add_argument(
+        "--tokenizer-steps", type=int, help="fit learned tokenizers for N steps instead of the seconds budget"
+    )
     c.add_argument("--eval-at", default="0.25,0.5,1.0", help="fractions of the steps evaluated")
     c.add_argument("--episodes", type=int, default=3, help="episodes per task at the curve points")
     c.add_argument("--final-episodes", type=int, default=5)

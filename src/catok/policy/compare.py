@@ -29,9 +29,13 @@ logger = logging.getLogger(__name__)
 
 
 def get_tokenizer(
-    spec: str, horizon: int, action_dim: int, train_chunks: np.ndarray, out: Path, budget_s: float, seed: int
+    spec: str, horizon: int, action_dim: int, train_chunks: np.ndarray, out: Path, budget_s: float, seed: int,
+    steps: int | None = None,
 ):
     """A registry name (fitted here on ``train_chunks``, saved under ``out``) or a tokenizer folder.
+
+    A learned registry tokenizer (``oat``, ``catok``) is fitted for ``steps`` optimizer steps when
+    given, else for ``budget_s`` seconds of wall clock (which buys fewer steps on a loaded machine).
 
     ``FOLDER@searchM`` loads a CATok folder whose encoder uses encode-time search over M candidate
     codes per token (``catok.search``) when the policy's training set is tokenized.
@@ -50,14 +54,30 @@ def get_tokenizer(
     t = time.perf_counter()
     tok = make_tokenizer(spec, horizon, action_dim)
     learned = spec not in ("bin", "fast")
-    tok.fit(train_chunks, budget_seconds=budget_s if learned else None, seed=seed)
+    if learned and steps is not None:
+        if steps < 1:
+            raise ValueError(f"tokenizer {spec!r}: steps must be a positive integer, got {steps!r}")
+        tok.fit(train_chunks, steps=steps, seed=seed)
+        source = f"fitted here ({steps} steps)"
+    else:
+        tok.fit(train_chunks, budget_seconds=budget_s if learned else None, seed=seed)
+        source = f"fitted here ({budget_s:.0f} s budget)" if learned else "fitted here"
     tok.save_pretrained(out)
     info = {
-        "source": f"fitted here ({budget_s:.0f} s budget)" if learned else "fitted here",
+        "source": source,
         "fit_seconds": time.perf_counter() - t,
         **getattr(tok, "fit_info", {}),
     }
     return tok, info
+
+
+def evaluated_tasks(data, tasks: str | None = None) -> list[str]:
+    """The Meta-World tasks a comparison evaluates: ``tasks`` if given, else the tasks the episodes
+    of ``data`` name (in order of first appearance), else MT10."""
+    if tasks is None:
+        named = [] if data.task_names is None else list(dict.fromkeys(str(t) for t in data.task_names))
+        tasks = ",".join(named) or "mt10"
+    return resolve_tasks(tasks)
 
 
 def vision_options(vision: str | dict | None, data) -> dict:
@@ -83,10 +103,11 @@ def run_compare(
     eval_fractions: Sequence[float] = (0.25, 0.5, 1.0),
     episodes: int = 3,
     final_episodes: int = 5,
-    tasks: str = "mt10",
+    tasks: str | None = None,
     horizon: int = 20,
     n_execute: int = 10,
     tokenizer_budget_s: float = 180.0,
+    tokenizer_steps: int | None = None,
     latency_chunks: int = 30,
     seed: int = 0,
     progress: bool = False,
@@ -100,6 +121,10 @@ def run_compare(
             (their frames are drawn in ``out_dir/camera_frames.png``).
         eval_fractions: fractions of the training steps at which the policy is evaluated (closed
             loop, ``episodes`` per task); the last point uses ``final_episodes`` and is the table.
+        tasks: the Meta-World tasks of the closed-loop evaluation (``resolve_tasks``); by default
+            the tasks the data's episodes name (MT10 when they name none).
+        tokenizer_steps: fit learned registry tokenizers for this many steps instead of
+            ``tokenizer_budget_s`` seconds, so that runs on machines under different load agree.
     """
     cfg = train_config or PolicyTrainConfig()
     bad = [f for f in eval_fractions if not 0 < f <= 1]
@@ -107,8 +132,8 @@ def run_compare(
         raise ValueError(f"eval_fractions must lie in (0, 1] (fractions of the training steps), got {bad}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    task_names = resolve_tasks(tasks)
     ds = load_data(data)
+    task_names = evaluated_tasks(ds, tasks)
     if vision is not None:
         vision_options(vision, ds)  # fail before any training when the data carry no images
         from ..plots import camera_frames
@@ -130,6 +155,7 @@ def run_compare(
             "episodes_per_task_curve": episodes,
             "episodes_per_task_final": final_episodes,
             "tokenizer_budget_s": tokenizer_budget_s,
+            "tokenizer_steps": tokenizer_steps,
             "notes": list(notes),
         },
         "tokenizers": {},
@@ -137,7 +163,8 @@ def run_compare(
     for label, spec in tokenizers.items():
         logger.info("=== %s (%s)", label, spec)
         tok, tok_info = get_tokenizer(
-            spec, horizon, ds.action_dim, chunks, out / "tokenizers" / label, tokenizer_budget_s, seed
+            spec, horizon, ds.action_dim, chunks, out / "tokenizers" / label, tokenizer_budget_s, seed,
+            steps=tokenizer_steps,
         )
         policy = VLAPolicy.build(
             backbone,
