@@ -141,6 +141,7 @@ def main() -> int:
                 VLAPolicy.from_pretrained(folders["fast"]),
                 results["setup"]["tasks"],
                 results["setup"]["episodes_per_task_final"],
+                seed=results["setup"]["train"]["seed"],  # the run's own held-out episodes
                 decode_mode="relaxed",
                 latency_chunks=0,
             )
