@@ -135,7 +135,7 @@ def targets(table: dict, total_steps: int) -> dict:
     catoks = {k: v for k, v in table.items() if v["kind"] == "catok"}
     bases = {k: v for k, v in table.items() if v["kind"] in BASELINES}
     if not catoks or not bases:
-        return {"note": "needs a CATok row and a baseline (BIN, FAST, OAT) row"}
+        return {"note": "no target judged: these runs need a CATok row and a baseline (BIN, FAST, OAT) row"}
     best_c = max(catoks, key=lambda k: catoks[k]["mean"])
     best_b = max(bases, key=lambda k: bases[k]["mean"])
     c, b = catoks[best_c], bases[best_b]
