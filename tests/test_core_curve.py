@@ -1,19 +1,9 @@
 """benchmarks/core_curve.py --rescore: a saved tokenizer of a curve scored with encode-time search."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _core_curve():
-    spec = importlib.util.spec_from_file_location("core_curve", ROOT / "benchmarks" / "core_curve.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _curve_file(path: Path, tok_dir: Path, num_tokens: int) -> Path:
@@ -33,10 +23,10 @@ def _curve_file(path: Path, tok_dir: Path, num_tokens: int) -> Path:
     return path
 
 
-def test_rescore_records_plain_and_searched_scores(tiny_trained, tmp_path):
+def test_rescore_records_plain_and_searched_scores(tiny_trained, tmp_path, benchmark_script):
     tok_dir = Path(tiny_trained.out_dir)
     out = _curve_file(tmp_path / "core.json", tok_dir, tiny_trained.tokenizer.num_tokens)
-    _core_curve().rescore(tok_dir, out, [2], threads=1)
+    benchmark_script("core_curve").rescore(tok_dir, out, [2], threads=1)
     r = json.loads(out.read_text())["rescored"]
     assert r["final_milestone"]["step"] == 60 and r["folder"] == str(tok_dir)
     assert r["search"]["2"]["mse"] <= r["plain"]["mse"] + 1e-9  # the nearest code is always a candidate
@@ -44,19 +34,20 @@ def test_rescore_records_plain_and_searched_scores(tiny_trained, tmp_path):
     assert "## Rescored" in out.with_suffix(".md").read_text()
 
 
-def test_rescore_refuses_another_split_or_k(tiny_trained, tmp_path):
+def test_rescore_refuses_another_split_or_k(tiny_trained, tmp_path, benchmark_script):
     tok_dir = Path(tiny_trained.out_dir)
     out = _curve_file(tmp_path / "core.json", tok_dir, tiny_trained.tokenizer.num_tokens)
     data = json.loads(out.read_text())
     data["split"]["val"] = [0, 1, 2]
     out.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="another split"):
-        _core_curve().rescore(tok_dir, out, [2], threads=1)
+        benchmark_script("core_curve").rescore(tok_dir, out, [2], threads=1)
     out = _curve_file(tmp_path / "core2.json", tok_dir, tiny_trained.tokenizer.num_tokens + 1)
     with pytest.raises(ValueError, match="K="):
-        _core_curve().rescore(tok_dir, out, [2], threads=1)
+        benchmark_script("core_curve").rescore(tok_dir, out, [2], threads=1)
 
 
-def test_rescore_without_a_curve_file_names_it(tiny_trained, tmp_path):
+def test_rescore_without_a_curve_file_names_it(tiny_trained, tmp_path, benchmark_script):
     with pytest.raises(FileNotFoundError, match="no_such.json does not exist"):
-        _core_curve().rescore(Path(tiny_trained.out_dir), tmp_path / "no_such.json", [2], threads=1)
+        curve = benchmark_script("core_curve")
+        curve.rescore(Path(tiny_trained.out_dir), tmp_path / "no_such.json", [2], threads=1)

@@ -1,19 +1,9 @@
 """benchmarks/policy_seeds.py: closed-loop result folders of several seeds pooled into one table."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("policy_seeds", ROOT / "benchmarks" / "policy_seeds.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _tok(name: str, final: float, curve: list[float]) -> dict:
@@ -42,8 +32,8 @@ def _run(folder: Path, seed: int, catok: float, oat: float, steps: int = 100, ta
     return folder
 
 
-def test_seeds_are_pooled_and_the_targets_judged_on_the_means(tmp_path):
-    ps = _module()
+def test_seeds_are_pooled_and_the_targets_judged_on_the_means(tmp_path, benchmark_script):
+    ps = benchmark_script("policy_seeds")
     runs = [
         ps.parse_run(str(_run(tmp_path / f"s{s}", s, c, o))) for s, c, o in ((0, 0.8, 0.6), (1, 0.6, 0.7))
     ]
@@ -60,8 +50,8 @@ def test_seeds_are_pooled_and_the_targets_judged_on_the_means(tmp_path):
     assert "| catok8 | 0.80 | 0.60 | **0.700** ± 0.141 | 28/40" in ps.markdown(res, "t")
 
 
-def test_labels_kept_and_renamed_and_mismatches_refused(tmp_path):
-    ps = _module()
+def test_labels_kept_and_renamed_and_mismatches_refused(tmp_path, benchmark_script):
+    ps = benchmark_script("policy_seeds")
     a = _run(tmp_path / "a", 0, 0.8, 0.6)
     res = ps.aggregate([ps.parse_run(f"{a}:oat=OAT")])
     assert list(res["rows"]) == ["OAT"]
