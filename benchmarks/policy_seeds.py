@@ -11,7 +11,8 @@ targets judged on the means (highest mean success; steps to the best baseline's 
 
 ``--run FOLDER:LABEL+LABEL`` keeps only those labels of a folder (a seed-0 folder that shares
 labels with another one), ``LABEL=NEW`` renames a row. Folders whose data, tasks, policy steps,
-batch, backbone or final episodes differ are refused, as are two folders giving one row the same seed.
+batch, backbone or final episodes differ are refused, as are two folders giving one row the same seed
+and one row standing for different tokenizers (folders) in different runs.
 """
 
 from __future__ import annotations
@@ -49,20 +50,26 @@ def rows_of(folder: Path, keep: dict[str, str] | None) -> tuple[dict, dict[str, 
     path = folder / "results.json"
     if not path.is_file():
         raise SystemExit(f"--run {folder}: no results.json there (a policy_compare.py --out folder)")
-    res = json.loads(path.read_text())
-    setup = res["setup"]
+    try:
+        res = json.loads(path.read_text())
+        setup, toks = res["setup"], res["tokenizers"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise SystemExit(f"--run {folder}: {path} is not a policy_compare.py result ({e!r})") from None
     rows: dict[str, dict] = {}
-    for label, tok in res["tokenizers"].items():
+    for label, tok in toks.items():
         if tok.get("final"):
             rows[label] = {
                 "kind": tok["name"],
+                "spec": tok.get("spec"),
                 "final": tok["final"],
                 "curve": tok["curve"],
                 "loss": tok.get("final_loss"),
             }
     for v in res.get("variants", {}).values():
         kind = "fast" if v["label"] == "fast relaxed" else "catok-anytime" if v.get("anytime") else "variant"
-        rows[v["label"]] = {"kind": kind, "final": v, "curve": None, "loss": None}
+        base = v["label"].split("@")[0].removesuffix(" relaxed")  # the policy the variant decodes from
+        spec = toks.get(base, {}).get("spec")
+        rows[v["label"]] = {"kind": kind, "spec": spec, "final": v, "curve": None, "loss": None}
     if keep is not None:
         missing = sorted(set(keep) - set(rows))
         if missing:
@@ -92,7 +99,12 @@ def aggregate(runs: list[tuple[Path, dict[str, str] | None]]) -> dict:
         setups.append(setup)
         seed = setup["train"]["seed"]
         for label, row in rows.items():
-            entry = table.setdefault(label, {"kind": row["kind"], "seeds": {}})
+            entry = table.setdefault(label, {"kind": row["kind"], "spec": row["spec"], "seeds": {}})
+            if row["spec"] != entry["spec"]:
+                raise SystemExit(
+                    f"--run {folder}: row {label!r} is tokenizer {row['spec']!r} there but {entry['spec']!r} "
+                    f"in an earlier run; give one of them another label with FOLDER:LABEL=NEW"
+                )
             if seed in entry["seeds"]:
                 raise SystemExit(
                     f"--run {folder}: {label!r} already has seed {seed} (from "

@@ -48,6 +48,6 @@ def test_rescore_refuses_another_split_or_k(tiny_trained, tmp_path, benchmark_sc
 
 
 def test_rescore_without_a_curve_file_names_it(tiny_trained, tmp_path, benchmark_script):
+    curve = benchmark_script("core_curve")
     with pytest.raises(FileNotFoundError, match="no_such.json does not exist"):
-        curve = benchmark_script("core_curve")
         curve.rescore(Path(tiny_trained.out_dir), tmp_path / "no_such.json", [2], threads=1)

@@ -175,6 +175,16 @@ def test_a_learned_baseline_fitted_for_a_step_budget(tmp_path):
         get_tokenizer("oat", 20, 4, chunks, tmp_path / "oat0", 1e6, 0, steps=0)
 
 
+def test_a_bad_step_budget_is_refused_before_any_training(tmp_path):
+    import pytest
+
+    from catok.policy.compare import run_compare
+
+    with pytest.raises(ValueError, match=r"tokenizer_steps: steps must be a positive integer, got -5"):
+        run_compare({"bin": "bin", "oat": "oat"}, "metaworld-mt10", tmp_path, tokenizer_steps=-5)
+    assert not (tmp_path / "tokenizers").exists()
+
+
 def test_evaluated_tasks_default_to_the_datas_tasks():
     """Data of other Meta-World tasks are evaluated on those tasks, not on MT10."""
     from types import SimpleNamespace
@@ -186,3 +196,14 @@ def test_evaluated_tasks_default_to_the_datas_tasks():
     assert evaluated_tasks(hard) == ["stick-pull-v3", "assembly-v3"]
     assert evaluated_tasks(hard, "reach") == ["reach-v3"]
     assert evaluated_tasks(SimpleNamespace(task_names=None)) == resolve_tasks("mt10")
+
+
+def test_tasks_the_data_lack_are_warned_about(caplog):
+    from types import SimpleNamespace
+
+    from catok.policy.compare import evaluated_tasks
+
+    hard = SimpleNamespace(task_names=np.array(["stick-pull-v3"]))
+    with caplog.at_level("WARNING", logger="catok.policy.compare"):
+        assert evaluated_tasks(hard, "reach,stick-pull") == ["reach-v3", "stick-pull-v3"]
+    assert "['reach-v3'] have no episodes in the training data" in caplog.text

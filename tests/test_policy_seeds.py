@@ -8,7 +8,8 @@ import pytest
 
 def _tok(name: str, final: float, curve: list[float]) -> dict:
     points = [{"step": s, "success": v} for s, v in zip((50, 100), curve, strict=True)]
-    return {"name": name, "final": {"success": {"mean": final}}, "curve": points, "final_loss": 1.0}
+    final_row = {"success": {"mean": final}}
+    return {"name": name, "spec": name, "final": final_row, "curve": points, "final_loss": 1.0}
 
 
 def _run(folder: Path, seed: int, catok: float, oat: float, steps: int = 100, tasks=("reach-v3", "push-v3")):
@@ -65,5 +66,14 @@ def test_labels_kept_and_renamed_and_mismatches_refused(tmp_path, benchmark_scri
         )
     with pytest.raises(SystemExit, match="policy steps 200 differs"):
         ps.aggregate([ps.parse_run(str(a)), ps.parse_run(str(_run(tmp_path / "d", 1, 0.5, 0.5, steps=200)))])
+    other = _run(tmp_path / "e", 1, 0.5, 0.5)
+    res = json.loads((other / "results.json").read_text())
+    res["tokenizers"]["catok8"]["spec"] = "runs/another-tokenizer"
+    (other / "results.json").write_text(json.dumps(res))
+    with pytest.raises(SystemExit, match="row 'catok8' is tokenizer 'runs/another-tokenizer' there"):
+        ps.aggregate([ps.parse_run(str(a)), ps.parse_run(str(other))])
+    (other / "results.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="is not a policy_compare.py result"):
+        ps.aggregate([ps.parse_run(str(other))])
     with pytest.raises(SystemExit, match="no results.json"):
         ps.aggregate([ps.parse_run(str(tmp_path / "nowhere"))])

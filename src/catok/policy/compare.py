@@ -55,8 +55,7 @@ def get_tokenizer(
     tok = make_tokenizer(spec, horizon, action_dim)
     learned = spec not in ("bin", "fast")
     if learned and steps is not None:
-        if steps < 1:
-            raise ValueError(f"tokenizer {spec!r}: steps must be a positive integer, got {steps!r}")
+        check_fit_steps(steps, f"tokenizer {spec!r}: ")
         tok.fit(train_chunks, steps=steps, seed=seed)
         source = f"fitted here ({steps} steps)"
     else:
@@ -71,13 +70,22 @@ def get_tokenizer(
     return tok, info
 
 
+def check_fit_steps(steps: int | None, where: str = "") -> None:
+    """Raises unless ``steps`` (a learned tokenizer's fit budget) is None or a positive integer."""
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"{where}steps must be a positive integer, got {steps!r}")
+
+
 def evaluated_tasks(data, tasks: str | None = None) -> list[str]:
     """The Meta-World tasks a comparison evaluates: ``tasks`` if given, else the tasks the episodes
-    of ``data`` name (in order of first appearance), else MT10."""
-    if tasks is None:
-        named = [] if data.task_names is None else list(dict.fromkeys(str(t) for t in data.task_names))
-        tasks = ",".join(named) or "mt10"
-    return resolve_tasks(tasks)
+    of ``data`` name (in order of first appearance), else MT10. Evaluated tasks that the data do
+    name none of are logged as a warning (the policies never saw them)."""
+    named = [] if data.task_names is None else list(dict.fromkeys(str(t) for t in data.task_names))
+    resolved = resolve_tasks(tasks if tasks is not None else ",".join(named) or "mt10")
+    unseen = [t for t in resolved if named and t not in named]
+    if unseen:
+        logger.warning("evaluated tasks %s have no episodes in the training data (it has %s)", unseen, named)
+    return resolved
 
 
 def vision_options(vision: str | dict | None, data) -> dict:
@@ -130,6 +138,7 @@ def run_compare(
     bad = [f for f in eval_fractions if not 0 < f <= 1]
     if bad:
         raise ValueError(f"eval_fractions must lie in (0, 1] (fractions of the training steps), got {bad}")
+    check_fit_steps(tokenizer_steps, "tokenizer_steps: ")  # before any training, not at the OAT row
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ds = load_data(data)
