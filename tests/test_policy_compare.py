@@ -90,6 +90,15 @@ def test_markdown_and_figures(tmp_path):
     r["targets"] = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
     md = format_results(r)
     assert "| catok@4 | 8.0 |" in md and "FAST / catok@4 = 4.00x total" in md and "a note" in md
+    assert "Machine:" not in md  # results written before machine info was recorded still render
+    machine = {"platform": "p", "cpu_count": 2, "torch_threads": 1, "torch": "t", "python": "3"}
+    r["setup"].update(machine=machine, loadavg_start=[0.5, 0, 0], loadavg_end=[1.25, 0, 0])
+    r["latency_conditions"] = {"loadavg_start": [1.0, 0, 0], "loadavg_end": [1.0, 0, 0], "chunks": 30,
+                               "torch_threads": 1, "time": "2026-01-01 00:00:00"}
+    md = format_results(r)
+    assert "Machine: p, 2 CPUs, 1 torch threads" in md
+    assert "load average 0.50 at the start, 1.25 at the end" in md
+    assert "30 chunks, load average 1.00 -> 1.00" in md
     write_results(r, tmp_path)
     for name in (
         "results.json",

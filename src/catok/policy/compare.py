@@ -10,6 +10,7 @@ an interrupted run keeps what it finished.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -21,6 +22,7 @@ from .._io import atomic_write_json
 from ..baselines import load_tokenizer, make_tokenizer
 from ..data import load_data
 from ..data.metaworld import resolve_tasks
+from ..metrics import machine_info
 from .model import VLAPolicy
 from .rollout import Sample, evaluate_policy, generate_one
 from .train import PolicyTrainConfig, build_training_set, train_policy, training_chunks
@@ -166,6 +168,8 @@ def run_compare(
             "tokenizer_budget_s": tokenizer_budget_s,
             "tokenizer_steps": tokenizer_steps,
             "notes": list(notes),
+            "machine": machine_info(),
+            "loadavg_start": list(os.getloadavg()),
         },
         "tokenizers": {},
     }
@@ -238,6 +242,7 @@ def run_compare(
             "final": final,
         }
         results["targets"] = check_targets(results["tokenizers"], cfg.steps)
+        results["setup"]["loadavg_end"] = list(os.getloadavg())
         write_results(results, out)
     if latency_chunks > 0 and len(results["tokenizers"]) > 1:
         add_interleaved_latency(
@@ -327,9 +332,15 @@ def add_interleaved_latency(
     prefix = {}
     for label, (base, k) in (prefix_variants or {}).items():
         policies[label], prefix[label] = policies[base], k
+    load_start = list(os.getloadavg())
     results["latency_interleaved"] = interleaved_latency(
         policies, latency_samples(data, n), prefix_tokens=prefix
     )
+    # Latency is only comparable between runs measured on a quiet machine: record the conditions.
+    results["latency_conditions"] = {
+        "loadavg_start": load_start, "loadavg_end": list(os.getloadavg()), "chunks": n,
+        "torch_threads": machine_info()["torch_threads"], "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     results["targets"] = check_targets(
         results["tokenizers"], results["setup"]["train"]["steps"], results["latency_interleaved"]
     )
@@ -529,6 +540,18 @@ def format_results(results: dict) -> str:
                 lines.append(f"  - anytime decoding, {k} (same CATok policy): FAST / {k} = {r:.2f}x total")
     if s.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in s["notes"]]
+    if s.get("machine"):
+        m = s["machine"]
+        load = f"load average {s['loadavg_start'][0]:.2f} at the start"
+        if s.get("loadavg_end"):
+            load += f", {s['loadavg_end'][0]:.2f} at the end"
+        lines += ["", f"Machine: {m['platform']}, {m['cpu_count']} CPUs, {m['torch_threads']} torch threads, "
+                  f"torch {m['torch']}, python {m['python']}, catok {m.get('catok')}; {load}."]
+    lc = results.get("latency_conditions")
+    if lc:
+        load = f"load average {lc['loadavg_start'][0]:.2f} -> {lc['loadavg_end'][0]:.2f}"
+        lines.append(f"Round-robin latency measured {lc['time']} on {lc['torch_threads']} thread(s), "
+                     f"{lc['chunks']} chunks, {load}.")
     return "\n".join(lines) + "\n"
 
 
