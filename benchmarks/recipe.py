@@ -141,6 +141,10 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
             lambda m, t: (_q(m, kind="fsq", fsq_levels=(8, 8, 8, 8), codebook_size=4096), t), 1.0),
     "fsq6": ("finite scalar quantization, levels 4 x 4 x 4 x 4 x 4 x 4 (4096 codes)",
              lambda m, t: (_q(m, kind="fsq", fsq_levels=(4,) * 6, codebook_size=4096), t), 1.0),
+    "zs25": ("a quarter of each batch at t = 0 from x_0 = 0 (loss.zero_start_fraction 0.25)",
+             lambda m, t: (_loss(m, zero_start_fraction=0.25), t), 1.0),
+    "zs50": ("half of each batch at t = 0 from x_0 = 0 (loss.zero_start_fraction 0.5)",
+             lambda m, t: (_loss(m, zero_start_fraction=0.5), t), 1.0),
     "no_anneal": (
         "ablation B: no conditional annealing",
         lambda m, t: (_dec(m, conditional_annealing=False), t),

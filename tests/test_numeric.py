@@ -239,6 +239,64 @@ def test_sample_t_zero_fraction():
     assert t[:2].tolist() == [0.0, 0.0] and bool((t[2:] > 0).all())  # round(0.25 * 8) rows at t = 0
 
 
+def test_zero_start_rows_train_one_step_decoding(monkeypatch):
+    """``zero_start_fraction``: the last round(f B) rows enter the decoder at t = 0 with x_t = 0
+    (one-step decoding's start), and their target is x_1 itself; the other rows are ordinary
+    flow samples with noise."""
+    alpha, beta = 0.3, 0.9
+    model = _tiny_model(alpha=alpha, beta=beta, zero_start_fraction=0.5)
+    x1 = _loss_batch(model)  # 6 rows: rows 3..5 start at zero
+    seen = _spy_decoder(model, monkeypatch)
+    with torch.no_grad():
+        torch.manual_seed(3)
+        out = model.loss(x1)
+        _, commit = _commitment_by_hand(model, x1)
+    x_t, t, _, v = seen[0]
+    n = round(0.5 * len(x1))
+    assert torch.equal(t[-n:], torch.zeros(n)) and bool((t[:-n] > 0).all())
+    assert torch.equal(x_t[-n:], torch.zeros_like(x_t[-n:]))
+    assert float(x_t[:-n].abs().min()) > 0  # noisy rows keep their noise
+    tt = t.double()[:, None, None]
+    x0 = (x_t.double() - tt * x1.double()) / (1 - tt)
+    target = x1.double() - x0
+    torch.testing.assert_close(target[-n:], x1[-n:].double())  # velocity target x_1 - 0
+    err = (v.double() - target).numpy()
+    expected = (
+        np.abs(err).mean()
+        + alpha * np.abs(scipy.fft.dct(err, type=2, norm="ortho", axis=1)).mean()
+        + beta * float(commit)
+    )
+    assert float(out.loss) == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.0])
+def test_zero_start_fraction_is_validated(bad):
+    cfg = get_preset("tiny").model
+    with pytest.raises(ValueError, match="zero_start_fraction"):
+        dataclasses.replace(cfg.loss, zero_start_fraction=bad)
+    with pytest.raises(ValueError, match="must be below 1"):
+        dataclasses.replace(cfg.loss, zero_start_fraction=0.5, t_zero_fraction=0.5)
+
+
+def test_joint_attention_matches_pytorch_sdpa():
+    """The CPU form of the joint attention is PyTorch's scaled-dot-product attention, values and
+    gradients (float64, so that any difference beyond rounding shows)."""
+    from catok.mmdit import joint_attention
+
+    gen = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(3, 2, 7, 5, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    got = joint_attention(q, k, v)
+    ref = torch.nn.functional.scaled_dot_product_attention(q, k, v)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    g_got = torch.autograd.grad(got.square().sum(), (q, k, v))
+    g_ref = torch.autograd.grad(ref.square().sum(), (q, k, v))
+    for a, b in zip(g_got, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    # a plausible slip (scaling by 1/d instead of 1/sqrt(d)) differs
+    wrong = (q @ k.transpose(-2, -1) / q.shape[-1]).softmax(-1) @ v
+    assert not torch.allclose(wrong, ref)
+
+
 # ---- ablation C: random token masking ------------------------------------------------------------
 def test_ablation_c_masks_tokens_in_training_only():
     model = _tiny_model("c")

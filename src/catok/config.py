@@ -137,6 +137,12 @@ class LossConfig:
     tokens divided by the constant K*D', which ``beta`` absorbs).
     ``t_zero_fraction``: fraction of each batch trained at exactly t=0 (all tokens active), the
     point used by single-step decoding; 0 gives pure U[0, 1] flow times as in rectified flow.
+    ``zero_start_fraction``: fraction of each batch trained at t=0 from x_0 = 0 (not a noise
+    draw), exactly the point one-step decoding evaluates (it starts the ODE at x_0 = 0); the
+    velocity target there is x_1 itself, which is also what the flow's own field E[x_1 - x_0 | x_t]
+    is at (x_t = 0, t = 0), so it concentrates training where one-step decoding reads the field
+    without changing the field. Nothing is masked at t=0, so conditional annealing is unchanged.
+    Beyond the paper (docs/recipe.md, "Zero-start rows").
     ``norm``: the error norm of L_FM and L_smooth. ``"l1"`` is the paper's (Eq. 4 and 6);
     ``"l2"`` is the squared error of standard flow matching (the velocity then regresses the
     conditional mean, and a large error, such as a misplaced step, weighs more than many small
@@ -146,6 +152,7 @@ class LossConfig:
     alpha: float = 0.5
     beta: float = 0.25
     t_zero_fraction: float = 0.0
+    zero_start_fraction: float = 0.0
     # Flow-time distribution of training: "uniform" (rectified flow, the paper's default),
     # "logit_normal" (t = sigmoid(N(t_loc, t_scale)), SD3's choice) or "power" (t = u ** t_scale
     # with u ~ U[0, 1]: t_scale > 1 biases toward small t, where one-step decoding evaluates).
@@ -165,6 +172,15 @@ class LossConfig:
             raise ValueError(f"loss.t_scale must be positive, got {self.t_scale!r}")
         if not 0.0 <= self.t_zero_fraction < 1.0:
             raise ValueError(f"loss.t_zero_fraction must be in [0, 1), got {self.t_zero_fraction!r}")
+        if not 0.0 <= self.zero_start_fraction < 1.0:
+            raise ValueError(
+                f"loss.zero_start_fraction must be in [0, 1), got {self.zero_start_fraction!r}"
+            )
+        if self.t_zero_fraction + self.zero_start_fraction >= 1.0:
+            raise ValueError(
+                "loss.t_zero_fraction + loss.zero_start_fraction must be below 1 (some rows must "
+                f"train the flow), got {self.t_zero_fraction!r} + {self.zero_start_fraction!r}"
+            )
 
 
 @dataclass(frozen=True)

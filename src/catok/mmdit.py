@@ -21,6 +21,21 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
     return x * (1 + scale[:, None]) + shift[:, None]
 
 
+def joint_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d)) v over (B, heads, N, d).
+
+    On a GPU this is ``F.scaled_dot_product_attention`` (its fused kernels). On a CPU, with the
+    few dozen tokens a chunk has, PyTorch's fused CPU kernel costs more than the three plain ops
+    (2.3 ms against well under 1 ms per forward at batch 64 and 36 tokens; with it a training step
+    of ``small`` took about 10% longer), so the same product is written out; both give the same
+    values up to float rounding (``tests/test_numeric.py``).
+    """
+    if q.is_cuda:
+        return F.scaled_dot_product_attention(q, k, v)
+    weights = torch.matmul(q, k.transpose(-2, -1)).mul_(q.shape[-1] ** -0.5).softmax(dim=-1)
+    return torch.matmul(weights, v)
+
+
 class Mlp(nn.Sequential):
     def __init__(self, width: int, mlp_ratio: float) -> None:
         hidden = int(width * mlp_ratio)
@@ -115,7 +130,7 @@ class JointBlock(nn.Module):
         else:
             xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
         cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
-        attn = F.scaled_dot_product_attention(
+        attn = joint_attention(
             torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
         )  # (B, heads, Nx + Nc, W / heads)
         x_attn, c_attn = attn.split([x.shape[1], c.shape[1]], dim=2)

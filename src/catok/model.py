@@ -228,6 +228,10 @@ class CATokModel(nn.Module):
         else:
             t = self.sample_t(x1.shape[0], x1.device)  # (B,)
             x0 = torch.randn_like(x1)
+            n_start = int(round(cfg.zero_start_fraction * x1.shape[0]))
+            if n_start:  # the last rows: one-step decoding's start, t = 0 and x_0 = 0 (LossConfig)
+                t[-n_start:] = 0.0
+                x0[-n_start:] = 0.0
             x_t = flow.interpolate(x0, x1, t)
             if self.config.decoder.prediction == "data":  # x-prediction: the loss is on x1_hat
                 v, target = self.decoder(x_t, t, vq.quantized), x1
