@@ -235,3 +235,16 @@ def test_train_tail_dropout_is_recorded_and_checked(tmp_path, capsys):
     assert CATokTokenizer.from_pretrained(out).config.decoder.tail_dropout_prob == 0.5
     assert main(base + ["--out", str(tmp_path / "bad"), "--tail-dropout", "1.5"]) == 2
     assert "tail_dropout_prob must be in [0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_train_zero_start_is_recorded_and_checked(tmp_path, capsys):
+    from catok import CATokTokenizer
+
+    out = tmp_path / "zs"
+    base = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--steps", "4", "--no-progress",
+            "--no-eval", "--threads", "1"]
+    assert main(base + ["--out", str(out), "--zero-start", "0.5"]) == 0
+    assert CATokTokenizer.from_pretrained(out).config.loss.zero_start_fraction == 0.5
+    assert main(base + ["--out", str(tmp_path / "bad"), "--zero-start", "1.0"]) == 2
+    assert "zero_start_fraction must be in [0, 1), got 1.0" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()  # refused before anything is written

@@ -284,13 +284,15 @@ def test_joint_attention_matches_pytorch_sdpa():
     from catok.mmdit import joint_attention
 
     gen = torch.Generator().manual_seed(0)
-    q, k, v = (torch.randn(3, 2, 7, 5, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    q, k, v = (
+        torch.randn(3, 2, 7, 5, generator=gen, dtype=torch.float64, requires_grad=True) for _ in range(3)
+    )
     got = joint_attention(q, k, v)
     ref = torch.nn.functional.scaled_dot_product_attention(q, k, v)
     torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
     g_got = torch.autograd.grad(got.square().sum(), (q, k, v))
     g_ref = torch.autograd.grad(ref.square().sum(), (q, k, v))
-    for a, b in zip(g_got, g_ref):
+    for a, b in zip(g_got, g_ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
     # a plausible slip (scaling by 1/d instead of 1/sqrt(d)) differs
     wrong = (q @ k.transpose(-2, -1) / q.shape[-1]).softmax(-1) @ v

@@ -116,6 +116,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_cfg = ablation_config(model_cfg, args.ablation)
     if args.tail_dropout is not None:
         model_cfg = model_cfg.replace(decoder=replace(model_cfg.decoder, tail_dropout_prob=args.tail_dropout))
+    if args.zero_start is not None:
+        model_cfg = model_cfg.replace(loss=replace(model_cfg.loss, zero_start_fraction=args.zero_start))
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
     if result.split["val"] and args.eval and _is_main():
@@ -266,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--tail-dropout", type=float, metavar="P",
                    help="for a share P of the training rows keep a random prefix of the tokens and zero the "
                    "rest (anytime decoding from the first k tokens; off in every preset)")
+    t.add_argument("--zero-start", type=float, metavar="F",
+                   help="train a share F of each batch at flow time 0 from x_0 = 0, the point one-step "
+                   "decoding evaluates (docs/recipe.md, \"Zero-start rows\")")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")
