@@ -11,7 +11,7 @@ import dataclasses
 import difflib
 from dataclasses import dataclass
 
-from .config import CATokConfig, DecoderConfig, EncoderConfig, QuantizerConfig, TrainConfig
+from .config import CATokConfig, DecoderConfig, EncoderConfig, LossConfig, QuantizerConfig, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,8 @@ _CPU_SMALL_MODEL = CATokConfig(
     ),
     quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
     decoder=DecoderConfig(depth=2, num_heads=4),
+    # zero-start rows: half of each batch at t=0 from x_0=0 (docs/recipe.md, "Zero-start rows")
+    loss=LossConfig(zero_start_fraction=0.5),
 )
 
 # The CPU training recipe (docs/recipe.md): peak lr 4e-3 (was 1e-3), warm-up 200 steps, cosine to
