@@ -49,16 +49,18 @@ def test_tiny_preset_overfits_a_handful_of_chunks(tmp_path):
     data = EpisodeData(chunks.reshape(-1, 4).astype(np.float32), np.arange(1, 7) * 20, source="handful")
     preset = get_preset("tiny")
     cfg = preset.train.replace(
-        steps=600, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20, save_every=600, log_every=100
+        steps=1200, val_fraction=0.0, stride=20, lr=3e-3, warmup_steps=20, save_every=1200, log_every=100
     )
+    # 1200 steps: at 600 the result swung from 0.12 to 0.72 of the baseline with the seed and even
+    # with the float rounding (thread count, attention kernel); at 1200 seeds 0 to 3 reach 0.02-0.04.
     result = train(data, preset.model, cfg, tmp_path, progress=False)
     tok = result.tokenizer
     x = tok.normalizer.normalize(torch.from_numpy(chunks.astype(np.float32)))
     rec = tok.decode_normalized(tok.encode_normalized(x), num_steps=1)
     mse = float(((rec - x) ** 2).mean())
     baseline = float(((x - x.mean(0)) ** 2).mean())  # the best prediction that ignores the tokens
-    # Seeds 0 and 1 reach 0.36 and 0.24 of the baseline; a decoder that ignores its tokens reaches 1.
-    assert mse < 0.5 * baseline, (mse, baseline)
+    # A decoder that ignores its tokens reaches 1.
+    assert mse < 0.2 * baseline, (mse, baseline)
 
 
 def test_resume_equals_uninterrupted(mt10, tmp_path):

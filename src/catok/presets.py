@@ -57,7 +57,8 @@ _CPU_SMALL_MODEL = CATokConfig(
     ),
     quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
     decoder=DecoderConfig(depth=2, num_heads=4),
-    # zero-start rows: half of each batch at t=0 from x_0=0 (docs/recipe.md, "Zero-start rows")
+    # zero-start rows: half of each batch at t=0 from x_0=0, one-step decoding's start (docs/recipe.md,
+    # "Zero-start rows"); beyond the paper. Main job: held-out VRR@0.02 0.768 -> 0.815.
     loss=LossConfig(zero_start_fraction=0.5),
 )
 
@@ -86,7 +87,7 @@ PRESETS: dict[str, Preset] = {
             _CPU_SMALL_MODEL,
             _CPU_TRAIN.replace(steps=8000),
             "CPU main job: width 64, 2+2 layers, one encoder token per timestep, linear queries, "
-            "K=16, |C|=4096",
+            "half of each batch at the zero start, K=16, |C|=4096",
         ),
         Preset(
             "k8",
