@@ -225,26 +225,23 @@ def test_train_ablation_rejects_unknown_variant(capsys):
     assert "invalid choice: 'e'" in capsys.readouterr().err
 
 
-def test_train_tail_dropout_is_recorded_and_checked(tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("flag", "read", "bad", "message"),
+    [
+        ("--tail-dropout", lambda c: c.decoder.tail_dropout_prob, "1.5",
+         "tail_dropout_prob must be in [0, 1], got 1.5"),
+        ("--zero-start", lambda c: c.loss.zero_start_fraction, "1.0",
+         "zero_start_fraction must be in [0, 1), got 1.0"),
+    ],
+)
+def test_train_option_is_recorded_and_checked(flag, read, bad, message, tmp_path, capsys):
     from catok import CATokTokenizer
 
-    out = tmp_path / "td"
+    out = tmp_path / "ok"
     base = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--steps", "4", "--no-progress",
             "--no-eval", "--threads", "1"]
-    assert main(base + ["--out", str(out), "--tail-dropout", "0.5"]) == 0
-    assert CATokTokenizer.from_pretrained(out).config.decoder.tail_dropout_prob == 0.5
-    assert main(base + ["--out", str(tmp_path / "bad"), "--tail-dropout", "1.5"]) == 2
-    assert "tail_dropout_prob must be in [0, 1], got 1.5" in capsys.readouterr().err
-
-
-def test_train_zero_start_is_recorded_and_checked(tmp_path, capsys):
-    from catok import CATokTokenizer
-
-    out = tmp_path / "zs"
-    base = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--steps", "4", "--no-progress",
-            "--no-eval", "--threads", "1"]
-    assert main(base + ["--out", str(out), "--zero-start", "0.5"]) == 0
-    assert CATokTokenizer.from_pretrained(out).config.loss.zero_start_fraction == 0.5
-    assert main(base + ["--out", str(tmp_path / "bad"), "--zero-start", "1.0"]) == 2
-    assert "zero_start_fraction must be in [0, 1), got 1.0" in capsys.readouterr().err
+    assert main(base + ["--out", str(out), flag, "0.5"]) == 0
+    assert read(CATokTokenizer.from_pretrained(out).config) == 0.5
+    assert main(base + ["--out", str(tmp_path / "bad"), flag, bad]) == 2
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()  # refused before anything is written

@@ -26,9 +26,9 @@ def joint_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.
 
     On a GPU this is ``F.scaled_dot_product_attention`` (its fused kernels). On a CPU, with the
     few dozen tokens a chunk has, PyTorch's fused CPU kernel costs more than the three plain ops
-    (2.3 ms against well under 1 ms per forward at batch 64 and 36 tokens; with it a training step
-    of ``small`` took about 10% longer), so the same product is written out; both give the same
-    values up to float rounding (``tests/test_numeric.py``).
+    (a training step of ``small`` takes 0.88x the time without it,
+    benchmarks/results/step_time_attention.md), so the same product is written out; both give the
+    same values and gradients up to float rounding (``tests/test_numeric.py``).
     """
     if q.is_cuda:
         return F.scaled_dot_product_attention(q, k, v)
