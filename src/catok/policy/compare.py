@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from .._io import atomic_write_json
 from ..baselines import load_tokenizer, make_tokenizer
@@ -339,7 +340,7 @@ def add_interleaved_latency(
     # Latency is only comparable between runs measured on a quiet machine: record the conditions.
     results["latency_conditions"] = {
         "loadavg_start": load_start, "loadavg_end": list(os.getloadavg()), "chunks": n,
-        "torch_threads": machine_info()["torch_threads"], "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "torch_threads": torch.get_num_threads(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
     results["targets"] = check_targets(
         results["tokenizers"], results["setup"]["train"]["steps"], results["latency_interleaved"]
