@@ -39,7 +39,7 @@ import torch
 
 from catok import CATokTokenizer, get_preset
 from catok.data import load_data
-from catok.data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
+from catok.data.episodes import ChunkDataset, add_training_episodes, split_data
 from catok.evaluate import evaluate_tokenizer, measure_throughput
 from catok.metrics import machine_info
 from catok.search import check_search
@@ -130,45 +130,6 @@ def write_results(path_json: Path, result: dict) -> None:
         f"Machine: {m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, python {m['python']}.",
     ]
     path_json.with_suffix(".md").write_text("\n".join(lines) + "\n")
-
-
-def add_training_episodes(
-    data: EpisodeData, split: EpisodeSplit, extra: EpisodeData
-) -> tuple[EpisodeData, EpisodeSplit, dict]:
-    """``data`` followed by all episodes of ``extra``, and ``split`` with those episodes added to its
-    training side. Raises if an extra episode repeats a held-out one (it would leak the held-out set
-    into training)."""
-    if extra.action_dim != data.action_dim:
-        raise ValueError(
-            f"--extra-train {extra.source} has {extra.action_dim}-D actions, "
-            f"{data.source} has {data.action_dim}-D"
-        )
-    a, b = np.asarray(data.actions, np.float32), np.asarray(extra.actions, np.float32)
-    held_out = {
-        a[s:e].tobytes()
-        for s, e in zip(data.episode_starts[split.val], data.episode_ends[split.val], strict=True)
-    }
-    leaked = [
-        k
-        for k, (s, e) in enumerate(zip(extra.episode_starts, extra.episode_ends, strict=True))
-        if b[s:e].tobytes() in held_out
-    ]
-    if leaked:
-        raise ValueError(
-            f"--extra-train {extra.source}: episodes {leaked[:10]} repeat held-out episodes of {data.source}"
-        )
-    merged = EpisodeData(
-        actions=np.concatenate([a, b]),
-        episode_ends=np.concatenate([data.episode_ends, extra.episode_ends + len(a)]),
-        source=f"{data.source} + {extra.source} (training only)",
-    )
-    added = np.arange(data.num_episodes, merged.num_episodes, dtype=np.int64)
-    new_split = EpisodeSplit(np.concatenate([split.train, added]), split.val, split.seed, split.val_fraction)
-    return (
-        merged,
-        new_split,
-        {"source": extra.source, "episodes": int(extra.num_episodes), "steps": int(len(b))},
-    )
 
 
 def main() -> None:

@@ -150,6 +150,11 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         lambda m, t: (_dec(m, conditional_annealing=False), t),
         1.0,
     ),
+    "extra": (
+        "the episodes of --extra-train added to the training side (the held-out episodes unchanged)",
+        lambda m, t: (m, t),
+        1.0,
+    ),
 }
 
 
@@ -191,6 +196,14 @@ def run_one(args) -> None:
     if args.num_tokens:
         model_cfg = model_cfg.replace(num_tokens=args.num_tokens)
     model_cfg, train_cfg = apply(model_cfg, train_cfg)
+    split, extra_info = None, None
+    if "extra" in args.variant.split("+"):
+        from catok.data.episodes import add_training_episodes, split_data
+
+        if not args.extra_train:
+            raise SystemExit("the variant 'extra' needs --extra-train DATA")
+        split = split_data(data, train_cfg.val_fraction, train_cfg.seed)  # the held-out side of base
+        data, split, extra_info = add_training_episodes(data, split, load_data(args.extra_train))
     if args.minutes:
         train_cfg = train_cfg.replace(steps=10**9, schedule_seconds=args.minutes * 60)
     else:
@@ -198,7 +211,7 @@ def run_one(args) -> None:
         train_cfg = train_cfg.replace(steps=steps, warmup_steps=min(train_cfg.warmup_steps, steps // 5))
     load0 = os.getloadavg()
     start = time.perf_counter()
-    result = train(data, model_cfg, train_cfg, args.workdir, progress=False)
+    result = train(data, model_cfg, train_cfg, args.workdir, progress=False, split=split)
     seconds = time.perf_counter() - start
     last = [h for h in result.history if "val_mse_steps1" in h][-1]
     prefix = prefix_metrics(result, data, model_cfg)
@@ -214,6 +227,7 @@ def run_one(args) -> None:
         "loadavg_start": load0,
         "loadavg_end": os.getloadavg(),
         "val_episodes": len(result.split["val"]),
+        "extra_train": extra_info,
         "split_seed": result.split["seed"],
         "mse_1": last["val_mse_steps1"],
         "mse_10": last["val_mse_steps10"],
@@ -331,6 +345,8 @@ def main() -> None:
         help="with --steps: divide the steps of a variant by its relative cost per step",
     )
     ap.add_argument("--preset", default="small")
+    ap.add_argument("--extra-train", default=None,
+                    help="data whose episodes the variant 'extra' adds to the training side of each run")
     ap.add_argument("--num-tokens", type=int, default=None)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
@@ -415,6 +431,8 @@ def main() -> None:
             cmd += ["--equal-compute"]
         if args.num_tokens:
             cmd += ["--num-tokens", str(args.num_tokens)]
+        if args.extra_train:
+            cmd += ["--extra-train", args.extra_train]
         procs.append(
             (subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env), path)
         )
@@ -436,6 +454,7 @@ def main() -> None:
         "preset": args.preset,
         "seeds": seeds,
         "data": datas,
+        "extra_train": args.extra_train,
         "variants": {v: {"description": resolve(v)[0], "cost_per_step": resolve(v)[2]} for v in variants},
         "jobs": args.jobs,
         "threads": args.threads,

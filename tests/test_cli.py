@@ -245,3 +245,30 @@ def test_train_option_is_recorded_and_checked(flag, read, bad, message, tmp_path
     assert main(base + ["--out", str(tmp_path / "bad"), flag, bad]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_train_extra_train_adds_training_episodes_and_keeps_the_held_out_ones(mt10, tmp_path, capsys):
+    import json
+
+    from catok.data import EpisodeData
+    from catok.data.npz import write_npz
+
+    base = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--steps", "2", "--no-progress",
+            "--no-eval", "--threads", "1"]
+    assert main(base + ["--out", str(tmp_path / "plain")]) == 0
+    plain = json.loads((tmp_path / "plain" / "split.json").read_text())
+    a = np.asarray(mt10.actions)
+    first = plain["train"][:2]  # two training episodes, shifted: new episodes of the same kind
+    rows = [a[mt10.episode_starts[e]:mt10.episode_ends[e]] + 0.01 for e in first]
+    write_npz(tmp_path / "more.npz", EpisodeData(np.concatenate(rows), np.cumsum([len(r) for r in rows])))
+    assert main(base + ["--out", str(tmp_path / "more"), "--extra-train", str(tmp_path / "more.npz")]) == 0
+    assert "2 episodes of" in capsys.readouterr().out
+    more = json.loads((tmp_path / "more" / "split.json").read_text())
+    assert more["val"] == plain["val"]
+    assert more["train"] == plain["train"] + [mt10.num_episodes, mt10.num_episodes + 1]
+    v = plain["val"][0]  # a held-out episode given as training data is refused before anything is written
+    write_npz(tmp_path / "leak.npz", EpisodeData(a[mt10.episode_starts[v]:mt10.episode_ends[v]],
+                                                 [mt10.episode_ends[v] - mt10.episode_starts[v]]))
+    assert main(base + ["--out", str(tmp_path / "bad"), "--extra-train", str(tmp_path / "leak.npz")]) == 2
+    assert "repeat held-out episodes" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -14,6 +14,7 @@ from catok.data.episodes import (
     ColumnSelect,
     ConcatRows,
     EpisodeData,
+    add_training_episodes,
     split_data,
     split_episodes,
 )
@@ -119,6 +120,27 @@ def test_split_within_each_source():
     for g, n_val in ((0, 1), (1, 4), (2, 1)):  # every source has validation episodes
         assert int((groups[va] == g).sum()) == n_val
     np.testing.assert_array_equal(va, split_episodes(len(groups), 0.1, seed=0, groups=groups)[1])
+
+
+def test_added_training_episodes_keep_the_held_out_set_and_never_leak_it():
+    data, extra = make([7, 12, 3, 25, 9, 14, 5, 30, 11, 6]), make([8, 9, 10], seed=1, source="extra")
+    split = split_data(data, 0.3, seed=3)
+    merged, new, info = add_training_episodes(data, split, extra)
+    assert merged.num_episodes == 13 and info == {"source": "extra", "episodes": 3, "steps": 27}
+    np.testing.assert_array_equal(new.val, split.val)  # scored on the same chunks as without them
+    np.testing.assert_array_equal(new.train, np.concatenate([split.train, [10, 11, 12]]))
+    same = ChunkDataset(data, split.val, 4).chunks()
+    np.testing.assert_array_equal(ChunkDataset(merged, new.val, 4).chunks(), same)
+    last = ChunkDataset(extra, [2], 4).chunks()
+    np.testing.assert_array_equal(ChunkDataset(merged, [12], 4).chunks(), last)
+    a = np.asarray(data.actions)
+    v = int(split.val[0])
+    copy = EpisodeData(a[data.episode_starts[v]:data.episode_ends[v]].copy(), [data.episode_ends[v] -
+                       data.episode_starts[v]], source="copy")
+    with pytest.raises(ValueError, match=r"copy: episodes \[0\] repeat held-out episodes"):
+        add_training_episodes(data, split, copy)
+    with pytest.raises(ValueError, match="has 2-D actions"):
+        add_training_episodes(data, split, make([5], dim=2, source="narrow"))
 
 
 # ---- spec syntax -------------------------------------------------------------------------------------

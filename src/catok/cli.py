@@ -91,6 +91,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     preset = get_preset(args.preset)
     data = _load_data(args)
+    split, extra_info = None, None
+    if args.extra_train:
+        from .data import load_data
+        from .data.episodes import add_training_episodes, split_data
+
+        # The held-out episodes are those of --data alone (the seeded split), so the run is scored on
+        # the same chunks as one without the extra episodes.
+        seed = preset.train.seed if args.seed is None else args.seed
+        base_split = split_data(data, preset.train.val_fraction, seed)
+        data, split, extra_info = add_training_episodes(data, base_split, load_data(args.extra_train))
+        print(f"--extra-train: {extra_info['episodes']} episodes of {args.extra_train} added to the "
+              f"{len(base_split.train)} training episodes of {args.data}")
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     if args.horizon:
         model_cfg = model_cfg.replace(horizon=args.horizon)
@@ -102,8 +114,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         size = args.codebook_size
         if size == "auto":  # the capacity rule on the training episodes of this split
-            split = split_data(data, preset.train.val_fraction, args.seed or preset.train.seed)
-            rows = int((data.episode_ends[split.train] - data.episode_starts[split.train]).sum())
+            seed = preset.train.seed if args.seed is None else args.seed
+            train_eps = (split_data(data, preset.train.val_fraction, seed) if split is None else split).train
+            rows = int((data.episode_ends[train_eps] - data.episode_starts[train_eps]).sum())
             size = min(suggested_codebook_size(rows, model_cfg.horizon, model_cfg.num_tokens),
                        model_cfg.quantizer.codebook_size)
             print(f"--codebook-size auto: {size} codes for {rows} training steps")
@@ -119,13 +132,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.zero_start is not None:
         model_cfg = model_cfg.replace(loss=replace(model_cfg.loss, zero_start_fraction=args.zero_start))
     train_cfg = _overrides(args, preset.train)
-    result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress,
+                   split=split)
     if result.split["val"] and args.eval and _is_main():
         from .data.episodes import ChunkDataset
 
         val = ChunkDataset(data, np.asarray(result.split["val"]), model_cfg.horizon, train_cfg.stride)
         report = evaluate_tokenizer(result.tokenizer, val.chunks())
         report["data"] = str(args.data)
+        if extra_info is not None:
+            report["extra_train"] = extra_info
         report["split"] = {"seed": train_cfg.seed, "val_fraction": train_cfg.val_fraction,
                            "val": list(result.split["val"])}
         Path(args.out, "eval.json").write_text(json.dumps(report, indent=2))
@@ -271,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--zero-start", type=float, metavar="F",
                    help="train a share F of each batch at flow time 0 from x_0 = 0, the point one-step "
                    "decoding evaluates (docs/recipe.md, \"Zero-start rows\")")
+    t.add_argument("--extra-train", metavar="DATA", help="more episodes, all trained on: the held-out "
+                   "episodes stay those of --data, so the run is scored on the same chunks as without them")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     t.add_argument("--no-eval", dest="eval", action="store_false", help="skip the final evaluation report")

@@ -487,6 +487,62 @@ def split_data(data: EpisodeData, val_fraction: float, seed: int) -> EpisodeSpli
     return EpisodeSplit(train, val, int(seed), float(val_fraction), data.is_mixture)
 
 
+def add_training_episodes(
+    data: EpisodeData, split: EpisodeSplit, extra: EpisodeData
+) -> tuple[EpisodeData, EpisodeSplit, dict[str, Any]]:
+    """``data`` followed by all episodes of ``extra``, and ``split`` with those episodes on its training side.
+
+    The held-out episodes stay those of ``split`` (ids into ``data``, which comes first), so a run with
+    more training data is scored on the same chunks as one without (``catok train --extra-train``).
+    Only actions are merged (observations only when both sets have them of one width).
+
+    Returns:
+        (merged data, the split with the added training ids, a JSON-ready record of what was added).
+
+    Raises:
+        ValueError: the action dims differ, either set is a mixture, or an episode of ``extra`` repeats
+            a held-out episode of ``data`` (it would leak the held-out set into training).
+    """
+    if extra.action_dim != data.action_dim:
+        raise ValueError(
+            f"extra training data {extra.source} has {extra.action_dim}-D actions, "
+            f"{data.source} has {data.action_dim}-D"
+        )
+    for d in (data, extra):
+        if d.is_mixture:
+            raise ValueError(f"extra training episodes cannot be merged with the mixture {d.source}; "
+                             "give single datasets")
+    a, b = np.asarray(data.actions, np.float32), np.asarray(extra.actions, np.float32)
+    held_out = {
+        a[s:e].tobytes()
+        for s, e in zip(data.episode_starts[split.val], data.episode_ends[split.val], strict=True)
+    }
+    leaked = [
+        k
+        for k, (s, e) in enumerate(zip(extra.episode_starts, extra.episode_ends, strict=True))
+        if b[s:e].tobytes() in held_out
+    ]
+    if leaked:
+        raise ValueError(
+            f"extra training data {extra.source}: episodes {leaked[:10]} repeat held-out episodes of "
+            f"{data.source}"
+        )
+    obs = None
+    if data.observations is not None and extra.observations is not None:
+        oa, ob = np.asarray(data.observations, np.float32), np.asarray(extra.observations, np.float32)
+        obs = np.concatenate([oa, ob]) if oa.shape[1] == ob.shape[1] else None
+    merged = EpisodeData(
+        actions=np.concatenate([a, b]),
+        episode_ends=np.concatenate([data.episode_ends, extra.episode_ends + len(a)]),
+        observations=obs,
+        source=f"{data.source} + {extra.source} (training only)",
+    )
+    added = np.arange(data.num_episodes, merged.num_episodes, dtype=np.int64)
+    new_split = EpisodeSplit(np.concatenate([split.train, added]), split.val, split.seed, split.val_fraction)
+    added_info = {"source": extra.source, "episodes": int(extra.num_episodes), "steps": int(len(b))}
+    return merged, new_split, added_info
+
+
 class ChunkDataset:
     """All chunks of horizon H (every ``stride`` steps) of the chosen episodes, read on demand.
 

@@ -2,7 +2,8 @@
 
 Spec syntax (what ``--data`` and ``catok data info`` accept)::
 
-    metaworld-mt10                      a bundled dataset
+    metaworld-mt10                      a bundled dataset (also metaworld-mt10-extra: 1000 more
+                                        MT10 episodes, actions only, to train on beside it)
     synthetic-joint                     generated data (also -bimanual, -teleop, -small; see
                                         ``catok.data.synthetic``); ``synthetic-joint-1000`` gives
                                         1000 episodes instead of the kind's default
@@ -40,7 +41,9 @@ from .npz import read_npz
 logger = logging.getLogger(__name__)
 
 BUNDLED_DIR = Path(__file__).parent / "bundled"
-BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz"}
+# metaworld-mt10-extra: 1000 more MT10 episodes (seed 1, actions only), for --extra-train.
+BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz",
+           "metaworld-mt10-extra": BUNDLED_DIR / "metaworld-mt10-extra.npz"}
 # Generated on the fly from a seeded process (``catok.data.synthetic``): kinds unlike Meta-World.
 GENERATED = ("synthetic-joint", "synthetic-bimanual", "synthetic-teleop", "synthetic-small")
 _GENERATED_N_RE = re.compile(r"(synthetic-[a-z]+)-(\d+)")
