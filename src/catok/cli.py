@@ -101,6 +101,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         seed = preset.train.seed if args.seed is None else args.seed
         base_split = split_data(data, preset.train.val_fraction, seed)
         data, split, extra_info = add_training_episodes(data, base_split, load_data(args.extra_train))
+        extra_info["source"] = args.extra_train  # the spec as given, not a bundled set's install path
         print(f"--extra-train: {extra_info['episodes']} episodes of {args.extra_train} added to the "
               f"{len(base_split.train)} training episodes of {args.data}")
     model_cfg = preset.model.replace(action_dim=data.action_dim)
