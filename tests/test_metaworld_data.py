@@ -145,3 +145,20 @@ def test_bundled_mt10_file() -> None:
     assert set(names) == set(mwdata.MT10_TASKS)
     assert np.all(counts == 20)
     assert len(arrays["episode_ends"]) == 200
+
+
+def test_bundled_extra_episodes_are_new_mt10_episodes_without_states() -> None:
+    from catok.data import load_data
+
+    path = mwdata.BUNDLED_MT10.with_name("metaworld-mt10-extra.npz")
+    assert path.stat().st_size < 2_000_000
+    with np.load(path) as data:
+        assert "observations" not in data.files  # actions only: they are training episodes for tokenizers
+        names, counts = np.unique(data["task_names"], return_counts=True)
+    assert set(names) == set(mwdata.MT10_TASKS) and np.all(counts == 100)
+    base, extra = load_data("metaworld-mt10"), load_data("metaworld-mt10-extra")
+    a, b = np.asarray(base.actions), np.asarray(extra.actions)
+    seen = {a[s:e].tobytes() for s, e in zip(base.episode_starts, base.episode_ends, strict=True)}
+    new = {b[s:e].tobytes() for s, e in zip(extra.episode_starts, extra.episode_ends, strict=True)}
+    assert len(new) == 1000 and not new & seen  # all distinct, none repeats a bundled episode
+    assert np.abs(b).max() <= 1.0 + 1e-6  # the scripted experts' clipped actions, like the bundled set
