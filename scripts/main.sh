@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job: a fresh virtual environment, then train the CPU-sized CATok (`small` preset) on the
-# bundled Meta-World MT10 demonstrations and evaluate it on held-out episodes. The evaluation, with
+# bundled Meta-World MT10 demonstrations (the 180 training episodes of `metaworld-mt10` plus the 1000
+# of `metaworld-mt10-extra`) and evaluate it on the 20 held-out episodes of `metaworld-mt10`. The evaluation, with
 # the machine, threads, load average, steps, seed and versions, is written to
 # benchmarks/results/main_job.json (and .md).
 # Usage: bash scripts/main.sh [OUT_DIR]   (about 10 minutes on 2 quiet CPU cores)
@@ -13,7 +14,8 @@ python3 -m venv .venv-main
 .venv-main/bin/pip install -q --upgrade pip
 .venv-main/bin/pip install -q -c constraints.txt -e .
 TRAIN_START=$(date +%s)
-.venv-main/bin/catok train --data metaworld-mt10 --preset small --out "$OUT" --threads 2
+.venv-main/bin/catok train --data metaworld-mt10 --extra-train metaworld-mt10-extra --preset small --out "$OUT" \
+    --threads 2
 END=$(date +%s)
 .venv-main/bin/python - "$OUT" "$START" "$TRAIN_START" "$END" "$LOAD_START" <<'PY'
 import json, os, sys
@@ -27,6 +29,7 @@ result = {
     "command": "bash scripts/main.sh",
     "preset": "small",
     "data": "metaworld-mt10",
+    "extra_train": run.get("extra_train"),
     "threads": 2,
     "steps": log[-1]["step"],
     "seed": split["seed"],
@@ -44,7 +47,9 @@ s1, s10 = run["steps1"], run["steps10"]
 md = [
     "# Main job: `bash scripts/main.sh`",
     "",
-    f"`small` preset on the bundled MT10 data, {result['steps']} steps, seed {result['seed']}, 2 threads; "
+    f"`small` preset on the bundled MT10 data (the training episodes of `metaworld-mt10` plus "
+    f"{(result['extra_train'] or {}).get('episodes', 0)} of `metaworld-mt10-extra`), {result['steps']} steps, "
+    f"seed {result['seed']}, 2 threads; "
     f"{result['minutes_total']:.1f} min in all ({result['minutes_training']:.1f} min training and evaluation); "
     f"load average {load_start:.2f} at the start, {result['loadavg_end']:.2f} at the end.",
     "",
