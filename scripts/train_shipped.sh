@@ -6,11 +6,12 @@
 #   bash scripts/train_shipped.sh                          # preset small (K=16) -> metaworld-mt10
 #   bash scripts/train_shipped.sh k8 metaworld-mt10-k8     # a K=8 preset      -> metaworld-mt10-k8
 #
-# Steps: 1. catok train --data DATA --preset PRESET --out RUNS/shipped-k<K> --threads THREADS
+# Steps: 1. catok train --data DATA --extra-train EXTRA_TRAIN --preset PRESET --out RUNS/shipped-k<K> --threads THREADS
 #        2. catok eval on the held-out episodes of that run (its split.json) -> RUNS/shipped-k<K>/eval.json
 #        3. the tokenizer folder + eval.json + model card (README.md) + processor files
 #           -> DEST/NAME (written atomically by CATokProcessor.save_pretrained)
-# Environment (all optional): DATA (metaworld-mt10), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
+# Environment (all optional): DATA (metaworld-mt10), EXTRA_TRAIN (more training episodes, the held-out ones
+# stay DATA's: metaworld-mt10-extra, the main job's; EXTRA_TRAIN= for none), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
 # TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok),
 # FROM_RUN (a folder that `catok train --data DATA --preset PRESET` already wrote, e.g. the main job's
 # runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command),
@@ -23,6 +24,9 @@ cd "$(dirname "$0")/.."
 PRESET=${1:-small}
 NAME=${2:-metaworld-mt10}
 DATA=${DATA:-metaworld-mt10}
+EXTRA_TRAIN=${EXTRA_TRAIN-metaworld-mt10-extra}
+EXTRA=()
+if [ -n "$EXTRA_TRAIN" ]; then EXTRA=(--extra-train "$EXTRA_TRAIN"); fi
 THREADS=${THREADS:-2}
 RUNS=${RUNS:-runs}
 DEST=${DEST:-src/catok/pretrained}
@@ -34,7 +38,7 @@ K=$("$PYTHON" -c "import sys; from catok.presets import get_preset; print(get_pr
 RUN="${FROM_RUN:-$RUNS/shipped-k$K}"
 
 # shellcheck disable=SC2086  # TRAIN_ARGS is a list of words
-TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
+TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" --preset "$PRESET" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
 EVAL=("$CATOK" eval --tokenizer "$RUN" --data "$DATA" --episodes val --threads "$THREADS" --json "$RUN/eval.json")
 
 if [ -z "${FROM_RUN:-}" ]; then
@@ -44,7 +48,7 @@ else
   if [ -n "${MADE_BY:-}" ]; then
     TRAIN=("$MADE_BY")
   else
-    TRAIN=("$CATOK" train --data "$DATA" --preset "$PRESET" --out "$RUN")
+    TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" --preset "$PRESET" --out "$RUN")
   fi
   echo "shipping the existing run $RUN (made by: ${TRAIN[*]})"
 fi
@@ -56,7 +60,9 @@ if [ -z "${FROM_RUN:-}" ]; then
 else
   COMMAND="${TRAIN[*]} && FROM_RUN=$RUN bash scripts/train_shipped.sh $PRESET $NAME   # = ${EVAL[*]} and shipping"
 fi
-"$PYTHON" - "$RUN" "$DEST/$NAME" "${TRAINED_ON:-$DATA}" "$COMMAND" <<'EOF'
+DEFAULT_TRAINED_ON="$DATA"
+if [ -n "$EXTRA_TRAIN" ]; then DEFAULT_TRAINED_ON="$DATA + $EXTRA_TRAIN (training only); held out: the episodes of $DATA in split.json"; fi
+"$PYTHON" - "$RUN" "$DEST/$NAME" "${TRAINED_ON:-$DEFAULT_TRAINED_ON}" "$COMMAND" <<'EOF'
 import shutil
 import sys
 from pathlib import Path
