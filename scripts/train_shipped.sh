@@ -3,15 +3,16 @@
 #   CATokTokenizer.from_pretrained(NAME) / CATokProcessor.from_pretrained(NAME).
 #
 # Usage: bash scripts/train_shipped.sh [PRESET] [NAME]
-#   bash scripts/train_shipped.sh                          # preset small (K=16) -> metaworld-mt10
+#   bash scripts/train_shipped.sh                          # preset small (K=16) on DATA alone -> metaworld-mt10
 #   bash scripts/train_shipped.sh k8 metaworld-mt10-k8     # a K=8 preset      -> metaworld-mt10-k8
+#   EXTRA_TRAIN=metaworld-mt10-extra FROM_RUN=runs/main bash scripts/train_shipped.sh   # ships the main job's run
 #
 # Steps: 1. catok train --data DATA --extra-train EXTRA_TRAIN --preset PRESET --out RUNS/shipped-k<K> --threads THREADS
 #        2. catok eval on the held-out episodes of that run (its split.json) -> RUNS/shipped-k<K>/eval.json
 #        3. the tokenizer folder + eval.json + model card (README.md) + processor files
 #           -> DEST/NAME (written atomically by CATokProcessor.save_pretrained)
 # Environment (all optional): DATA (metaworld-mt10), EXTRA_TRAIN (more training episodes, the held-out ones
-# stay DATA's: metaworld-mt10-extra, the main job's; EXTRA_TRAIN= for none), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
+# stay DATA's; none by default; the main job's is metaworld-mt10-extra), THREADS (2), RUNS (runs), DEST (src/catok/pretrained),
 # TRAIN_ARGS (extra `catok train` arguments, e.g. "--steps 20" for a smoke run), PYTHON (python), CATOK (catok),
 # FROM_RUN (a folder that `catok train --data DATA --preset PRESET` already wrote, e.g. the main job's
 # runs/main: step 1 is skipped and that run is evaluated and shipped; the card names its command),
@@ -24,7 +25,7 @@ cd "$(dirname "$0")/.."
 PRESET=${1:-small}
 NAME=${2:-metaworld-mt10}
 DATA=${DATA:-metaworld-mt10}
-EXTRA_TRAIN=${EXTRA_TRAIN-metaworld-mt10-extra}
+EXTRA_TRAIN=${EXTRA_TRAIN:-}
 EXTRA=()
 if [ -n "$EXTRA_TRAIN" ]; then EXTRA=(--extra-train "$EXTRA_TRAIN"); fi
 THREADS=${THREADS:-2}
