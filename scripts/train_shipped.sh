@@ -59,7 +59,9 @@ echo "+ ${EVAL[*]}"
 if [ -z "${FROM_RUN:-}" ]; then
   COMMAND="bash scripts/train_shipped.sh $PRESET $NAME   # = ${TRAIN[*]} && ${EVAL[*]}"
 else
-  COMMAND="${TRAIN[*]} && FROM_RUN=$RUN bash scripts/train_shipped.sh $PRESET $NAME   # = ${EVAL[*]} and shipping"
+  SHIP="FROM_RUN=$RUN bash scripts/train_shipped.sh $PRESET $NAME"
+  if [ -n "$EXTRA_TRAIN" ]; then SHIP="EXTRA_TRAIN=$EXTRA_TRAIN $SHIP"; fi
+  COMMAND="${TRAIN[*]} && $SHIP   # = ${EVAL[*]} and shipping"
 fi
 DEFAULT_TRAINED_ON="$DATA"
 if [ -n "$EXTRA_TRAIN" ]; then DEFAULT_TRAINED_ON="$DATA + $EXTRA_TRAIN (training only); held out: the episodes of $DATA in split.json"; fi
