@@ -204,7 +204,6 @@ def run_one(args) -> None:
             raise SystemExit("the variant 'extra' needs --extra-train DATA")
         split = split_data(data, train_cfg.val_fraction, train_cfg.seed)  # the held-out side of base
         data, split, extra_info = add_training_episodes(data, split, load_data(args.extra_train))
-        extra_info["source"] = args.extra_train  # the spec as given, not a bundled set's install path
     if args.minutes:
         train_cfg = train_cfg.replace(steps=10**9, schedule_seconds=args.minutes * 60)
     else:

@@ -143,6 +143,17 @@ def test_added_training_episodes_keep_the_held_out_set_and_never_leak_it():
         add_training_episodes(data, split, make([5], dim=2, source="narrow"))
 
 
+def test_added_training_episodes_refuse_a_mixture_and_name_bundled_sets(three_sources):
+    tmp, a, _, _ = three_sources
+    mix = load_data(f"{tmp}/a.npz:1.0,{tmp}/b:3")
+    with pytest.raises(ValueError, match="cannot be merged with the mixture"):
+        add_training_episodes(a, split_data(a, 0.2, 0), mix)
+    mt10 = load_data("metaworld-mt10")
+    extra = EpisodeData(np.asarray(mt10.actions)[:50] + 0.5, [50], source=mt10.source)  # an install path
+    merged, _, info = add_training_episodes(mt10, split_data(mt10, 0.1, 0), extra)
+    assert info["source"] == "metaworld-mt10" and merged.source.startswith("metaworld-mt10 + metaworld-mt10")
+
+
 # ---- spec syntax -------------------------------------------------------------------------------------
 
 

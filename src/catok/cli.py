@@ -91,6 +91,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     preset = get_preset(args.preset)
     data = _load_data(args)
+    seed = preset.train.seed if args.seed is None else args.seed
     split, extra_info = None, None
     if args.extra_train:
         from .data import load_data
@@ -98,10 +99,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         # The held-out episodes are those of --data alone (the seeded split), so the run is scored on
         # the same chunks as one without the extra episodes.
-        seed = preset.train.seed if args.seed is None else args.seed
         base_split = split_data(data, preset.train.val_fraction, seed)
         data, split, extra_info = add_training_episodes(data, base_split, load_data(args.extra_train))
-        extra_info["source"] = args.extra_train  # the spec as given, not a bundled set's install path
         print(f"--extra-train: {extra_info['episodes']} episodes of {args.extra_train} added to the "
               f"{len(base_split.train)} training episodes of {args.data}")
     model_cfg = preset.model.replace(action_dim=data.action_dim)
@@ -115,7 +114,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         size = args.codebook_size
         if size == "auto":  # the capacity rule on the training episodes of this split
-            seed = preset.train.seed if args.seed is None else args.seed
             train_eps = (split_data(data, preset.train.val_fraction, seed) if split is None else split).train
             rows = int((data.episode_ends[train_eps] - data.episode_starts[train_eps]).sum())
             size = min(suggested_codebook_size(rows, model_cfg.horizon, model_cfg.num_tokens),

@@ -503,10 +503,13 @@ def add_training_episodes(
         ValueError: the action dims differ, either set is a mixture, or an episode of ``extra`` repeats
             a held-out episode of ``data`` (it would leak the held-out set into training).
     """
+    from .spec import display_source  # bundled sets by name, not by install path
+
+    name, extra_name = display_source(data.source), display_source(extra.source)
     if extra.action_dim != data.action_dim:
         raise ValueError(
-            f"extra training data {extra.source} has {extra.action_dim}-D actions, "
-            f"{data.source} has {data.action_dim}-D"
+            f"extra training data {extra_name} has {extra.action_dim}-D actions, "
+            f"{name} has {data.action_dim}-D"
         )
     for d in (data, extra):
         if d.is_mixture:
@@ -524,8 +527,7 @@ def add_training_episodes(
     ]
     if leaked:
         raise ValueError(
-            f"extra training data {extra.source}: episodes {leaked[:10]} repeat held-out episodes of "
-            f"{data.source}"
+            f"extra training data {extra_name}: episodes {leaked[:10]} repeat held-out episodes of {name}"
         )
     obs = None
     if data.observations is not None and extra.observations is not None:
@@ -535,11 +537,11 @@ def add_training_episodes(
         actions=np.concatenate([a, b]),
         episode_ends=np.concatenate([data.episode_ends, extra.episode_ends + len(a)]),
         observations=obs,
-        source=f"{data.source} + {extra.source} (training only)",
+        source=f"{name} + {extra_name} (training only)",
     )
     added = np.arange(data.num_episodes, merged.num_episodes, dtype=np.int64)
     new_split = EpisodeSplit(np.concatenate([split.train, added]), split.val, split.seed, split.val_fraction)
-    added_info = {"source": extra.source, "episodes": int(extra.num_episodes), "steps": int(len(b))}
+    added_info = {"source": extra_name, "episodes": int(extra.num_episodes), "steps": int(len(b))}
     return merged, new_split, added_info
 
 
