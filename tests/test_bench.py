@@ -73,6 +73,8 @@ def test_bench_json_has_every_field(bench):
     for key in ("data", "machine", "split", "versions", "targets", "sweep"):
         assert key in on_disk
     assert on_disk["machine"]["torch_threads"] >= 1 and on_disk["data"]["episodes"] == 200
+    assert len(on_disk["machine"]["load_average_at_start"]) == 3  # the machine's load, start and end
+    assert len(on_disk["machine"]["load_average_at_end"]) == 3
     for name, r in on_disk["tokenizers"].items():
         assert isinstance(r["tokens_per_chunk_mean"], float) and r["tokens_per_chunk_mean"] > 0, name
         assert isinstance(r["tokens_per_chunk_max"], int)

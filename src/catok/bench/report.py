@@ -182,7 +182,10 @@ def results_markdown(result: dict) -> str:
              f"{result['decode_steps'][0]} flow step(s) unless stated.",
              f"- **Machine**: {m['platform']}, {m['cpu_count']} CPUs, {m['torch_threads']} torch thread(s)"
              + (f", GPU {m['gpu']}" if "gpu" in m else "")
-             + (f", load average {m['load_average_at_end'][0]:.1f} at the end (other processes share the "
+             + (", load average "
+                + (f"{m['load_average_at_start'][0]:.1f} at the start, "
+                   if m.get("load_average_at_start") else "")
+                + f"{m['load_average_at_end'][0]:.1f} at the end (other processes share the "
                 f"machine: timings and the work done in a wall-clock budget depend on it)"
                 if m.get("load_average_at_end") else "")
              + f"; python {m['python']}; "

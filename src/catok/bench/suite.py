@@ -152,6 +152,7 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
             search over M candidates per token (``catok.search``), once per M, as ``NAME+searchM``.
     """
     start = time.perf_counter()
+    load_at_start = _load_average()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not budget_minutes > 0:
@@ -222,7 +223,11 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         atomic_write_json(out / "results.json", _clean(result))  # partial results survive a crash
     result["sweep"] = token_budget_sweep(result, specs)
     result["targets"] = check_targets(result)
-    result["machine"] = {**metrics.machine_info(), "load_average_at_end": _load_average()}
+    result["machine"] = {
+        **metrics.machine_info(),
+        "load_average_at_start": load_at_start,
+        "load_average_at_end": _load_average(),
+    }
     result["total_seconds"] = time.perf_counter() - start
     figures = bench_figures(result, out) if plots else {}
     result["figures"] = figures
