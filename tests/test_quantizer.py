@@ -165,8 +165,8 @@ def test_fsq_config_is_checked_and_round_trips():
         QuantizerConfig(kind="fsq", fsq_levels=(8, 8))
     with pytest.raises(ValueError, match="fsq_levels must be ints >= 3"):
         QuantizerConfig(kind="fsq", fsq_levels=(2, 8), codebook_size=16)
-    with pytest.raises(ValueError, match="kind must be 'vq' or 'fsq'"):
-        QuantizerConfig(kind="rvq")
+    with pytest.raises(ValueError, match="kind must be 'vq', 'fsq' or 'rvq', got 'pq'"):
+        QuantizerConfig(kind="pq")
     cfg = CATokConfig(quantizer=QuantizerConfig(kind="fsq", fsq_levels=(4, 4, 4, 4, 4, 4)))
     back = CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg and back.quantizer.fsq_levels == (4,) * 6
@@ -196,3 +196,129 @@ def test_fsq_tokenizer_trains_saves_loads_and_decodes_lean(mt10, tmp_path):
         lean = model.decode(torch.as_tensor(ids), 1, lean=True)
     assert float((plain - lean).abs().max()) < 1e-5
     assert np.isfinite(tok.decode(ids)).all()
+
+
+def make_rvq(num_tokens=3):
+    from catok.quantizer import ResidualVQ
+
+    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=4, code_dim=2, ema_decay=0.9,
+                          dead_code_threshold=0.05, dead_code_reset_count=0.5)
+    rvq = ResidualVQ(width=3, config=cfg, num_tokens=num_tokens)
+    with torch.no_grad():
+        rvq.codebook.copy_(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.2, 0.0]]))
+        rvq.ema_count.fill_(1.0)
+        rvq.ema_sum.copy_(rvq.codebook)
+    return rvq
+
+
+def test_rvq_encodes_residuals_by_hand():
+    rvq = make_rvq()
+    z = torch.tensor([[1.2, 0.9], [0.05, 0.0]])[:, None]  # (B, G=1, D')
+    ids, inputs = rvq.stages(z)
+    # [1.2, 0.9] -> e1 = [1, 0] leaves [0.2, 0.9] -> e2 = [0, 1] leaves [0.2, -0.1] -> e3 = [0.2, 0]
+    # [0.05, 0] is nearest the zero entry at every position: it stays as it is
+    assert ids.tolist() == [[1, 2, 3], [0, 0, 0]]
+    expected = torch.tensor([[1.2, 0.9], [0.2, 0.9], [0.2, -0.1]])
+    torch.testing.assert_close(inputs[0], expected, atol=1e-6, rtol=0)
+    # the decoder reads phi of the partial sums s_k
+    partial = torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.2, 1.0]])
+    torch.testing.assert_close(rvq.lookup(ids)[0], rvq.proj_out(partial), atol=1e-6, rtol=0)
+    table = rvq.proj_out(rvq.codebook)
+    with torch.no_grad():
+        torch.testing.assert_close(rvq.table_lookup(ids, table), rvq.lookup(ids), atol=1e-6, rtol=0)
+
+
+def test_rvq_residual_never_grows_and_the_zero_entry_survives_updates():
+    from catok.quantizer import ResidualVQ
+
+    torch.manual_seed(0)
+    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=32, code_dim=4)
+    rvq = ResidualVQ(width=8, config=cfg, num_tokens=6).train()
+    for _ in range(5):  # EMA updates and dead-code restarts from the residuals
+        out = rvq(torch.randn(16, 6, 8))
+    assert float(rvq.codebook[0].abs().max()) == 0.0 and int(rvq.last_num_restarts) >= 0
+    assert out.indices.shape == (16, 6) and out.projected.shape == (16, 6, 4)
+    z = torch.randn(64, 1, 4) * 3
+    ids, inputs = rvq.stages(z)
+    norms = torch.cat([inputs, (inputs[:, -1] - rvq.codebook[ids[:, -1]])[:, None]], dim=1).norm(dim=-1)
+    assert bool((norms[:, 1:] <= norms[:, :-1] + 1e-6).all())  # each token leaves at most what it got
+    assert float(norms[:, -1].mean()) < float(norms[:, 0].mean())
+
+
+def test_rvq_straight_through_and_commitment():
+    rvq = make_rvq()
+    latent = torch.randn(2, 3, 3, requires_grad=True)
+    out = rvq.eval()(latent)
+    z = rvq.latent(latent)
+    s_last = rvq.codebook[out.indices].sum(dim=1, keepdim=True)
+    torch.testing.assert_close(out.commit_loss, ((z - s_last) ** 2).mean(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out.quantized, rvq.lookup(out.indices), atol=1e-6, rtol=0)
+    out.quantized.sum().backward()
+    assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
+
+
+def test_rvq_config_is_checked_and_round_trips():
+    from catok.config import CATokConfig
+
+    with pytest.raises(ValueError, match="set l2_normalize=False"):
+        QuantizerConfig(kind="rvq")
+    with pytest.raises(ValueError, match="rvq_groups=2 needs kind='rvq'"):
+        QuantizerConfig(rvq_groups=2)
+    with pytest.raises(ValueError, match="num_tokens 16 is not divisible by quantizer.rvq_groups=3"):
+        CATokConfig(quantizer=QuantizerConfig(kind="rvq", l2_normalize=False, rvq_groups=3))
+    cfg = CATokConfig(quantizer=QuantizerConfig(kind="rvq", l2_normalize=False, code_dim=32, rvq_groups=4))
+    assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_rvq_groups_interleave_stages():
+    from catok.quantizer import ResidualVQ
+
+    torch.manual_seed(0)
+    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=16, code_dim=2, rvq_groups=2)
+    rvq = ResidualVQ(width=3, config=cfg, num_tokens=6)
+    with torch.no_grad():
+        rvq.codebook.copy_(torch.randn(16, 2))
+        rvq.codebook[0].zero_()
+    z = torch.randn(5, 2, 2)
+    ids, inputs = rvq.stages(z)
+    assert ids.shape == (5, 6)
+    for g in range(2):  # tokens g, g + 2, g + 4 are the three stages of latent g
+        one, _ = rvq.stages(z[:, g:g + 1])
+        assert torch.equal(ids[:, g::2], one)
+    s = rvq.codebook[ids].view(5, 3, 2, 2).cumsum(dim=1).view(5, 6, 2)
+    torch.testing.assert_close(rvq.lookup(ids), rvq.proj_out(s), atol=1e-6, rtol=0)
+    with torch.no_grad():
+        torch.testing.assert_close(rvq.table_lookup(ids, rvq.proj_out(rvq.codebook)), rvq.lookup(ids),
+                                   atol=1e-6, rtol=0)
+
+
+def test_rvq_tokenizer_trains_saves_loads_decodes_lean_and_searches(mt10, tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    preset = get_preset("tiny")
+    q = dataclasses.replace(preset.model.quantizer, kind="rvq", l2_normalize=False)
+    result = train(mt10, preset.model.replace(quantizer=q), preset.train.replace(steps=20, eval_every=20,
+                   save_every=20), tmp_path / "run", progress=False)
+    tok = CATokTokenizer.from_pretrained(result.out_dir)
+    assert tok.config.quantizer.kind == "rvq"
+    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
+    ids = tok.encode(chunks)
+    assert np.array_equal(ids, result.tokenizer.encode(chunks))
+    assert float(tok.model.quantizer.codebook[0].abs().max()) == 0.0
+    model = tok.model.eval()
+    with torch.no_grad():
+        plain = model.decode(torch.as_tensor(ids), 1, lean=False)
+        lean = model.decode(torch.as_tensor(ids), 1, lean=True)
+    assert float((plain - lean).abs().max()) < 1e-5
+    x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
+    searched = tok.search_normalized(x, 4, 1)
+    with torch.no_grad():
+        err_plain = (model.decode(torch.as_tensor(ids), 1) - x).pow(2).sum(dim=(1, 2))
+        err_search = (model.decode(searched, 1) - x).pow(2).sum(dim=(1, 2))
+    assert bool((err_search <= err_plain + 1e-6).all())

@@ -75,7 +75,7 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             ),
             (
                 ("code dim", str(config.quantizer.code_dim))
-                if config.quantizer.kind == "vq"
+                if config.quantizer.kind != "fsq"
                 else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
             ),
             (

@@ -69,12 +69,28 @@ class QuantizerConfig:
     # (Mentzer et al. 2023, as OAT uses): psi maps to len(fsq_levels) dims, each bounded and rounded
     # to its levels; the codebook is the fixed grid of prod(fsq_levels) points, so no code can die
     # and there is no commitment loss or EMA. A deviation (docs/deviations.md), off in every preset.
-    kind: Literal["vq", "fsq"] = "vq"
+    # "rvq": residual quantization across the K token positions with the one shared codebook
+    # (RQ-VAE style, beyond the paper; ``catok.quantizer.ResidualVQ``): one latent of code_dim
+    # numbers per chunk, token k the nearest code to what tokens 1..k-1 left of it. Codes are not
+    # l2-normalized there (the residuals shrink), so it needs ``l2_normalize=False``.
+    kind: Literal["vq", "fsq", "rvq"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
+    # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
+    # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
+    rvq_groups: int = 1
 
     def __post_init__(self) -> None:
-        if self.kind not in ("vq", "fsq"):
-            raise ValueError(f"QuantizerConfig.kind must be 'vq' or 'fsq', got {self.kind!r}")
+        if self.kind not in ("vq", "fsq", "rvq"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq' or 'rvq', got {self.kind!r}")
+        if self.kind == "rvq" and self.l2_normalize:
+            raise ValueError(
+                "QuantizerConfig.kind='rvq' quantizes residuals, whose norms shrink from token to "
+                "token, so its codes cannot lie on the unit sphere: set l2_normalize=False"
+            )
+        if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
+            raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
+        if self.rvq_groups > 1 and self.kind != "rvq":
+            raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rvq', got kind={self.kind!r}")
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
         if self.kind == "fsq":
@@ -213,6 +229,11 @@ class CATokConfig:
             raise ValueError(
                 f"factorized codes need code_dim < width, got code_dim={self.quantizer.code_dim}, "
                 f"width={self.width}"
+            )
+        if self.num_tokens % self.quantizer.rvq_groups:
+            raise ValueError(
+                f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
+                f"{self.quantizer.rvq_groups} (each latent gets num_tokens / rvq_groups stages)"
             )
         for name, heads in (("encoder", self.encoder.num_heads), ("decoder", self.decoder.num_heads)):
             if self.width % heads:

@@ -19,7 +19,6 @@ import math
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from . import flow
@@ -63,7 +62,7 @@ class CATokModel(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = DualStreamEncoder(config)
-        self.quantizer = make_quantizer(config.width, config.quantizer)
+        self.quantizer = make_quantizer(config.width, config.quantizer, config.num_tokens)
         self.decoder = FlowDecoder(config)
         self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
         self.lean_decode = True
@@ -179,7 +178,7 @@ class CATokModel(nn.Module):
                 tables.steps.clear()
             tables.steps[num_steps] = self._step_list(num_steps)
         steps = tables.steps[num_steps]
-        tokens = F.embedding(indices, tables.codes)  # (B, K, W)
+        tokens = self.quantizer.table_lookup(indices, tables.codes)  # (B, K, W)
         if keep is not None:
             tokens = flow.apply_token_mask(tokens, keep)
         context = tokens + self.decoder.token_pos  # (B, K, W)

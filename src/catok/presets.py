@@ -90,6 +90,20 @@ PRESETS: dict[str, Preset] = {
             "half of each batch at the zero start, K=16, |C|=4096",
         ),
         Preset(
+            "small-rvq",
+            # Residual quantization across the token positions: 4 latents of 16 numbers per chunk,
+            # 4 stages each, standardized per dim (docs/recipe.md, "Residual quantization"); beyond
+            # the paper, for level-dominated data such as absolute joint targets.
+            _CPU_SMALL_MODEL.replace(
+                quantizer=QuantizerConfig(
+                    codebook_size=4096, code_dim=16, kind="rvq", l2_normalize=False, center=True, rvq_groups=4
+                )
+            ),
+            _CPU_TRAIN.replace(steps=8000),
+            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred): "
+            "for absolute joint targets and other level-dominated data",
+        ),
+        Preset(
             "k8",
             # Constant queries: with K=8, linear queries cost 0.10 VRR@0.02 on held-out MT10
             # (benchmarks/results/k8_linear_queries/, docs/recipe.md).

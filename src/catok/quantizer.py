@@ -77,6 +77,10 @@ class FactorizedVQ(nn.Module):
         """(B, K) int64 -> (B, K, W) phi(e_c)."""
         return self.proj_out(F.embedding(indices, self.codebook))
 
+    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """``lookup`` from ``table`` = phi(codebook) (C, W), computed once: (B, K) -> (B, K, W)."""
+        return F.embedding(indices, table)
+
     def project(self, latent: torch.Tensor) -> torch.Tensor:
         """psi: (B, K, W) -> (B, K, D'), standardized per dim when ``center``, on the unit sphere
         when ``l2_normalize``."""
@@ -143,6 +147,96 @@ class FactorizedVQ(nn.Module):
         self.ema_sum.copy_(torch.where(dead_col, new_codes * cfg.dead_code_reset_count, self.ema_sum))
 
 
+class ResidualVQ(FactorizedVQ):
+    """(B, K, W) -> VQOutput by residual quantization across the K positions (``kind = "rvq"``).
+
+    Beyond the paper. On chunks dominated by a continuous level (absolute joint targets) the
+    paper's VQ gives every position a code of the same coarse information, so 16 tokens carry
+    little more than one. Here psi reads the K query outputs together into G latents z_g (D'
+    numbers each; ``rvq_groups``) per chunk, and each latent is quantized in S = K / G stages with
+    the one shared codebook (as in RQ-VAE, Lee et al. 2022), each stage taking the nearest entry to
+    what the stages before it left:
+
+        r_0 = z_g,   c_s = argmin_j ||r_{s-1} - e_j||,   r_s = r_{s-1} - e_{c_s}.
+
+    Token s * G + g (0-based) is stage s of latent g: the first G tokens are every latent's coarse
+    code, the last G its finest, so a prefix of the ids is a coarse-to-fine approximation, and no two
+    stages of a latent can repeat each other. The decoder reads a token as phi of its latent's
+    partial sum e_{c_1} + ... + e_{c_s}, the best approximation the ids so far give; the straight-
+    through gradient of every partial sum goes to its z_g. The commitment loss is the mean of
+    ||z_g - sg(full sum)||^2. The EMA codebook and the dead-code restarts are the VQ's, over every
+    stage's input r_{s-1}, except that entry 0 is held at the zero vector: a stage can always leave
+    the residual as it is, so ||r_s|| <= ||r_{s-1}||, and no token makes the approximation worse.
+    ``project`` returns each token's stage input (B, K, D'), so encode-time search tries, per
+    position, the entries nearest to what that position quantizes.
+    """
+
+    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int) -> None:
+        super().__init__(width, config)
+        if num_tokens % config.rvq_groups:
+            raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
+        self.num_tokens, self.groups = num_tokens, config.rvq_groups
+        self.num_stages = num_tokens // config.rvq_groups
+        self.proj_in = nn.Linear(width * num_tokens, config.code_dim * self.groups)  # psi over all K
+        with torch.no_grad():
+            self.codebook[0].zero_()
+
+    @torch.no_grad()
+    def ema_update(self, flat: torch.Tensor, indices: torch.Tensor) -> None:
+        """The VQ's EMA step and restarts, then entry 0 back to the zero vector."""
+        super().ema_update(flat, indices)
+        self.codebook[0].zero_()
+
+    def latent(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, K, W) query outputs -> (B, G, D') latents z_g."""
+        z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, self.config.code_dim)
+        if self.center is not None:
+            z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
+        return z
+
+    @torch.no_grad()
+    def stages(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy residual encoding of z (B, G, D') -> ids (B, K) and each token's input (B, K, D')."""
+        r, ids, inputs = z.reshape(-1, z.shape[-1]), [], []
+        for _ in range(self.num_stages):
+            i = self.nearest(r)  # (B*G,)
+            inputs.append(r.view(z.shape))
+            ids.append(i.view(z.shape[:2]))
+            r = r - self.codebook[i]
+        return torch.cat(ids, dim=1), torch.cat(inputs, dim=1)  # stage-major: token s * G + g
+
+    def _partial(self, codes: torch.Tensor) -> torch.Tensor:
+        """(B, K, X) per-token values -> the running sum over each latent's stages, same shape."""
+        b, _, x = codes.shape
+        return codes.view(b, self.num_stages, self.groups, x).cumsum(dim=1).view(b, self.num_tokens, x)
+
+    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, W) phi of each token's partial sum."""
+        return self.proj_out(self._partial(F.embedding(indices, self.codebook)))
+
+    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """phi is affine, so phi(sum e) = sum (phi(e) - b) + b from ``table`` = phi(codebook)."""
+        bias = self.proj_out.bias
+        return self._partial(F.embedding(indices, table) - bias) + bias
+
+    def project(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, K, W) -> (B, K, D') what each token quantizes, r_{s-1}, under the greedy encoding."""
+        return self.stages(self.latent(latent))[1]
+
+    def forward(self, latent: torch.Tensor) -> VQOutput:
+        z = self.latent(latent)  # (B, G, D')
+        indices, inputs = self.stages(z.detach())
+        if self.training:
+            self.ema_update(inputs.reshape(-1, inputs.shape[-1]), indices.flatten())
+            if self.config.reassign_after_update:
+                indices, inputs = self.stages(z.detach())
+        partial = self._partial(F.embedding(indices, self.codebook))  # (B, K, D')
+        commit = F.mse_loss(z, partial[:, -self.groups:].detach())
+        target = z.repeat(1, self.num_stages, 1)  # (B, K, D'): token s * G + g reads z_g
+        straight = target + (partial - target).detach()
+        return VQOutput(self.proj_out(straight), indices, commit, inputs)
+
+
 class FSQBottleneck(nn.Module):
     """(B, K, W) -> VQOutput by finite scalar quantization (``QuantizerConfig.kind = "fsq"``).
 
@@ -181,6 +275,10 @@ class FSQBottleneck(nn.Module):
         """(B, K) int64 -> (B, K, W) phi(grid point)."""
         return self.proj_out(F.embedding(indices, self.codebook))
 
+    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """``lookup`` from ``table`` = phi(codebook) (C, W), computed once: (B, K) -> (B, K, W)."""
+        return F.embedding(indices, table)
+
     def project(self, latent: torch.Tensor) -> torch.Tensor:
         """psi: (B, K, W) -> (B, K, L), before bounding."""
         return self.fsq.project_in(latent)
@@ -200,6 +298,11 @@ class FSQBottleneck(nn.Module):
         return VQOutput(quantized, indices, latent.new_zeros(()), self.project(latent))
 
 
-def make_quantizer(width: int, config: QuantizerConfig) -> nn.Module:
-    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq") or ``FSQBottleneck`` ("fsq")."""
-    return FSQBottleneck(width, config) if config.kind == "fsq" else FactorizedVQ(width, config)
+def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int) -> nn.Module:
+    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq") or
+    ``ResidualVQ`` ("rvq", which reads all ``num_tokens`` query outputs together)."""
+    if config.kind == "fsq":
+        return FSQBottleneck(width, config)
+    if config.kind == "rvq":
+        return ResidualVQ(width, config, num_tokens)
+    return FactorizedVQ(width, config)
