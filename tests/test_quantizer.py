@@ -322,3 +322,25 @@ def test_rvq_tokenizer_trains_saves_loads_decodes_lean_and_searches(mt10, tmp_pa
         err_plain = (model.decode(torch.as_tensor(ids), 1) - x).pow(2).sum(dim=(1, 2))
         err_search = (model.decode(searched, 1) - x).pow(2).sum(dim=(1, 2))
     assert bool((err_search <= err_plain + 1e-6).all())
+
+
+@pytest.mark.parametrize("name", ["small", "small-rvq", "k8"])
+def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
+    from catok import get_preset
+    from catok.model import CATokModel
+
+    torch.manual_seed(0)
+    cfg = get_preset(name).model
+    model = CATokModel(cfg)
+    x = torch.rand(8, cfg.horizon, cfg.action_dim) * 2 - 1
+    out = model.loss(x)
+    out.loss.backward()
+    assert torch.isfinite(out.loss)
+    model.eval()
+    with torch.no_grad():
+        ids = model.encode(x)
+        assert ids.shape == (8, cfg.num_tokens) and int(ids.max()) < cfg.quantizer.codebook_size
+        assert model.decode(ids, 1).shape == x.shape
+    if name == "small-rvq":
+        q = cfg.quantizer
+        assert (q.kind, q.rvq_groups, q.center, q.l2_normalize) == ("rvq", 4, True, False)

@@ -78,6 +78,12 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
                 if config.quantizer.kind != "fsq"
                 else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
             ),
+            *(
+                [("quantizer", f"residual across the tokens: {config.quantizer.rvq_groups} latent(s) x "
+                  f"{config.num_tokens // config.quantizer.rvq_groups} stages")]
+                if config.quantizer.kind == "rvq"
+                else []
+            ),
             (
                 "decoder",
                 f"{config.decoder.objective}, conditional annealing "
