@@ -143,8 +143,6 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
             lambda m, t: (_q(m, kind="rvq", l2_normalize=False), t), 1.0),
     "rvq32": ("residual VQ across the K positions, one 32-number latent per chunk",
               lambda m, t: (_q(m, kind="rvq", l2_normalize=False, code_dim=32), t), 1.0),
-    "rvq48": ("residual VQ across the K positions, one 48-number latent per chunk",
-              lambda m, t: (_q(m, kind="rvq", l2_normalize=False, code_dim=48), t), 1.0),
     "rvq_g2": ("residual VQ, 2 latents of 16 numbers, 8 stages each",
                lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=2), t), 1.0),
     "rvq_g4": ("residual VQ, 4 latents of 16 numbers, 4 stages each",

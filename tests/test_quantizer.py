@@ -262,6 +262,8 @@ def test_rvq_config_is_checked_and_round_trips():
 
     with pytest.raises(ValueError, match="set l2_normalize=False"):
         QuantizerConfig(kind="rvq")
+    with pytest.raises(ValueError, match="needs codebook_size >= 2, got 1"):
+        QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=1)
     with pytest.raises(ValueError, match="rvq_groups=2 needs kind='rvq'"):
         QuantizerConfig(rvq_groups=2)
     with pytest.raises(ValueError, match="num_tokens 16 is not divisible by quantizer.rvq_groups=3"):

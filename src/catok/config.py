@@ -70,9 +70,10 @@ class QuantizerConfig:
     # to its levels; the codebook is the fixed grid of prod(fsq_levels) points, so no code can die
     # and there is no commitment loss or EMA. A deviation (docs/deviations.md), off in every preset.
     # "rvq": residual quantization across the K token positions with the one shared codebook
-    # (RQ-VAE style, beyond the paper; ``catok.quantizer.ResidualVQ``): one latent of code_dim
-    # numbers per chunk, token k the nearest code to what tokens 1..k-1 left of it. Codes are not
-    # l2-normalized there (the residuals shrink), so it needs ``l2_normalize=False``.
+    # (RQ-VAE style, beyond the paper; ``catok.quantizer.ResidualVQ``): ``rvq_groups`` latents of
+    # code_dim numbers per chunk, each token the nearest code to what the earlier stages of its
+    # latent left. Entry 0 is reserved as the zero vector. Codes are not l2-normalized there (the
+    # residuals shrink), so it needs ``l2_normalize=False``.
     kind: Literal["vq", "fsq", "rvq"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
     # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
@@ -86,6 +87,11 @@ class QuantizerConfig:
             raise ValueError(
                 "QuantizerConfig.kind='rvq' quantizes residuals, whose norms shrink from token to "
                 "token, so its codes cannot lie on the unit sphere: set l2_normalize=False"
+            )
+        if self.kind == "rvq" and self.codebook_size < 2:
+            raise ValueError(
+                f"QuantizerConfig.kind='rvq' reserves entry 0 as the zero vector, so it needs "
+                f"codebook_size >= 2, got {self.codebook_size!r}"
             )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
