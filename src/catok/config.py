@@ -135,6 +135,13 @@ class DecoderConfig:
     # annealing mask, so that decoding a prefix with a zeroed tail (anytime decoding) is in
     # distribution. 0 = off (the paper).
     tail_dropout_prob: float = 0.0
+    # Linear read of the tokens (beyond the paper): a linear map from the K conditioning embeddings
+    # (after the annealing mask) straight to the (H, D) output, added to the network's. Zero at
+    # init. It gives the decoder a path that fits the level and slow shape of a chunk in a few
+    # hundred steps, which the attention path learns slowly (docs/recipe.md, "Linear read").
+    # A masked token enters it as its slot embedding alone, as everywhere, so annealing and
+    # prefix decoding keep their meaning.
+    linear_read: bool = False
 
     def __post_init__(self) -> None:
         if self.prediction not in ("velocity", "data"):

@@ -2,6 +2,7 @@
 
 The action stream is x_t (one token per timestep); the context stream is the K token embeddings
 after conditional annealing (``flow.annealing_mask``): at time t the first floor(t K) are zeros.
+With ``DecoderConfig.linear_read`` a linear map of that masked stream is added to the output.
 
 Decoding evaluates the network at a few fixed times (the Euler grid), so everything that depends on
 t alone -- the annealing mask, the timestep embedding and every adaLN modulation -- can be computed
@@ -60,7 +61,14 @@ class FlowDecoder(nn.Module):
         self.final_norm = nn.LayerNorm(config.width, elementwise_affine=False, eps=1e-6)
         self.final_mod = nn.Linear(config.width, 2 * config.width)
         self.out = nn.Linear(config.width, config.action_dim)
-        for layer in (self.final_mod, self.out):
+        # The linear read of the conditioning stream (DecoderConfig.linear_read), zero at init.
+        self.read = (
+            nn.Linear(config.num_tokens * config.width, config.horizon * config.action_dim)
+            if dec.linear_read
+            else None
+        )
+        zeroed = (self.final_mod, self.out) + ((self.read,) if self.read is not None else ())
+        for layer in zeroed:
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
         if dec.objective == "direct":
@@ -99,12 +107,20 @@ class FlowDecoder(nn.Module):
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """x_t (B, H, D), t (B,), tokens (B, K, W) = phi(e_c) -> velocity (B, H, D)."""
         cond = flow.apply_token_mask(tokens, self.active_tokens(t)) + self.token_pos  # (B, K, W)
+        read = self._read(cond)
         x = self.x_in(x_t) + self.x_pos  # (B, H, W)
         temb = self.t_embed(t)  # (B, W)
         for block in self.blocks:
             x, cond = block(x, cond, temb)
         shift, scale = self.final_mod(F.silu(temb)).chunk(2, dim=-1)
-        return self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+        out = self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+        return out if read is None else out + read
+
+    def _read(self, cond: torch.Tensor) -> torch.Tensor | None:
+        """The linear read (B, H, D) of the masked conditioning stream cond (B, K, W), or None."""
+        if self.read is None:
+            return None
+        return self.read(cond.flatten(1)).view(cond.shape[0], self.x_pos.shape[1], self.out.out_features)
 
     # ---- decoding at fixed times (eval mode) -------------------------------------------------------
     def cached_tensors(self) -> list[torch.Tensor]:
@@ -157,6 +173,7 @@ class FlowDecoder(nn.Module):
         cond = context
         if step.active is not None:
             cond = torch.where(step.active[..., None], context, self.token_pos)  # (B, K, W)
+        read = self._read(cond)
         if start is None:
             x, qkv = self.x_in(x_t) + self.x_pos, None  # (B, H, W)
         else:
@@ -164,4 +181,5 @@ class FlowDecoder(nn.Module):
         for i, block in enumerate(self.blocks):
             x, cond = block.modulated(x, cond, *step.mods[i], qkv if i == 0 else None)
         shift, scale = step.final
-        return self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+        out = self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+        return out if read is None else out + read
