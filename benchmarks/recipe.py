@@ -151,6 +151,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=8), t), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
+    "no_read": ("without the decoder's linear read (decoder.linear_read off)",
+                lambda m, t: (_dec(m, linear_read=False), t), 1.0),
     "fsq6": ("finite scalar quantization, levels 4 x 4 x 4 x 4 x 4 x 4 (4096 codes)",
              lambda m, t: (_q(m, kind="fsq", fsq_levels=(4,) * 6, codebook_size=4096), t), 1.0),
     "zs25": ("a quarter of each batch at t = 0 from x_0 = 0 (loss.zero_start_fraction 0.25)",

@@ -59,6 +59,11 @@ VARIANTS = {
     "catok-c": lambda c: ablation_config(c, "c"),
     "catok-d": lambda c: ablation_config(c, "d"),
     "x-prediction": lambda c: c.replace(decoder=dataclasses.replace(c.decoder, prediction="data")),
+    "linear-read": lambda c: c.replace(decoder=dataclasses.replace(c.decoder, linear_read=True)),
+    "linear-read-rvq": lambda c: c.replace(
+        decoder=dataclasses.replace(c.decoder, linear_read=True),
+        quantizer=dataclasses.replace(c.quantizer, kind="rvq", l2_normalize=False, rvq_groups=2),
+    ),
 }
 
 

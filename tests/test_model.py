@@ -120,6 +120,39 @@ def test_linear_queries_read_the_chunk_and_round_trip():
     assert CATokModel(base).encoder.query_in is None  # off by default (the paper's encoder)
 
 
+def test_linear_read_sees_only_active_tokens_trains_and_round_trips():
+    model = tiny_model(linear_read=True)
+    cfg, k, w = model.config, model.config.num_tokens, model.config.width
+    assert CATokConfig.from_dict(cfg.to_dict()) == cfg
+    old = cfg.to_dict()
+    del old["decoder"]["linear_read"]  # a config saved before the field existed loads without it
+    assert CATokConfig.from_dict(old).decoder.linear_read is False
+    assert CATokModel(get_preset("tiny").model).decoder.read is None  # off by default (the paper)
+    with pytest.raises(ValueError, match="linear_read must be a bool, got 'yes'"):
+        DecoderConfig(linear_read="yes")
+    x_t, tokens = torch.randn(5, 20, 4), torch.randn(5, k, w)
+    for t_val in (0.0, 0.3, 0.8):
+        t = torch.full((5,), t_val)
+        n_masked = int(t_val * k)
+        other = tokens.clone()
+        other[:, :n_masked] = torch.randn(5, n_masked, w) * 100
+        assert torch.equal(model.decoder(x_t, t, tokens), model.decoder(x_t, t, other))
+    # The read is a term of the output: zeroing it changes the velocity by exactly its value.
+    t = torch.full((5,), 0.3)
+    with torch.no_grad():
+        cond = torch.where(model.decoder.active_tokens(t)[..., None], tokens, 0.0) + model.decoder.token_pos
+        read = model.decoder.read(cond.flatten(1)).view(5, 20, 4)
+        full = model.decoder(x_t, t, tokens)
+        model.decoder.read.weight.zero_()
+        model.decoder.read.bias.zero_()
+        torch.testing.assert_close(full - read, model.decoder(x_t, t, tokens))
+    assert read.abs().max() > 0.05  # not vacuous
+    fresh = CATokModel(cfg).train()
+    assert fresh.decoder.read.weight.abs().sum() == 0  # zero at init
+    fresh.loss(torch.rand(8, 20, 4) * 2 - 1).loss.backward()
+    assert fresh.decoder.read.weight.grad.abs().sum() > 0  # and trained
+
+
 def test_decode_clamps_to_the_normalized_range_and_never_adds_error():
     model = tiny_model()
     with torch.no_grad():  # a large output head: the unclamped decode leaves [-1, 1]

@@ -156,6 +156,8 @@ class DecoderConfig:
             raise ValueError(f"tail_dropout_prob must be in [0, 1], got {self.tail_dropout_prob}")
         if not 0.0 <= self.random_token_mask_prob < 1.0:
             raise ValueError(f"random_token_mask_prob must be in [0, 1), got {self.random_token_mask_prob}")
+        if not isinstance(self.linear_read, bool):
+            raise ValueError(f"decoder.linear_read must be a bool, got {self.linear_read!r}")
 
 
 @dataclass(frozen=True)

@@ -94,14 +94,17 @@ PRESETS: dict[str, Preset] = {
             # Residual quantization across the token positions: 4 latents of 16 numbers per chunk,
             # 4 stages each, standardized per dim (docs/recipe.md, "Residual quantization"); beyond
             # the paper, for level-dominated data such as absolute joint targets.
+            # The decoder's linear read of the tokens (docs/recipe.md, "Linear read"), beyond the
+            # paper: held-out MSE -56 to -69% on joint targets at 1000 steps.
             _CPU_SMALL_MODEL.replace(
                 quantizer=QuantizerConfig(
                     codebook_size=4096, code_dim=16, kind="rvq", l2_normalize=False, center=True, rvq_groups=4
-                )
+                ),
+                decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True),
             ),
             _CPU_TRAIN.replace(steps=8000),
-            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred): "
-            "for absolute joint targets and other level-dominated data",
+            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred) and "
+            "the decoder's linear read: for absolute joint targets and other level-dominated data",
         ),
         Preset(
             "k8",

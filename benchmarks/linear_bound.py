@@ -1,0 +1,157 @@
+"""How far a *linear* code gets on each kind of action data: is the token budget or the networks the limit?
+
+For each data set, on the split ``catok train`` makes (``val_fraction`` 0.1, seed 0) and the
+normalizer it fits (q01/q99 of the training episodes), every held-out chunk of horizon 20 is coded:
+
+- **continuous**: by its first n principal components (PCA fitted on the training chunks), for
+  several n -- how many numbers per chunk a linear code needs to reach VRR@0.02 at all;
+- **quantized**: by n = G x d principal components cut into G latents of d numbers, each latent
+  coded in S = K / G residual stages by k-means codebooks of C entries fitted on the training
+  chunks (one codebook per stage) -- a linear encoder and decoder with the tokenizer's own token
+  budget (K tokens of C entries). The ``small-rvq`` preset is G = 4, d = 16, K = 16, C = 4096.
+
+Nothing is trained by gradient, so the figures do not depend on a time budget or on the machine.
+They bound nothing strictly (a nonlinear code can beat a linear one), but where the linear code
+with K tokens already reaches VRR@0.02, a tokenizer with the same budget is limited by its networks,
+and where it does not, more tokens (or a nonlinear code) are needed.
+
+    PYTHONPATH=src python benchmarks/linear_bound.py --out benchmarks/results/linear_bound
+
+Writes OUT.json and OUT.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from catok import metrics  # noqa: E402
+from catok.data import load_data  # noqa: E402
+from catok.data.episodes import ChunkDataset, split_data  # noqa: E402
+from catok.train import fit_normalizer  # noqa: E402
+
+DATA = "synthetic-joint,synthetic-bimanual,synthetic-teleop,synthetic-small,metaworld-mt10"
+
+
+def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
+    """Lloyd's k-means (k-means++-free: k distinct training points to start); (k, d) centres."""
+    k = min(k, len(x))
+    centres = x[torch.randperm(len(x), generator=gen)[:k]].clone()
+    for _ in range(iters):
+        assign = torch.cdist(x, centres).argmin(1)
+        sums = torch.zeros_like(centres).index_add_(0, assign, x)
+        counts = torch.bincount(assign, minlength=k).to(x.dtype)
+        empty = counts == 0
+        centres = torch.where(empty[:, None], centres, sums / counts.clamp(min=1)[:, None])
+    return centres
+
+
+def residual_code(train: torch.Tensor, val: torch.Tensor, stages: int, size: int, iters: int,
+                  gen: torch.Generator) -> torch.Tensor:
+    """Residual k-means of the (N, d) latents: the held-out latents' reconstruction (M, d)."""
+    r_tr, r_va = train.clone(), val.clone()
+    for _ in range(stages):
+        c = kmeans(r_tr, size, iters, gen)
+        r_tr = r_tr - c[torch.cdist(r_tr, c).argmin(1)]
+        r_va = r_va - c[torch.cdist(r_va, c).argmin(1)]
+    return val - r_va
+
+
+def score(rec: np.ndarray, gt: np.ndarray) -> dict:
+    out = metrics.reconstruction_metrics(rec, gt)
+    return {"mse": float(out["mse"]), "vrr": {k: float(v) for k, v in out["vrr"].items()}}
+
+
+def one(name: str, ns: list[int], codes: list[tuple[int, int]], tokens: int, size: int, iters: int,
+        seed: int) -> dict:
+    data = load_data(name)
+    split = split_data(data, 0.1, seed)
+    norm = fit_normalizer(data, split.train, seed)
+    tr = norm.normalize(torch.as_tensor(ChunkDataset(data, split.train, 20).chunks())).double()
+    va = norm.normalize(torch.as_tensor(ChunkDataset(data, split.val, 20).chunks())).double()
+    h, d = tr.shape[1:]
+    xt, xv = tr.reshape(len(tr), -1), va.reshape(len(va), -1)
+    mu = xt.mean(0)
+    basis = torch.linalg.svd(xt - mu, full_matrices=False).Vh  # (H*D, H*D), rows by variance
+    row = {"data": name, "action_dim": int(d), "train_chunks": len(tr), "val_chunks": len(va),
+           "continuous": {}, "quantized": {}}
+    for n in ns:
+        p = basis[:n]
+        rec = ((xv - mu) @ p.T @ p + mu).reshape(va.shape)
+        row["continuous"][str(n)] = score(rec.float().numpy(), va.float().numpy())
+    gen = torch.Generator().manual_seed(seed)
+    for groups, width in codes:
+        p = basis[: groups * width]
+        zt, zv = ((xt - mu) @ p.T).float(), ((xv - mu) @ p.T).float()
+        parts = [residual_code(zt[:, g * width:(g + 1) * width], zv[:, g * width:(g + 1) * width],
+                               tokens // groups, size, iters, gen) for g in range(groups)]
+        rec = (torch.cat(parts, 1).double() @ p + mu).reshape(va.shape)
+        row["quantized"][f"{groups}x{width}"] = score(rec.float().numpy(), va.float().numpy())
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=DATA)
+    ap.add_argument("--components", default="16,32,48,64,96,128")
+    ap.add_argument("--codes", default="1x64,4x16", help="G x d latents for the quantized code")
+    ap.add_argument("--tokens", type=int, default=16)
+    ap.add_argument("--codebook-size", type=int, default=4096)
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "linear_bound"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ns = [int(n) for n in args.components.split(",")]
+    codes = [tuple(int(v) for v in c.split("x")) for c in args.codes.split(",")]
+    for g, _ in codes:
+        if args.tokens % g:
+            raise SystemExit(f"--tokens {args.tokens} is not divisible by the {g} latents of --codes")
+    load0, t0 = os.getloadavg()[0], time.perf_counter()
+    rows = [one(name, ns, codes, args.tokens, args.codebook_size, args.iters, args.seed)
+            for name in args.data.split(",")]
+    result = {
+        "what": "linear codes of held-out chunks: PCA with n numbers, and PCA + residual k-means with "
+                f"{args.tokens} tokens of {args.codebook_size} entries",
+        "command": " ".join(["python", "benchmarks/linear_bound.py", *sys.argv[1:]]),
+        "tokens": args.tokens, "codebook_size": args.codebook_size, "kmeans_iters": args.iters,
+        "seed": args.seed, "threads": args.threads, "load_average_start": load0,
+        "load_average_end": os.getloadavg()[0], "seconds": time.perf_counter() - t0,
+        "machine": metrics.machine_info(),
+        "rows": rows,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    title = f"# Linear codes of the held-out chunks ({args.tokens} tokens of {args.codebook_size} entries)"
+    lines = [title, "",
+             f"`{result['command']}` (seed {args.seed}, {args.threads} threads, load average "
+             f"{load0:.2f} -> {result['load_average_end']:.2f}, {result['seconds']:.0f} s). "
+             "VRR@0.02 / MSE on the held-out episodes of the split `catok train` makes.", "",
+             "| data | D | " + " | ".join(f"PCA {n}" for n in ns) + " | "
+             + " | ".join(f"PCA + RVQ {g}x{w}" for g, w in codes) + " |",
+             "|---|---|" + "---|" * (len(ns) + len(codes))]
+    def cell(m: dict) -> str:
+        return f"{m['vrr']['0.02']:.3f} / {m['mse']:.1e}"
+
+    for r in rows:
+        cells = [cell(r["continuous"][str(n)]) for n in ns]
+        cells += [cell(r["quantized"][f"{g}x{w}"]) for g, w in codes]
+        lines.append(f"| {r['data']} | {r['action_dim']} | " + " | ".join(cells) + " |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
