@@ -21,6 +21,8 @@ from catok.baselines.protocol import UndecodableTokensError
 from catok.card import model_card, write_model_card
 from catok.data.episodes import ChunkDataset
 from catok.evaluate import evaluate_tokenizer, format_report
+from catok.normalize import QuantileNormalizer
+from catok.presets import get_preset
 from catok.processor import ActionRangeWarning, CATokProcessor
 from catok.tokenizer import CATokTokenizer
 
@@ -403,3 +405,13 @@ def test_encode_time_search_through_the_processor(proc, tok, chunks):
     assert (err["search"] <= err["plain"] + 1e-6).all()
     with pytest.raises(ValueError, match="search must be 0 .* got 1"):
         proc(chunks[:2], search=1)
+
+
+def test_model_card_names_the_quantizer_and_the_linear_read():
+    rows = np.random.default_rng(0).uniform(-1, 1, (64, 4)).astype(np.float32)
+    rvq = CATokTokenizer(get_preset("small-rvq").model, QuantileNormalizer.fit(rows))
+    card = model_card(rvq)
+    assert "| quantizer | residual across the tokens: 4 latent(s) x 4 stages |" in card
+    assert "conditional annealing on, linear read of the tokens |" in card
+    plain = model_card(CATokTokenizer(get_preset("small").model, QuantileNormalizer.fit(rows)))
+    assert "residual across" not in plain and "linear read" not in plain

@@ -87,7 +87,8 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             (
                 "decoder",
                 f"{config.decoder.objective}, conditional annealing "
-                f"{'on' if config.decoder.conditional_annealing else 'off'}",
+                f"{'on' if config.decoder.conditional_annealing else 'off'}"
+                + (", linear read of the tokens" if config.decoder.linear_read else ""),
             ),
         ]
         what = (
