@@ -100,7 +100,9 @@ PRESETS: dict[str, Preset] = {
                 quantizer=QuantizerConfig(
                     codebook_size=4096, code_dim=16, kind="rvq", l2_normalize=False, center=True, rvq_groups=4
                 ),
-                decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True),
+                # x-prediction with the read: -9 to -28% held-out MSE over the read alone in 6 of 6
+                # screen pairs (docs/recipe.md, "Linear read").
+                decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
             ),
             _CPU_TRAIN.replace(steps=8000),
             "`small` with residual quantization across the tokens (4 latents x 4 stages, centred) and "
