@@ -105,8 +105,9 @@ PRESETS: dict[str, Preset] = {
                 decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
             ),
             _CPU_TRAIN.replace(steps=8000),
-            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred) and "
-            "the decoder's linear read: for absolute joint targets and other level-dominated data",
+            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred), the "
+            "decoder's linear read and x-prediction: for absolute joint targets and other "
+            "level-dominated data",
         ),
         Preset(
             "k8",
