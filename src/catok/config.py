@@ -138,7 +138,7 @@ class DecoderConfig:
     # Linear read of the tokens (beyond the paper): a linear map from the K conditioning embeddings
     # (after the annealing mask) straight to the (H, D) output, added to the network's. Zero at
     # init. It gives the decoder a path that fits the level and slow shape of a chunk in a few
-    # hundred steps, which the attention path learns slowly (docs/recipe.md, "Linear read").
+    # hundred steps, which the attention path learns slowly (docs/recipe.md, "The decoder's linear read").
     # A masked token enters it as its slot embedding alone, as everywhere, so annealing and
     # prefix decoding keep their meaning.
     linear_read: bool = False

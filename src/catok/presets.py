@@ -94,14 +94,14 @@ PRESETS: dict[str, Preset] = {
             # Residual quantization across the token positions: 4 latents of 16 numbers per chunk,
             # 4 stages each, standardized per dim (docs/recipe.md, "Residual quantization"); beyond
             # the paper, for level-dominated data such as absolute joint targets.
-            # The decoder's linear read of the tokens (docs/recipe.md, "Linear read"), beyond the
-            # paper: held-out MSE -56 to -69% on joint targets at 1000 steps.
+            # The decoder's linear read of the tokens (docs/recipe.md, "The decoder's linear read"),
+            # beyond the paper: held-out MSE -56 to -69% on joint targets at 1000 steps.
             _CPU_SMALL_MODEL.replace(
                 quantizer=QuantizerConfig(
                     codebook_size=4096, code_dim=16, kind="rvq", l2_normalize=False, center=True, rvq_groups=4
                 ),
                 # x-prediction with the read: -9 to -28% held-out MSE over the read alone in 6 of 6
-                # screen pairs (docs/recipe.md, "Linear read").
+                # screen pairs (docs/recipe.md, "The decoder's linear read").
                 decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
             ),
             _CPU_TRAIN.replace(steps=8000),
