@@ -92,6 +92,7 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
     "cb1024": ("codebook 1024", lambda m, t: (_q(m, codebook_size=1024), t), 1.0),
     "cb16k": ("codebook 16384", lambda m, t: (_q(m, codebook_size=16384), t), 1.1),
     "cd8": ("code dim 8", lambda m, t: (_q(m, code_dim=8), t), 1.0),
+    "cd12": ("code dim 12", lambda m, t: (_q(m, code_dim=12), t), 1.0),
     "cd32": ("code dim 32", lambda m, t: (_q(m, code_dim=32), t), 1.0),
     "no_l2": ("codes not l2-normalized", lambda m, t: (_q(m, l2_normalize=False), t), 1.0),
     "tpow2": (
