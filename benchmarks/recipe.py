@@ -46,6 +46,13 @@ def _dec(cfg, **kw):
     return cfg.replace(decoder=dataclasses.replace(cfg.decoder, **kw))
 
 
+def _rfsq(cfg, groups, levels, center=False):
+    q = dataclasses.replace(cfg.quantizer, kind="rfsq", l2_normalize=False, fsq_levels=tuple(levels),
+                            codebook_size=int(np.prod(levels)), code_dim=len(levels), rvq_groups=groups,
+                            center=center)
+    return cfg.replace(quantizer=q)
+
+
 def _widen(cfg, width):
     return cfg.replace(width=width)
 
@@ -150,6 +157,15 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=4), t), 1.0),
     "rvq_g8": ("residual VQ, 8 latents of 16 numbers, 2 stages each",
                lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=8), t), 1.0),
+    "rfsq_g4": ("residual scalar quantization (quantizer.kind rfsq), 4 latents of 4 numbers x 4 stages "
+                "of levels 8 (12 bits per number)",
+                lambda m, t: (_rfsq(m, 4, (8, 8, 8, 8)), t), 1.0),
+    "rfsq_g8": ("residual scalar quantization, 8 latents of 4 numbers x 2 stages of levels 8 (6 bits "
+                "per number)", lambda m, t: (_rfsq(m, 8, (8, 8, 8, 8)), t), 1.0),
+    "rfsq_g8l16": ("residual scalar quantization, 8 latents of 3 numbers x 2 stages of levels 16 (8 bits "
+                   "per number)", lambda m, t: (_rfsq(m, 8, (16, 16, 16)), t), 1.0),
+    "rfsq_g16": ("scalar quantization across the tokens, 16 latents of 4 numbers x 1 stage of levels 8 "
+                 "(3 bits per number)", lambda m, t: (_rfsq(m, 16, (8, 8, 8, 8)), t), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
     "no_read": ("without the decoder's linear read (decoder.linear_read off)",

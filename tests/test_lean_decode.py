@@ -64,6 +64,11 @@ VARIANTS = {
         decoder=dataclasses.replace(c.decoder, linear_read=True, prediction="data"),
         quantizer=dataclasses.replace(c.quantizer, kind="rvq", l2_normalize=False, center=True, rvq_groups=2),
     ),
+    "residual-scalar": lambda c: c.replace(  # the read, x-prediction and residual scalar digits
+        decoder=dataclasses.replace(c.decoder, linear_read=True, prediction="data"),
+        quantizer=dataclasses.replace(c.quantizer, kind="rfsq", l2_normalize=False, fsq_levels=(8, 8, 8, 8),
+                                      code_dim=4, codebook_size=4096, rvq_groups=2),
+    ),
 }
 
 

@@ -165,7 +165,7 @@ def test_fsq_config_is_checked_and_round_trips():
         QuantizerConfig(kind="fsq", fsq_levels=(8, 8))
     with pytest.raises(ValueError, match="fsq_levels must be ints >= 3"):
         QuantizerConfig(kind="fsq", fsq_levels=(2, 8), codebook_size=16)
-    with pytest.raises(ValueError, match="kind must be 'vq', 'fsq' or 'rvq', got 'pq'"):
+    with pytest.raises(ValueError, match="kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got 'pq'"):
         QuantizerConfig(kind="pq")
     cfg = CATokConfig(quantizer=QuantizerConfig(kind="fsq", fsq_levels=(4, 4, 4, 4, 4, 4)))
     back = CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
@@ -346,3 +346,100 @@ def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
     if name == "small-rvq":
         q = cfg.quantizer
         assert (q.kind, q.rvq_groups, q.center, q.l2_normalize) == ("rvq", 4, True, False)
+
+
+def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3, center=False):
+    from catok.quantizer import ResidualFSQ
+
+    cfg = QuantizerConfig(kind="rfsq", l2_normalize=False, fsq_levels=levels, code_dim=len(levels),
+                          codebook_size=int(torch.tensor(levels).prod()), rvq_groups=groups, center=center)
+    return ResidualFSQ(width=width, config=cfg, num_tokens=num_tokens)
+
+
+def test_rfsq_digits_and_cell_midpoints_by_hand():
+    q = make_rfsq()
+    zb = torch.tensor([[[0.1, -0.5]]])  # u = (z + 1) / 2 = [0.55, 0.25]
+    ids = q.digits(zb)
+    # stage 0: floor(3 * 0.55) = 1, floor(4 * 0.25) = 1 -> id 1 + 3 * 1 = 4
+    # stage 1: floor(9 * 0.55) mod 3 = 4 mod 3 = 1, floor(16 * 0.25) mod 4 = 0 -> id 1 + 3 * 0 = 1
+    assert ids.tolist() == [[4, 1]]
+    # the decoder reads phi of the cell midpoints 2 (floor(L^(s+1) u) + 1/2) / L^(s+1) - 1
+    mids = torch.tensor([[[2 * 1.5 / 3 - 1, 2 * 1.5 / 4 - 1], [2 * 4.5 / 9 - 1, 2 * 4.5 / 16 - 1]]])
+    torch.testing.assert_close(q._partial(q.values(ids)), mids, atol=1e-6, rtol=0)
+    torch.testing.assert_close(q.lookup(ids), q.proj_out(mids), atol=1e-6, rtol=0)
+
+
+def test_rfsq_error_shrinks_by_the_levels_each_stage_and_every_id_decodes():
+    torch.manual_seed(0)
+    q = make_rfsq(levels=(8, 5, 4), groups=2, num_tokens=6)
+    zb = torch.rand(256, 2, 3) * 2 - 1
+    ids = q.digits(zb)
+    assert ids.shape == (256, 6) and int(ids.min()) >= 0 and int(ids.max()) < 160
+    part = q._partial(q.values(ids))
+    lv = torch.tensor([8.0, 5.0, 4.0])
+    for s in range(3):  # tokens 2s, 2s + 1 are stage s of latents 0, 1: within half a cell of the latent
+        err = (part[:, 2 * s:2 * s + 2] - zb).abs()
+        assert bool((err <= 1 / lv ** (s + 1) + 1e-6).all())
+    table = q.proj_out(q.codebook)  # (S, C, W): the lean decoder's table
+    every = torch.randint(0, 160, (64, 6))  # any id sequence is a chunk
+    with torch.no_grad():
+        torch.testing.assert_close(q.table_lookup(every, table), q.lookup(every), atol=1e-5, rtol=0)
+    assert torch.isfinite(q.lookup(every)).all()
+
+
+def test_rfsq_straight_through_and_no_commitment():
+    torch.manual_seed(0)
+    q = make_rfsq(levels=(4, 4), groups=2, num_tokens=4, center=True).train()
+    latent = torch.randn(8, 4, 3, requires_grad=True)
+    out = q(latent)
+    assert float(out.commit_loss) == 0.0 and float(q.ema_count.sum()) > 0
+    torch.testing.assert_close(out.quantized, q.lookup(out.indices), atol=1e-6, rtol=0)
+    out.quantized.sum().backward()
+    assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
+    assert q.restarts_enabled is False and int(q.last_num_restarts) == 0
+
+
+def test_rfsq_config_is_checked_and_round_trips():
+    from catok.config import CATokConfig
+
+    base = dict(kind="rfsq", l2_normalize=False, fsq_levels=(8, 8, 8, 8), code_dim=4, codebook_size=4096)
+    with pytest.raises(ValueError, match="kind='rfsq' quantizes each number on a fixed grid"):
+        QuantizerConfig(**{**base, "l2_normalize": True})
+    with pytest.raises(ValueError, match=r"\(8, 8, 8, 8\) give 4096 codes but codebook_size is 1024"):
+        QuantizerConfig(**{**base, "codebook_size": 1024})
+    with pytest.raises(ValueError, match=r"= 4 numbers, but code_dim is 16; set code_dim=4"):
+        QuantizerConfig(**{**base, "code_dim": 16})
+    with pytest.raises(ValueError, match=r"fsq_levels must be ints >= 2 for kind='rfsq', got \(1, 8\)"):
+        QuantizerConfig(**{**base, "fsq_levels": (1, 8), "code_dim": 2, "codebook_size": 8})
+    with pytest.raises(ValueError, match="num_tokens 16 is not divisible by quantizer.rvq_groups=3"):
+        CATokConfig(quantizer=QuantizerConfig(**base, rvq_groups=3))
+    cfg = CATokConfig(quantizer=QuantizerConfig(**base, rvq_groups=8))
+    assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_rfsq_tokenizer_trains_saves_loads_decodes_lean_and_refuses_search(mt10, tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    preset = get_preset("tiny")
+    q = dataclasses.replace(preset.model.quantizer, kind="rfsq", l2_normalize=False, fsq_levels=(4, 4, 4),
+                            code_dim=3, codebook_size=64, rvq_groups=2)
+    result = train(mt10, preset.model.replace(quantizer=q), preset.train.replace(steps=20, eval_every=20,
+                   save_every=20), tmp_path / "run", progress=False)
+    tok = CATokTokenizer.from_pretrained(result.out_dir)
+    assert tok.config.quantizer.kind == "rfsq" and tok.vocab_size == 64
+    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
+    ids = tok.encode(chunks)
+    assert np.array_equal(ids, result.tokenizer.encode(chunks))
+    model = tok.model.eval()
+    with torch.no_grad():
+        plain = model.decode(torch.as_tensor(ids), 1, lean=False)
+        lean = model.decode(torch.as_tensor(ids), 1, lean=True)
+    assert float((plain - lean).abs().max()) < 1e-5
+    with pytest.raises(ValueError, match="needs the VQ codebook; this tokenizer's quantizer is 'rfsq'"):
+        tok.encode(chunks, search=2)

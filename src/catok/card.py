@@ -75,13 +75,14 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             ),
             (
                 ("code dim", str(config.quantizer.code_dim))
-                if config.quantizer.kind != "fsq"
+                if config.quantizer.kind not in ("fsq", "rfsq")
                 else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
             ),
             *(
                 [("quantizer", f"residual across the tokens: {config.quantizer.rvq_groups} latent(s) x "
-                  f"{config.num_tokens // config.quantizer.rvq_groups} stages")]
-                if config.quantizer.kind == "rvq"
+                  f"{config.num_tokens // config.quantizer.rvq_groups} stages"
+                  + (" of scalar digits" if config.quantizer.kind == "rfsq" else ""))]
+                if config.quantizer.kind in ("rvq", "rfsq")
                 else []
             ),
             (

@@ -74,15 +74,25 @@ class QuantizerConfig:
     # code_dim numbers per chunk, each token the nearest code to what the earlier stages of its
     # latent left. Entry 0 is reserved as the zero vector. Codes are not l2-normalized there (the
     # residuals shrink), so it needs ``l2_normalize=False``.
-    kind: Literal["vq", "fsq", "rvq"] = "vq"
+    # "rfsq": residual finite scalar quantization across the K positions (beyond the paper;
+    # ``catok.quantizer.ResidualFSQ``): ``rvq_groups`` latents of len(fsq_levels) numbers per
+    # chunk, each number bounded to (-1, 1); stage s of a latent is one base-L digit of every number,
+    # so K / G stages give each number L^(K/G) levels on a fixed grid (no codebook to learn or die,
+    # every id sequence decodes). Needs code_dim == len(fsq_levels) and l2_normalize=False.
+    kind: Literal["vq", "fsq", "rvq", "rfsq"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
     # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
 
     def __post_init__(self) -> None:
-        if self.kind not in ("vq", "fsq", "rvq"):
-            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq' or 'rvq', got {self.kind!r}")
+        if self.kind not in ("vq", "fsq", "rvq", "rfsq"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got {self.kind!r}")
+        if self.kind == "rfsq" and self.l2_normalize:
+            raise ValueError(
+                "QuantizerConfig.kind='rfsq' quantizes each number on a fixed grid in (-1, 1), not on "
+                "the unit sphere: set l2_normalize=False"
+            )
         if self.kind == "rvq" and self.l2_normalize:
             raise ValueError(
                 "QuantizerConfig.kind='rvq' quantizes residuals, whose norms shrink from token to "
@@ -95,10 +105,25 @@ class QuantizerConfig:
             )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
-        if self.rvq_groups > 1 and self.kind != "rvq":
-            raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rvq', got kind={self.kind!r}")
+        if self.rvq_groups > 1 and self.kind not in ("rvq", "rfsq"):
+            raise ValueError(
+                f"rvq_groups={self.rvq_groups} needs kind='rvq' or 'rfsq', got kind={self.kind!r}"
+            )
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
+        if self.kind == "rfsq":
+            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in levels):
+                raise ValueError(f"fsq_levels must be ints >= 2 for kind='rfsq', got {levels!r}")
+            if math.prod(levels) != self.codebook_size:
+                raise ValueError(
+                    f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
+                    f"{self.codebook_size}; set codebook_size to their product"
+                )
+            if self.code_dim != len(levels):
+                raise ValueError(
+                    f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
+                    f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
+                )
         if self.kind == "fsq":
             if not levels or any(not isinstance(n, int) or n < 3 for n in levels):
                 raise ValueError(f"fsq_levels must be ints >= 3, got {levels!r}")

@@ -298,11 +298,129 @@ class FSQBottleneck(nn.Module):
         return VQOutput(quantized, indices, latent.new_zeros(()), self.project(latent))
 
 
+class ResidualFSQ(nn.Module):
+    """(B, K, W) -> VQOutput by residual finite scalar quantization across the K positions
+    (``QuantizerConfig.kind = "rfsq"``).
+
+    Beyond the paper. A nearest-entry codebook covers the combinations of levels it was fitted on;
+    held-out chunks that combine them anew (absolute joint targets: every chunk a new mix of
+    per-joint levels) fall between its entries. A grid covers every combination, as FAST's rounded
+    DCT coefficients do. Here psi reads the K query outputs together into G latents of d =
+    len(levels) numbers (``rvq_groups``), each bounded by tanh to (-1, 1), and stage s of a latent
+    (S = K / G stages) is one base-L digit of each number: with u = (z + 1) / 2 in [0, 1),
+
+        j_s = floor(L^(s+1) u) mod L,
+
+    so the S tokens of a latent give each number L^S levels. The token id is the mixed-radix number
+    of its d digits (``fsq_levels`` may differ per number; |C| = prod(levels)). Token s * G + g
+    (0-based) is stage s of latent g: the first G tokens are every latent's coarse digit, the last
+    G its finest, so a prefix of the ids is a coarse-to-fine approximation. The decoder reads a
+    token as phi of the midpoint of the cell its latent's digits so far leave, 2 (floor(L^(s+1) u)
+    + 1/2) / L^(s+1) - 1, the best estimate the ids so far give; that is a sum of one value per
+    stage (``codebook``, (S, C, d), fixed), so lookups are a table gather and a running sum. The
+    straight-through gradient of every partial value goes to its bounded latent. No entry can die,
+    there is no commitment loss, and every id sequence decodes; ``ema_count`` tracks usage only.
+    """
+
+    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int) -> None:
+        super().__init__()
+        if num_tokens % config.rvq_groups:
+            raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
+        self.config = config
+        self.num_tokens, self.groups = num_tokens, config.rvq_groups
+        self.num_stages = num_tokens // config.rvq_groups
+        levels = list(config.fsq_levels)
+        d = len(levels)
+        self.proj_in = nn.Linear(width * num_tokens, d * self.groups)  # psi over all K
+        self.proj_out = nn.Linear(d, width)  # phi
+        self.center = nn.BatchNorm1d(d, affine=False) if config.center else None
+        lv = torch.tensor(levels, dtype=torch.float64)
+        radix = torch.cumprod(torch.cat([torch.ones(1, dtype=torch.float64), lv[:-1]]), 0)  # (d,)
+        digits = (torch.arange(config.codebook_size, dtype=torch.float64)[:, None] // radix) % lv  # (C, d)
+        stage = torch.arange(self.num_stages, dtype=torch.float64)[:, None, None]
+        # Stage 0: the cell midpoint 2 (j + 1/2) / L - 1; stage s > 0: what the finer digit adds to
+        # the midpoint of the coarser cell, 2 (j + 1/2) / L^(s+1) - 1 / L^s.
+        values = 2 * (digits + 0.5) / lv ** (stage + 1) - torch.where(stage == 0, 1.0, 1.0 / lv**stage)
+        self.register_buffer("codebook", values.float(), persistent=False)  # (S, C, d)
+        self.register_buffer("levels", lv.float(), persistent=False)
+        self.register_buffer("radix", radix.long(), persistent=False)
+        self.register_buffer("token_stage", torch.arange(num_tokens) // self.groups, persistent=False)
+        self.register_buffer("ema_count", torch.zeros(config.codebook_size))
+        self.restarts_enabled = False
+        self.last_num_restarts = torch.zeros((), dtype=torch.long)
+
+    @property
+    def codebook_size(self) -> int:
+        return self.config.codebook_size
+
+    def latent(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, K, W) query outputs -> (B, G, d) bounded latents in (-1, 1)."""
+        z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, len(self.config.fsq_levels))
+        if self.center is not None:
+            z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
+        return torch.tanh(z)
+
+    @torch.no_grad()
+    def digits(self, zb: torch.Tensor) -> torch.Tensor:
+        """Bounded latents (B, G, d) -> ids (B, K), stage-major: token s * G + g."""
+        lv = self.levels.double()
+        r = ((zb.double() + 1) / 2).clamp(0.0, 1.0)
+        ids = []
+        for _ in range(self.num_stages):
+            scaled = r * lv
+            j = torch.minimum(scaled.floor(), lv - 1)
+            r = (scaled - j).clamp(0.0, 1.0)
+            ids.append((j.long() * self.radix).sum(-1))  # (B, G)
+        return torch.cat(ids, dim=1)
+
+    def _partial(self, codes: torch.Tensor) -> torch.Tensor:
+        """(B, K, X) per-token values -> the running sum over each latent's stages, same shape."""
+        b, _, x = codes.shape
+        return codes.view(b, self.num_stages, self.groups, x).cumsum(dim=1).view(b, self.num_tokens, x)
+
+    def values(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, d) each token's stage value."""
+        return self.codebook[self.token_stage, indices]
+
+    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, W) phi of each token's cell midpoint."""
+        return self.proj_out(self._partial(self.values(indices)))
+
+    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """phi is affine, so phi(sum e) = sum (phi(e) - b) + b from ``table`` = phi(codebook) (S, C, W)."""
+        bias = self.proj_out.bias
+        return self._partial(table[self.token_stage, indices] - bias) + bias
+
+    def project(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, K, W) -> (B, K, d): the bounded latent each token's digit is taken from."""
+        return self.latent(latent).repeat(1, self.num_stages, 1)
+
+    def forward(self, latent: torch.Tensor) -> VQOutput:
+        zb = self.latent(latent)  # (B, G, d)
+        indices = self.digits(zb.detach())
+        if self.training:
+            with torch.no_grad():
+                counts = torch.zeros_like(self.ema_count).scatter_add_(
+                    0, indices.flatten(), torch.ones(indices.numel(), device=indices.device)
+                )
+                if _distributed():
+                    dist.all_reduce(counts)
+                d = self.config.ema_decay
+                self.ema_count.mul_(d).add_(counts, alpha=1 - d)
+        partial = self._partial(self.values(indices))  # (B, K, d)
+        target = zb.repeat(1, self.num_stages, 1)  # token s * G + g reads latent g
+        straight = target + (partial - target).detach()
+        return VQOutput(self.proj_out(straight), indices, latent.new_zeros(()), target)
+
+
 def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int) -> nn.Module:
-    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq") or
-    ``ResidualVQ`` ("rvq", which reads all ``num_tokens`` query outputs together)."""
+    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq"),
+    ``ResidualVQ`` ("rvq") or ``ResidualFSQ`` ("rfsq"; both read all ``num_tokens`` query outputs
+    together)."""
     if config.kind == "fsq":
         return FSQBottleneck(width, config)
+    if config.kind == "rfsq":
+        return ResidualFSQ(width, config, num_tokens)
     if config.kind == "rvq":
         return ResidualVQ(width, config, num_tokens)
     return FactorizedVQ(width, config)
