@@ -411,7 +411,8 @@ def test_model_card_names_the_quantizer_and_the_linear_read():
     rows = np.random.default_rng(0).uniform(-1, 1, (64, 4)).astype(np.float32)
     rvq = CATokTokenizer(get_preset("small-rvq").model, QuantileNormalizer.fit(rows))
     card = model_card(rvq)
-    assert "| quantizer | residual across the tokens: 4 latent(s) x 4 stages |" in card
+    assert "| quantizer | residual across the tokens: 8 latent(s) x 2 stages of scalar digits |" in card
+    assert "| FSQ levels | 8 x 8 x 8 x 8 |" in card
     assert "conditional annealing on, linear read of the tokens |" in card
     plain = model_card(CATokTokenizer(get_preset("small").model, QuantileNormalizer.fit(rows)))
     assert "residual across" not in plain and "linear read" not in plain

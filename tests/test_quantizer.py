@@ -345,7 +345,7 @@ def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
         assert model.decode(ids, 1).shape == x.shape
     if name == "small-rvq":
         q = cfg.quantizer
-        assert (q.kind, q.rvq_groups, q.center, q.l2_normalize) == ("rvq", 4, True, False)
+        assert (q.kind, q.rvq_groups, q.fsq_levels, q.codebook_size) == ("rfsq", 8, (8, 8, 8, 8), 4096)
 
 
 def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3, center=False):

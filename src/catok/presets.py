@@ -91,21 +91,24 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "small-rvq",
-            # Residual quantization across the token positions: 4 latents of 16 numbers per chunk,
-            # 4 stages each, standardized per dim (docs/recipe.md, "Residual quantization"); beyond
-            # the paper, for level-dominated data such as absolute joint targets.
+            # Residual scalar quantization across the token positions: 8 latents of 4 numbers per
+            # chunk, 2 base-8 digits each (6 bits per number) on a fixed grid (docs/recipe.md,
+            # "Residual scalar quantization"); beyond the paper, for level-dominated data such as
+            # absolute joint targets, whose held-out chunks a fitted codebook does not cover.
             # The decoder's linear read of the tokens (docs/recipe.md, "The decoder's linear read"),
             # beyond the paper: held-out MSE -56 to -69% on joint targets at 1000 steps.
             _CPU_SMALL_MODEL.replace(
                 quantizer=QuantizerConfig(
-                    codebook_size=4096, code_dim=16, kind="rvq", l2_normalize=False, center=True, rvq_groups=4
+                    codebook_size=4096, code_dim=4, kind="rfsq", fsq_levels=(8, 8, 8, 8), l2_normalize=False,
+                    rvq_groups=8,
                 ),
                 # x-prediction with the read: -9 to -28% held-out MSE over the read alone in 6 of 6
                 # screen pairs (docs/recipe.md, "The decoder's linear read").
                 decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
             ),
             _CPU_TRAIN.replace(steps=8000),
-            "`small` with residual quantization across the tokens (4 latents x 4 stages, centred), the "
+            "`small` with residual scalar quantization across the tokens (8 latents of 4 numbers x 2 "
+            "base-8 digits), the "
             "decoder's linear read and x-prediction: for absolute joint targets and other "
             "level-dominated data",
         ),
