@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -186,7 +187,7 @@ def main() -> None:
                 f"{args.tokens} tokens of {args.codebook_size} entries, and PCA on a uniform grid "
                 "(n x b bits, or a total of bits allocated greedily)",
         "scalar": args.scalar, "scalar_bits": args.scalar_bits,
-        "command": " ".join(["python", "benchmarks/linear_bound.py", *sys.argv[1:]]),
+        "command": shlex.join(["python", "benchmarks/linear_bound.py", *sys.argv[1:]]),
         "tokens": args.tokens, "codebook_size": args.codebook_size, "kmeans_iters": args.iters,
         "seed": args.seed, "threads": args.threads, "load_average_start": load0,
         "load_average_end": os.getloadavg()[0], "seconds": time.perf_counter() - t0,
