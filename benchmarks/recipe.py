@@ -164,6 +164,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                 "per number)", lambda m, t: (_rfsq(m, 8, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g8l16": ("residual scalar quantization, 8 latents of 3 numbers x 2 stages of levels 16 (8 bits "
                    "per number)", lambda m, t: (_rfsq(m, 8, (16, 16, 16)), t), 1.0),
+    "rfsq_g12": ("residual scalar quantization, 12 latents of 4 numbers x K / 12 stages of levels 8 (with "
+                 "--num-tokens 24: 48 numbers of 6 bits)", lambda m, t: (_rfsq(m, 12, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g16": ("scalar quantization across the tokens, 16 latents of 4 numbers x 1 stage of levels 8 "
                  "(3 bits per number)", lambda m, t: (_rfsq(m, 16, (8, 8, 8, 8)), t), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",

@@ -35,6 +35,23 @@ def _distributed() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
+@torch.no_grad()
+def _track_usage(ema_count: torch.Tensor, indices: torch.Tensor, decay: float) -> None:
+    """EMA of how often each id is used (summed over ranks), for the grid quantizers' statistics."""
+    counts = torch.zeros_like(ema_count).scatter_add_(
+        0, indices.flatten(), torch.ones(indices.numel(), device=indices.device)
+    )
+    if _distributed():
+        dist.all_reduce(counts)
+    ema_count.mul_(decay).add_(counts, alpha=1 - decay)
+
+
+def _stage_sums(codes: torch.Tensor, stages: int, groups: int) -> torch.Tensor:
+    """(B, K, X) per-token values, token s * G + g -> the running sum over each latent's stages."""
+    b, k, x = codes.shape
+    return codes.view(b, stages, groups, x).cumsum(dim=1).view(b, k, x)
+
+
 class FactorizedVQ(nn.Module):
     """(B, K, W) -> VQOutput. Buffers: codebook (C, D'), ema_count (C,), ema_sum (C, D')."""
 
@@ -207,8 +224,7 @@ class ResidualVQ(FactorizedVQ):
 
     def _partial(self, codes: torch.Tensor) -> torch.Tensor:
         """(B, K, X) per-token values -> the running sum over each latent's stages, same shape."""
-        b, _, x = codes.shape
-        return codes.view(b, self.num_stages, self.groups, x).cumsum(dim=1).view(b, self.num_tokens, x)
+        return _stage_sums(codes, self.num_stages, self.groups)
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, W) phi of each token's partial sum."""
@@ -287,14 +303,7 @@ class FSQBottleneck(nn.Module):
         quantized, indices = self.fsq(latent)  # (B, K, W), (B, K)
         indices = indices.long()
         if self.training:
-            with torch.no_grad():
-                counts = torch.zeros_like(self.ema_count).scatter_add_(
-                    0, indices.flatten(), torch.ones(indices.numel(), device=indices.device)
-                )
-                if _distributed():
-                    dist.all_reduce(counts)
-                d = self.config.ema_decay
-                self.ema_count.mul_(d).add_(counts, alpha=1 - d)
+            _track_usage(self.ema_count, indices, self.config.ema_decay)
         return VQOutput(quantized, indices, latent.new_zeros(()), self.project(latent))
 
 
@@ -375,8 +384,7 @@ class ResidualFSQ(nn.Module):
 
     def _partial(self, codes: torch.Tensor) -> torch.Tensor:
         """(B, K, X) per-token values -> the running sum over each latent's stages, same shape."""
-        b, _, x = codes.shape
-        return codes.view(b, self.num_stages, self.groups, x).cumsum(dim=1).view(b, self.num_tokens, x)
+        return _stage_sums(codes, self.num_stages, self.groups)
 
     def values(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, d) each token's stage value."""
@@ -399,14 +407,7 @@ class ResidualFSQ(nn.Module):
         zb = self.latent(latent)  # (B, G, d)
         indices = self.digits(zb.detach())
         if self.training:
-            with torch.no_grad():
-                counts = torch.zeros_like(self.ema_count).scatter_add_(
-                    0, indices.flatten(), torch.ones(indices.numel(), device=indices.device)
-                )
-                if _distributed():
-                    dist.all_reduce(counts)
-                d = self.config.ema_decay
-                self.ema_count.mul_(d).add_(counts, alpha=1 - d)
+            _track_usage(self.ema_count, indices, self.config.ema_decay)
         partial = self._partial(self.values(indices))  # (B, K, d)
         target = zb.repeat(1, self.num_stages, 1)  # token s * G + g reads latent g
         straight = target + (partial - target).detach()
