@@ -163,3 +163,28 @@ def test_two_process_data_parallel(two_ranks):
     )
     assert torch.equal(init, v0[: init.numel()])  # rank 0 saved what the ranks hold
     assert len((out / "log.jsonl").read_text().splitlines()) == 2  # only rank 0 logs
+
+
+def test_capacity_warning_for_codebooks_not_for_grids():
+    from catok import get_preset
+    from catok.train import check_capacity
+
+    small = get_preset("small").model
+    warning = check_capacity(small, 400)  # 20 chunks x 16 tokens: 320 vectors for 4096 codes
+    assert warning is not None and "codebook_size 4096 is far too large for 400 training steps" in warning
+    assert check_capacity(small, 10**6) is None
+    assert check_capacity(get_preset("small-rvq").model, 400) is None  # a fixed grid: nothing to fill
+
+
+def test_codebook_size_auto_keeps_a_grid(tmp_path, capsys):
+    import json
+
+    from catok.cli import main
+
+    out = tmp_path / "grid"
+    argv = ["train", "--data", "metaworld-mt10", "--preset", "small-rvq", "--codebook-size", "auto",
+            "--steps", "1", "--out", str(out), "--no-progress", "--no-eval"]
+    assert main(argv) == 0
+    assert "quantizer is a fixed grid whose entries need no training data; keeping its 4096 codes" in (
+        capsys.readouterr().out)
+    assert json.loads((out / "config.json").read_text())["quantizer"]["codebook_size"] == 4096

@@ -113,7 +113,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         from .train import suggested_codebook_size
 
         size = args.codebook_size
-        if size == "auto":  # the capacity rule on the training episodes of this split
+        grid = model_cfg.quantizer.kind in ("fsq", "rfsq")
+        if size == "auto" and grid:  # a fixed grid has no entries for the data to fill
+            size = str(model_cfg.quantizer.codebook_size)
+            print(f"--codebook-size auto: the {model_cfg.quantizer.kind!r} quantizer is a fixed grid whose "
+                  f"entries need no training data; keeping its {size} codes")
+        elif size == "auto":  # the capacity rule on the training episodes of this split
             train_eps = (split_data(data, preset.train.val_fraction, seed) if split is None else split).train
             rows = int((data.episode_ends[train_eps] - data.episode_starts[train_eps]).sum())
             size = min(suggested_codebook_size(rows, model_cfg.horizon, model_cfg.num_tokens),

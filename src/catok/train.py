@@ -76,7 +76,12 @@ def suggested_codebook_size(num_rows: int, horizon: int, num_tokens: int, floor:
 
 
 def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
-    """A warning (or None) when the codebook is far too large for ``num_rows`` training steps."""
+    """A warning (or None) when the codebook is far too large for ``num_rows`` training steps.
+
+    None for the grid quantizers (``kind`` "fsq" and "rfsq"): their entries are fixed, nothing has
+    to fill them, and held-out chunks may use entries no training chunk did."""
+    if config.quantizer.kind in ("fsq", "rfsq"):
+        return None
     suggested = suggested_codebook_size(num_rows, config.horizon, config.num_tokens)
     if config.quantizer.codebook_size > 2 * suggested:
         return (
