@@ -75,7 +75,7 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             ),
             (
                 ("code dim", str(config.quantizer.code_dim))
-                if config.quantizer.kind not in ("fsq", "rfsq")
+                if not config.quantizer.grid
                 else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
             ),
             *(

@@ -113,8 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         from .train import suggested_codebook_size
 
         size = args.codebook_size
-        grid = model_cfg.quantizer.kind in ("fsq", "rfsq")
-        if size == "auto" and grid:  # a fixed grid has no entries for the data to fill
+        if size == "auto" and model_cfg.quantizer.grid:  # a fixed grid has no entries for the data to fill
             size = str(model_cfg.quantizer.codebook_size)
             print(f"--codebook-size auto: the {model_cfg.quantizer.kind!r} quantizer is a fixed grid whose "
                   f"entries need no training data; keeping its {size} codes")

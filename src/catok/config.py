@@ -111,27 +111,25 @@ class QuantizerConfig:
             )
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
-        if self.kind == "rfsq":
-            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in levels):
-                raise ValueError(f"fsq_levels must be ints >= 2 for kind='rfsq', got {levels!r}")
+        if self.grid:
+            low = 3 if self.kind == "fsq" else 2  # a residual digit may be binary
+            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < low for n in levels):
+                raise ValueError(f"fsq_levels must be ints >= {low} for kind={self.kind!r}, got {levels!r}")
             if math.prod(levels) != self.codebook_size:
                 raise ValueError(
                     f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
                     f"{self.codebook_size}; set codebook_size to their product"
                 )
-            if self.code_dim != len(levels):
-                raise ValueError(
-                    f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
-                    f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
-                )
-        if self.kind == "fsq":
-            if not levels or any(not isinstance(n, int) or n < 3 for n in levels):
-                raise ValueError(f"fsq_levels must be ints >= 3, got {levels!r}")
-            if math.prod(levels) != self.codebook_size:
-                raise ValueError(
-                    f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
-                    f"{self.codebook_size}; set codebook_size to their product"
-                )
+        if self.kind == "rfsq" and self.code_dim != len(levels):
+            raise ValueError(
+                f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
+                f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
+            )
+
+    @property
+    def grid(self) -> bool:
+        """A fixed grid of codes ("fsq", "rfsq"): nothing to fit, no entry can die."""
+        return self.kind in ("fsq", "rfsq")
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,7 @@ def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
 
     None for the grid quantizers (``kind`` "fsq" and "rfsq"): their entries are fixed, nothing has
     to fill them, and held-out chunks may use entries no training chunk did."""
-    if config.quantizer.kind in ("fsq", "rfsq"):
+    if config.quantizer.grid:
         return None
     suggested = suggested_codebook_size(num_rows, config.horizon, config.num_tokens)
     if config.quantizer.codebook_size > 2 * suggested:
