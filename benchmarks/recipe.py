@@ -227,7 +227,7 @@ def run_one(args) -> None:
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     train_cfg = preset.train.replace(seed=args.seed, log_every=100, eval_every=10**9, save_every=10**9)
     if args.num_tokens:
-        model_cfg = model_cfg.replace(num_tokens=args.num_tokens)
+        model_cfg = model_cfg.with_num_tokens(args.num_tokens)
     model_cfg, train_cfg = apply(model_cfg, train_cfg)
     split, extra_info = None, None
     if "extra" in args.variant.split("+"):

@@ -417,6 +417,21 @@ def test_rfsq_config_is_checked_and_round_trips():
     assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
 
+def test_with_num_tokens_keeps_the_stages_of_a_residual_quantizer():
+    """--num-tokens / catok-kN on a residual quantizer: the latents follow K, the stages stay."""
+    from catok.presets import get_preset
+
+    cfg = get_preset("small-rvq").model  # K=16, 8 latents x 2 stages
+    for k, groups in ((24, 12), (40, 20), (2, 1)):
+        new = cfg.with_num_tokens(k)
+        assert (new.num_tokens, new.quantizer.rvq_groups) == (k, groups)
+        assert new.quantizer.fsq_levels == cfg.quantizer.fsq_levels
+    with pytest.raises(ValueError, match=r"num_tokens 25 must be a positive multiple of 2.*e.g. 2, 4, 6"):
+        cfg.with_num_tokens(25)
+    vq = get_preset("small").model
+    assert vq.with_num_tokens(12) == vq.replace(num_tokens=12)
+
+
 def test_rfsq_tokenizer_trains_saves_loads_decodes_lean_and_refuses_search(mt10, tmp_path):
     import dataclasses
 

@@ -107,7 +107,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.horizon:
         model_cfg = model_cfg.replace(horizon=args.horizon)
     if args.num_tokens:
-        model_cfg = model_cfg.replace(num_tokens=args.num_tokens)
+        model_cfg = model_cfg.with_num_tokens(args.num_tokens)
     if args.codebook_size:
         from .data.episodes import split_data
         from .train import suggested_codebook_size

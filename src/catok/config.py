@@ -301,6 +301,27 @@ class CATokConfig:
         """A copy with top-level fields changed (nested configs are replaced whole)."""
         return dataclasses.replace(self, **changes)
 
+    def with_num_tokens(self, num_tokens: int) -> CATokConfig:
+        """A copy with K tokens per chunk, the rule ``--num-tokens`` and ``catok-kN`` follow.
+
+        A residual quantizer (``rvq_groups`` latents of ``num_tokens / rvq_groups`` stages each)
+        keeps its stages per latent, the depth of each latent's refinement, and gets ``K / stages``
+        latents, so more tokens buy more numbers at the same precision rather than finer digits of
+        the same numbers. A K that is not a multiple of the stages is refused, naming the valid ones.
+        """
+        groups = self.quantizer.rvq_groups
+        if groups == 1:
+            return self.replace(num_tokens=num_tokens)
+        stages = self.num_tokens // groups
+        if not isinstance(num_tokens, int) or num_tokens <= 0 or num_tokens % stages:
+            raise ValueError(
+                f"num_tokens {num_tokens!r} must be a positive multiple of {stages}: this "
+                f"{self.quantizer.kind!r} quantizer gives each latent {stages} stages (tokens), e.g. "
+                f"{', '.join(str(stages * m) for m in range(1, 6))}"
+            )
+        quantizer = dataclasses.replace(self.quantizer, rvq_groups=num_tokens // stages)
+        return self.replace(num_tokens=num_tokens, quantizer=quantizer)
+
     def to_dict(self) -> dict[str, Any]:
         return {"model_type": "catok", **dataclasses.asdict(self)}
 

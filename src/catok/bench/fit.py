@@ -107,7 +107,7 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
         p = get_preset(preset)
         model = kwargs.pop("model_config", p.model)
         if spec.num_tokens is not None:
-            model = model.replace(num_tokens=spec.num_tokens)
+            model = model.with_num_tokens(spec.num_tokens)
         kwargs.update(model_config=model, train_config=kwargs.get("train_config", p.train))
     tok = make_tokenizer(spec.kind, horizon, action_dim, **kwargs)
     logger.info("fitting %s on %d training chunks%s", spec.name, len(train_chunks),
