@@ -164,6 +164,13 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                 "per number)", lambda m, t: (_rfsq(m, 8, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g8l16": ("residual scalar quantization, 8 latents of 3 numbers x 2 stages of levels 16 (8 bits "
                    "per number)", lambda m, t: (_rfsq(m, 8, (16, 16, 16)), t), 1.0),
+    "rfsq_mix": ("residual scalar quantization, 8 latents of 4 numbers of levels (16, 8, 8, 4) x 2 stages "
+                 "(8, 6, 6 and 4 bits: the same 12 bits per token spread unevenly over the numbers)",
+                 lambda m, t: (_rfsq(m, 8, (16, 8, 8, 4)), t), 1.0),
+    "rfsq_mix2": ("residual scalar quantization, 8 latents of 4 numbers of levels (32, 8, 4, 4) x 2 stages "
+                  "(10, 6, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (32, 8, 4, 4)), t), 1.0),
+    "rfsq_mix5": ("residual scalar quantization, 8 latents of 5 numbers of levels (8, 8, 4, 4, 4) x 2 "
+                  "stages (6, 6, 4, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (8, 8, 4, 4, 4)), t), 1.0),
     "rfsq_g12": ("residual scalar quantization, 12 latents of 4 numbers x K / 12 stages of levels 8 (with "
                  "--num-tokens 24: 48 numbers of 6 bits)", lambda m, t: (_rfsq(m, 12, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g16": ("scalar quantization across the tokens, 16 latents of 4 numbers x 1 stage of levels 8 "

@@ -51,7 +51,13 @@ def test_decode_is_the_model_decode_unnormalized(tok, chunks):
         norm = tok.model.decode(torch.from_numpy(ids), 2).double().numpy()
     low, high = tok.normalizer.q_low.astype(np.float64), tok.normalizer.q_high.astype(np.float64)
     half = np.where((high - low) / 2 < tok.normalizer.eps, 1.0, (high - low) / 2)
-    np.testing.assert_allclose(tok.decode(ids, num_steps=2), norm * half + (high + low) / 2, atol=1e-5)
+    raw = norm * half + (high + low) / 2
+    # MT10's gripper takes 4 values in training (-1, 0, 0.6, 1): decoding snaps it to the nearest one
+    assert tok.normalizer.discrete_dims == [3]
+    levels = np.asarray(dict(tok.normalizer.levels)[3])
+    np.testing.assert_allclose(levels, [-1.0, 0.0, 0.6, 1.0], atol=1e-6)
+    raw[..., 3] = levels[np.abs(raw[..., 3, None] - levels).argmin(-1)]
+    np.testing.assert_allclose(tok.decode(ids, num_steps=2), raw, atol=1e-5)
 
 
 def test_save_load_bit_exact(tok, chunks, tmp_path):
@@ -92,6 +98,34 @@ def test_normalizer_round_trip_and_constant_dims():
         QuantileNormalizer.from_dict(json.loads(json.dumps(norm.to_dict()))).q_low.tolist()
         == norm.q_low.tolist()
     )
+
+
+def test_normalizer_discrete_levels_found_snapped_and_saved():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(1000, 4)).astype(np.float32)
+    a[:, 1] = rng.choice([-0.04, 0.08], 1000)  # a gripper: open / closed
+    a[:, 2] = rng.choice([-1.0, 0.0, 0.6, 1.0], 1000)
+    a[:, 3] = 0.5  # constant: centred, not discrete
+    assert QuantileNormalizer.fit(a).levels == ()  # off unless asked
+    norm = QuantileNormalizer.fit(a, max_levels=4)
+    assert norm.discrete_dims == [1, 2] and norm.constant_dims == [3]
+    np.testing.assert_allclose(dict(norm.levels)[1], [-0.04, 0.08], rtol=1e-6)
+    assert QuantileNormalizer.fit(a, max_levels=3).discrete_dims == [1]  # 4 values > 3
+    assert QuantileNormalizer.fit(a[:16], max_levels=4).levels == ()  # too few rows to tell
+    x = torch.tensor([[0.3, -0.9, 0.2, 0.0], [0.3, 0.1, 0.35, 0.0]])  # normalized
+    snapped = norm.snap(x)
+    raw = norm.unnormalize(snapped)
+    torch.testing.assert_close(raw[:, 1], torch.tensor([-0.04, 0.08]))
+    torch.testing.assert_close(raw[:, 2], torch.tensor([0.0, 0.6]))
+    assert torch.equal(snapped[:, [0, 3]], x[:, [0, 3]])  # the other dims are untouched
+    again = QuantileNormalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
+    assert again.levels == norm.levels
+    old = {k: v for k, v in norm.to_dict().items() if k != "levels"}  # a file from before levels
+    assert QuantileNormalizer.from_dict(old).levels == ()
+    with pytest.raises(ValueError, match=r"levels of dim 7 are invalid: \[0.0, 1.0\]"):
+        QuantileNormalizer.from_dict({**old, "levels": {"7": [0.0, 1.0]}})
+    with pytest.raises(ValueError, match="max_levels must be an int >= 0, got -1"):
+        norm.with_levels(a, -1)
 
 
 # ---- bad input ----------------------------------------------------------------------------------

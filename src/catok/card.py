@@ -174,6 +174,13 @@ def model_card(
         "tokenizer normalizes raw actions itself, so pass actions in raw units.",
         "",
     ]
+    levels = getattr(getattr(tokenizer, "normalizer", None), "levels", ())
+    if levels:
+        out += [
+            "Discrete action dims (decoding snaps each to its nearest value seen in training): "
+            + "; ".join(f"dim {dim}: {', '.join(f'{v:g}' for v in values)}" for dim, values in levels) + ".",
+            "",
+        ]
     out += ["## Held-out metrics", "", *_metrics_section(metrics), ""]
     out += [
         "## How to load",

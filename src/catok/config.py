@@ -386,6 +386,10 @@ class TrainConfig:
     # Publish the weights of the evaluation step with the lowest held-out MSE (1 flow step) rather
     # than the last ones: small data overfits. Needs a validation split.
     keep_best: bool = True
+    # Action dims with at most this many distinct values in the training rows (a gripper commanded
+    # open or closed) are recorded as discrete in the normalizer, and decoding snaps them to the
+    # nearest recorded value (catok.normalize; beyond the paper). 0 = off.
+    discrete_levels: int = 8
 
     def __post_init__(self) -> None:
         if self.steps <= 0:
@@ -400,6 +404,9 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.restart_until <= 1.0:
             raise ValueError(f"restart_until must be in [0, 1], got {self.restart_until}")
+        if not isinstance(self.discrete_levels, int) or isinstance(self.discrete_levels, bool) \
+                or self.discrete_levels < 0:
+            raise ValueError(f"discrete_levels must be an int >= 0, got {self.discrete_levels!r}")
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

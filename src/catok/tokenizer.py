@@ -90,7 +90,10 @@ class CATokTokenizer:
     def decode_normalized(
         self, ids: torch.Tensor, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None
     ) -> torch.Tensor:
-        """(B, K) int64 -> normalized chunks (B, H, D), no checks (``lean``: see ``decode``)."""
+        """(B, K) int64 -> normalized chunks (B, H, D), no checks (``lean``: see ``decode``).
+
+        Discrete dims of the normalizer (a gripper's open/closed commands) are snapped to their
+        nearest recorded value (``QuantileNormalizer.snap``)."""
         lean = self.model.lean_decode if lean is None else lean
         if not lean or self.model.training or self.model.decoder.training:
             self.model.eval()  # the lean path skips this walk over every submodule when it is not needed
@@ -101,7 +104,7 @@ class CATokTokenizer:
             if gen is not None:
                 x0 = torch.randn(part.shape[0], self.horizon, self.action_dim, generator=gen).to(self.device)
             out.append(self.model.decode(part.to(self.device), num_steps, x0, lean=lean).cpu())
-        return out[0] if len(out) == 1 else torch.cat(out)
+        return self.normalizer.snap(out[0] if len(out) == 1 else torch.cat(out))
 
     @torch.inference_mode()
     def search_normalized(self, x: torch.Tensor, candidates: int = 4, sweeps: int = 1) -> torch.Tensor:

@@ -100,8 +100,11 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def fit_normalizer(data: EpisodeData, episodes: np.ndarray, seed: int) -> QuantileNormalizer:
-    """q01/q99 per dim on the training episodes' actions (a random sample of rows if very large)."""
+def fit_normalizer(
+    data: EpisodeData, episodes: np.ndarray, seed: int, max_levels: int = 0
+) -> QuantileNormalizer:
+    """q01/q99 per dim on the training episodes' actions (a random sample of rows if very large),
+    and the dims with at most ``max_levels`` distinct values there (``QuantileNormalizer.with_levels``)."""
     starts, ends = data.episode_starts[episodes], data.episode_ends[episodes]
     total = int((ends - starts).sum())
     if total <= MAX_NORMALIZER_ROWS:
@@ -109,7 +112,7 @@ def fit_normalizer(data: EpisodeData, episodes: np.ndarray, seed: int) -> Quanti
     else:
         ds = ChunkDataset(data, episodes, horizon=1)
         rows = ds.sample(np.random.default_rng(seed), MAX_NORMALIZER_ROWS)[:, 0]
-    return QuantileNormalizer.fit(rows)
+    return QuantileNormalizer.fit(rows, max_levels=max_levels)
 
 
 def validation_metrics(
@@ -192,6 +195,9 @@ def _run(
         logger.warning(warning)
     if normalizer.constant_dims and acc.is_main_process:
         logger.warning("action dims %s are constant in the training data", normalizer.constant_dims)
+    if normalizer.levels and acc.is_main_process:
+        logger.info("discrete action dims (decoding snaps them to these raw values): %s",
+                    "; ".join(f"{dim}: {list(values)}" for dim, values in normalizer.levels))
 
     torch.manual_seed(cfg.seed)
     model = CATokModel(model_config)
@@ -366,7 +372,7 @@ def train(
         episode_split = split_data(data, cfg.val_fraction, cfg.seed) if given_split is None else given_split
         train_eps, val_eps = episode_split.train, episode_split.val
         split = episode_split.to_dict()
-        normalizer = fit_normalizer(data, train_eps, cfg.seed)
+        normalizer = fit_normalizer(data, train_eps, cfg.seed, cfg.discrete_levels)
     train_ds = ChunkDataset(data, train_eps, model_config.horizon, cfg.stride)
     val_ds = ChunkDataset(data, val_eps, model_config.horizon, cfg.stride) if len(val_eps) else None
     if len(train_ds) == 0:
@@ -412,6 +418,9 @@ def train_on_chunks(
         raise ValueError(
             f"train_chunks must be (N, {model_config.horizon}, {model_config.action_dim}), got {chunks.shape}"
         )
+    if train_config.discrete_levels and not normalizer.levels:
+        rows = chunks.reshape(-1, chunks.shape[-1])  # (N*H, D)
+        normalizer = normalizer.with_levels(rows, train_config.discrete_levels)
     x_val = None
     if val_chunks is not None and len(val_chunks):
         v = np.asarray(val_chunks, np.float32)

@@ -180,10 +180,11 @@ class CATokAdapter(ActionTokenizer):
         Annealing masks the *leading* floor(tK) tokens, so a zeroed tail at t=0 is not a pattern
         the flow decoders (catok, catok-b) saw in training; ablation C's random masking covers it.
         """
-        model = self._require_tokenizer().model.eval()
+        tok = self._require_tokenizer()
+        model = tok.model.eval()
         ids = ids.to(next(model.parameters()).device)
         keep = torch.arange(self.num_tokens, device=ids.device)[None].expand(ids.shape[0], -1) < k  # (B, K)
-        return model.decode(ids, num_steps, keep=keep).cpu()
+        return tok.normalizer.snap(model.decode(ids, num_steps, keep=keep).cpu())  # as decode_normalized
 
     def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
         """Decode from the first k tokens, the rest zeroed (see ``decode_with_zeroed_tail``)."""
