@@ -105,13 +105,32 @@ def allocate(zt: np.ndarray, total: int, max_bits: int = 16) -> np.ndarray:
     return bits
 
 
+def spec_bits(spec: str) -> np.ndarray:
+    """'32x6' (32 components of 6 bits) or '8x10+8x6+16x4' (in the order of the components'
+    variance) -> the bits per component."""
+    try:
+        parts = [tuple(int(v) for v in part.split("x")) for part in spec.split("+")]
+        if any(len(p) != 2 or p[0] < 1 or p[1] < 1 for p in parts):
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"--scalar wants NxB or NxB+NxB+..., got {spec!r}") from None
+    return np.concatenate([np.full(n, b) for n, b in parts])
+
+
+def scalar_title(spec: str) -> str:
+    bits = spec_bits(spec)
+    if "+" not in spec:
+        return f"PCA {len(bits)} on a grid, {bits[0]} bits each"
+    return f"PCA {len(bits)} on a grid, {spec.replace('+', ' + ')} bits ({int(bits.sum())} in all)"
+
+
 def score(rec: np.ndarray, gt: np.ndarray) -> dict:
     out = metrics.reconstruction_metrics(rec, gt)
     return {"mse": float(out["mse"]), "vrr": {k: float(v) for k, v in out["vrr"].items()}}
 
 
 def one(name: str, ns: list[int], codes: list[tuple[int, int]], tokens: int, size: int, iters: int,
-        seed: int, scalar: list[tuple[int, int]] = (), scalar_bits: list[int] = ()) -> dict:
+        seed: int, scalar: list[str] = (), scalar_bits: list[int] = ()) -> dict:
     data = load_data(name)
     split = split_data(data, 0.1, seed)
     norm = fit_normalizer(data, split.train, seed)
@@ -135,15 +154,18 @@ def one(name: str, ns: list[int], codes: list[tuple[int, int]], tokens: int, siz
         return ((torch.as_tensor(full) @ basis + mu).reshape(va.shape)).float().numpy()
 
     lo, hi, mean = zt_all.min(0), zt_all.max(0), zt_all.mean(0)
-    for n, b in scalar:
-        bits = np.full(n, b)
+    for spec in scalar:
+        bits = spec_bits(spec)
+        n = len(bits)
         zq = grid(zv_all[:, :n], lo[:n], hi[:n], bits, mean[:n])
-        row["scalar"][f"{n}x{b}"] = score(decode(zq), va.float().numpy())
+        row["scalar"][spec] = score(decode(zq), va.float().numpy())
     for total in scalar_bits:
         bits = allocate(zt_all, total)
         zq = grid(zv_all, lo, hi, bits, mean)
+        counts = {str(b): int((bits == b).sum()) for b in range(int(bits.max()), 0, -1) if (bits == b).any()}
         row["scalar_bits"][str(total)] = {**score(decode(zq), va.float().numpy()),
-                                          "components": int((bits > 0).sum()), "max_bits": int(bits.max())}
+                                          "components": int((bits > 0).sum()), "max_bits": int(bits.max()),
+                                          "bit_counts": counts}
     gen = torch.Generator().manual_seed(seed)
     for groups, width in codes:
         p = basis[: groups * width]
@@ -174,7 +196,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ns = [int(n) for n in args.components.split(",")]
     codes = [tuple(int(v) for v in c.split("x")) for c in args.codes.split(",") if c]
-    scalar = [tuple(int(v) for v in c.split("x")) for c in args.scalar.split(",") if c]
+    scalar = [c for c in args.scalar.split(",") if c]
+    for spec in scalar:
+        spec_bits(spec)  # refuse a bad spec before any work
     scalar_bits = [int(b) for b in args.scalar_bits.split(",") if b]
     for g, _ in codes:
         if args.tokens % g:
@@ -204,7 +228,7 @@ def main() -> None:
              "VRR@0.02 / MSE on the held-out episodes of the split `catok train` makes.", "",
              "| data | D | " + " | ".join(
                  [f"PCA {n}" for n in ns] + [f"PCA + RVQ {g}x{w}" for g, w in codes]
-                 + [f"PCA {n} on a grid, {b} bits each" for n, b in scalar]
+                 + [scalar_title(spec) for spec in scalar]
                  + [f"PCA, {t} bits allocated" for t in scalar_bits]) + " |",
              "|---|---|" + "---|" * (len(ns) + len(codes) + len(scalar) + len(scalar_bits))]
     def cell(m: dict) -> str:
@@ -213,7 +237,7 @@ def main() -> None:
     for r in rows:
         cells = [cell(r["continuous"][str(n)]) for n in ns]
         cells += [cell(r["quantized"][f"{g}x{w}"]) for g, w in codes]
-        cells += [cell(r["scalar"][f"{n}x{b}"]) for n, b in scalar]
+        cells += [cell(r["scalar"][spec]) for spec in scalar]
         cells += [cell(r["scalar_bits"][str(t)]) + f" ({r['scalar_bits'][str(t)]['components']} components)"
                   for t in scalar_bits]
         lines.append(f"| {r['data']} | {r['action_dim']} | " + " | ".join(cells) + " |")

@@ -169,6 +169,10 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                  lambda m, t: (_rfsq(m, 8, (16, 8, 8, 4)), t), 1.0),
     "rfsq_mix2": ("residual scalar quantization, 8 latents of 4 numbers of levels (32, 8, 4, 4) x 2 stages "
                   "(10, 6, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (32, 8, 4, 4)), t), 1.0),
+    "rfsq_mix64": ("residual scalar quantization, 8 latents of 4 numbers of levels (64, 4, 4, 4) x 2 "
+                   "stages (12, 4, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (64, 4, 4, 4)), t), 1.0),
+    "rfsq_mix16": ("residual scalar quantization, 8 latents of 4 numbers of levels (16, 16, 4, 4) x 2 "
+                   "stages (8, 8, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (16, 16, 4, 4)), t), 1.0),
     "rfsq_mix5": ("residual scalar quantization, 8 latents of 5 numbers of levels (8, 8, 4, 4, 4) x 2 "
                   "stages (6, 6, 4, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (8, 8, 4, 4, 4)), t), 1.0),
     "rfsq_g12": ("residual scalar quantization, 12 latents of 4 numbers x K / 12 stages of levels 8 (with "

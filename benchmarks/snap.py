@@ -8,7 +8,8 @@ held-out chunks, decoded twice (1 flow step). The chunks are split into those wh
 switches value within the chunk and the rest, where the decoder's blur of a step shows.
 
 Tokenizers come from ``catok bench --save-tokenizers DIR`` (or ``catok train``); the held-out chunks
-are the bench's seeded split of ``--data``.
+are the bench's seeded split of ``--data``. A folder saved before discrete dims existed (the shipped
+ones) gets them from that split's training rows, as its training would have recorded them.
 
     PYTHONPATH=src python benchmarks/snap.py --data synthetic-joint \\
         --tokenizer joint=out/bench_joint/tokenizers/catok --out benchmarks/results/snap
@@ -33,7 +34,7 @@ import torch
 SIGMAS = (0.005, 0.01, 0.02, 0.05)
 
 
-def score_one(tok, data: str, seed: int, max_chunks: int) -> dict:
+def score_one(tok, data: str, seed: int, max_chunks: int, detect: int) -> dict:
     from catok.bench.scoring import Scorer
     from catok.bench.split import split_chunks, subsample
     from catok.data import load_data
@@ -43,6 +44,9 @@ def score_one(tok, data: str, seed: int, max_chunks: int) -> dict:
     train, val, _ = split_chunks(episodes, tok.horizon, 0.1, seed)
     val = val[subsample(len(val), max_chunks)]
     scorer = Scorer(QuantileNormalizer.fit(train.reshape(-1, train.shape[-1])))
+    recorded = bool(tok.normalizer.levels)
+    if not recorded and detect:  # a folder saved before discrete dims: what training would record
+        tok.normalizer = tok.normalizer.with_levels(train.reshape(-1, train.shape[-1]), detect)
     ids = tok.encode(val)
     snapped = tok.decode(ids)
     levels, tok.normalizer = tok.normalizer.levels, dataclasses.replace(tok.normalizer, levels=())
@@ -53,6 +57,7 @@ def score_one(tok, data: str, seed: int, max_chunks: int) -> dict:
     dims = [dim for dim, _ in levels]
     switch = (np.ptp(val[..., dims], axis=1) > 0).any(-1) if dims else np.zeros(len(val), bool)
     out = {"data": data, "chunks": len(val), "discrete_dims": {str(d): list(v) for d, v in levels},
+           "levels_recorded_in_training": recorded,
            "switch_share": float(switch.mean())}
     for name, pred in (("plain", plain), ("snapped", snapped)):
         row = scorer.score(pred, val, SIGMAS)
@@ -69,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tokenizer", action="append", required=True, help="NAME=FOLDER")
     ap.add_argument("--seed", type=int, default=0, help="the bench's split seed")
     ap.add_argument("--max-chunks", type=int, default=0, help="held-out chunks scored (0: all)")
+    ap.add_argument("--detect-levels", type=int, default=8,
+                    help="for a folder without recorded discrete dims: find them in the split's training "
+                         "rows with this many levels at most, as training does (0: score it unsnapped)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -85,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         if not folder:
             raise SystemExit(f"--tokenizer must be NAME=FOLDER, got {spec!r}")
         tok = CATokTokenizer.from_pretrained(folder)
-        rows.append({"name": name, "folder": folder, **score_one(tok, data, args.seed, args.max_chunks)})
+        scored = score_one(tok, data, args.seed, args.max_chunks, args.detect_levels)
+        rows.append({"name": name, "folder": folder, **scored})
     result = {"command": "python benchmarks/snap.py " + shlex.join(sys.argv[1:] if argv is None else argv),
               "seed": args.seed, "threads": args.threads, "loadavg_start": load_start[0],
               "loadavg_end": os.getloadavg()[0], "seconds": time.perf_counter() - start,

@@ -32,24 +32,38 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--preset", default="small")
     ap.add_argument("--encode-search", default="", help="also score CATok with encode-time search, e.g. 4")
+    ap.add_argument("--num-tokens", default="",
+                    help="K per kind where it differs from the preset's, e.g. teleop=24,bimanual=40 "
+                         "(CATok runs as catok-kN: see CATokConfig.with_num_tokens)")
+    ap.add_argument("--save-tokenizers", action="store_true",
+                    help="keep each fitted tokenizer in OUT/<kind>/tok")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "suite"))
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    ks = {}
+    for item in filter(None, args.num_tokens.split(",")):
+        kind, _, k = item.partition("=")
+        if kind not in args.kinds.split(",") or not k.isdigit():
+            raise SystemExit(f"--num-tokens wants KIND=K with KIND among {args.kinds}, got {item!r}")
+        ks[kind] = int(k)
     rows, load0 = [], os.getloadavg()
     for kind in args.kinds.split(","):
         dest = out / kind
+        name = f"catok-k{ks[kind]}" if kind in ks else "catok"
         cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", f"synthetic-{kind}", "--tokenizers",
-               "fast,catok", "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
+               f"fast,{name}", "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
                "--preset", args.preset, "--out", str(dest), "--no-plots", "--no-progress"]
         if args.encode_search:
             cmd += ["--encode-search", args.encode_search]
+        if args.save_tokenizers:
+            cmd += ["--save-tokenizers", str(dest / "tok")]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, env=env)
         res = json.loads((dest / "results.json").read_text())
-        fast, cat = res["tokenizers"]["fast"], res["tokenizers"]["catok"]
+        fast, cat = res["tokenizers"]["fast"], res["tokenizers"][name]
         ratio = cat["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
         rows.append({
             "kind": kind, "action_dim": res["data"]["action_dim"], "episodes": res["data"]["episodes"],
@@ -59,14 +73,15 @@ def main() -> None:
             "met": bool(ratio >= 0.95 and cat["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"]),
             "catok_fit": cat["fit"], "seconds": time.perf_counter() - t0,
         })
-        for name, r in res["tokenizers"].items():  # encode-time search rows: the same trained weights
+        for searched_name, r in res["tokenizers"].items():  # encode-time search rows: the same weights
             if "encode_search" in r:
-                rows[-1].setdefault("search", {})[name] = {
+                rows[-1].setdefault("search", {})[searched_name] = {
                     "vrr": r["vrr"]["0.02"], "mse": r["mse"],
                     "ratio": (r["vrr"]["0.02"] / fast["vrr"]["0.02"]
                               if fast["vrr"]["0.02"] > 0 else float("inf")),
                 }
     summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "preset": args.preset,
+               "num_tokens": ks,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lines = [f"# CATok and FAST on generated data of other kinds ({args.budget_minutes:g}-minute CATok budget, "  # noqa: E501
