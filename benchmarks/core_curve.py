@@ -143,6 +143,7 @@ def main() -> None:
         help="1 by default: on a shared 2-core machine two threads thrash when the other core is busy",
     )
     ap.add_argument("--preset", default="small")
+    ap.add_argument("--num-tokens", type=int, help="override the preset's K (CATokConfig.with_num_tokens)")
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--out", default=str(RESULTS / "core.json"))
     ap.add_argument("--work", default="runs/core_curve")
@@ -174,6 +175,8 @@ def main() -> None:
     if args.extra_train:
         data, split, extra_info = add_training_episodes(data, split, load_data(args.extra_train))
     model_cfg = preset.model.replace(action_dim=data.action_dim)
+    if args.num_tokens:
+        model_cfg = model_cfg.with_num_tokens(args.num_tokens)
     work = Path(args.work)
     budget_s = args.minutes * 60
     # The cosine schedule runs on wall-clock time (robust to a shared, noisy machine); `steps`

@@ -44,7 +44,7 @@ def test_decode_deterministic_and_seeded(tok, chunks):
     assert np.array_equal(s1, s2) and not np.array_equal(s1, s3)
 
 
-def test_decode_is_the_model_decode_unnormalized(tok, chunks):
+def test_decode_is_the_model_decode_unnormalized(tok, chunks, mt10):
     # raw = normalized * (q99 - q01) / 2 + (q99 + q01) / 2 per dim, with no clipping of the output
     ids = tok.encode(chunks)
     with torch.no_grad():
@@ -52,12 +52,16 @@ def test_decode_is_the_model_decode_unnormalized(tok, chunks):
     low, high = tok.normalizer.q_low.astype(np.float64), tok.normalizer.q_high.astype(np.float64)
     half = np.where((high - low) / 2 < tok.normalizer.eps, 1.0, (high - low) / 2)
     raw = norm * half + (high + low) / 2
-    # MT10's gripper takes 4 values in training (-1, 0, 0.6, 1): decoding snaps it to the nearest one
-    assert tok.normalizer.discrete_dims == [3]
-    levels = np.asarray(dict(tok.normalizer.levels)[3])
+    assert tok.normalizer.levels == ()  # the tiny preset records no discrete dims
+    np.testing.assert_allclose(tok.decode(ids, num_steps=2), raw, atol=1e-5)
+    # MT10's gripper takes 4 values in training (-1, 0, 0.6, 1): with them recorded, decoding snaps
+    # that dim to the nearest one and leaves the others as they were
+    snapping = CATokTokenizer(tok.config, tok.normalizer.with_levels(mt10.actions, 8), tok.model)
+    assert snapping.normalizer.discrete_dims == [3]
+    levels = np.asarray(dict(snapping.normalizer.levels)[3])
     np.testing.assert_allclose(levels, [-1.0, 0.0, 0.6, 1.0], atol=1e-6)
     raw[..., 3] = levels[np.abs(raw[..., 3, None] - levels).argmin(-1)]
-    np.testing.assert_allclose(tok.decode(ids, num_steps=2), raw, atol=1e-5)
+    np.testing.assert_allclose(snapping.decode(ids, num_steps=2), raw, atol=1e-5)
 
 
 def test_save_load_bit_exact(tok, chunks, tmp_path):

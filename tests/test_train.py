@@ -188,3 +188,9 @@ def test_codebook_size_auto_keeps_a_grid(tmp_path, capsys):
     assert "quantizer is a fixed grid whose entries need no training data; keeping its 4096 codes" in (
         capsys.readouterr().out)
     assert json.loads((out / "config.json").read_text())["quantizer"]["codebook_size"] == 4096
+    # small-rvq records the discrete dims (MT10's gripper: -1, 0, 0.6, 1); --discrete-levels 0 does not
+    levels = json.loads((out / "normalizer.json").read_text())["levels"]
+    assert list(levels) == ["3"] and [round(v, 3) for v in levels["3"]] == [-1.0, 0.0, 0.6, 1.0]
+    assert main(argv[:-4] + ["--discrete-levels", "0", "--out", str(tmp_path / "off"), "--no-progress",
+                             "--no-eval"]) == 0
+    assert "levels" not in json.loads((tmp_path / "off" / "normalizer.json").read_text())

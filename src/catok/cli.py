@@ -72,7 +72,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
 def _overrides(args: argparse.Namespace, train_cfg):
     changes = {
         k: getattr(args, k)
-        for k in ("steps", "batch_size", "lr", "seed", "ema_decay")
+        for k in ("steps", "batch_size", "lr", "seed", "ema_decay", "discrete_levels")
         if getattr(args, k, None) is not None
     }
     if changes.get("steps") is not None:
@@ -290,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--zero-start", type=float, metavar="F",
                    help="train a share F of each batch at flow time 0 from x_0 = 0, the point one-step "
                    "decoding evaluates (docs/recipe.md, \"Zero-start rows\")")
+    t.add_argument("--discrete-levels", type=int, metavar="N",
+                   help="record the action dims with at most N distinct training values (a gripper's "
+                   "open/closed commands) and snap their decoded values to the nearest one; 0: off "
+                   "(default: the preset's, 8 in small-rvq and 0 elsewhere)")
     t.add_argument("--extra-train", metavar="DATA", help="more episodes, all trained on: the held-out "
                    "episodes stay those of --data, so the run is scored on the same chunks as without them")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")

@@ -388,8 +388,8 @@ class TrainConfig:
     keep_best: bool = True
     # Action dims with at most this many distinct values in the training rows (a gripper commanded
     # open or closed) are recorded as discrete in the normalizer, and decoding snaps them to the
-    # nearest recorded value (catok.normalize; beyond the paper). 0 = off.
-    discrete_levels: int = 8
+    # nearest recorded value (catok.normalize; beyond the paper). 0 = off (8 in `small-rvq`).
+    discrete_levels: int = 0
 
     def __post_init__(self) -> None:
         if self.steps <= 0:

@@ -106,7 +106,10 @@ PRESETS: dict[str, Preset] = {
                 # screen pairs (docs/recipe.md, "The decoder's linear read").
                 decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
             ),
-            _CPU_TRAIN.replace(steps=8000),
+            # Snap the discrete dims (a gripper's open/closed commands) when decoding: held-out
+            # VRR@0.02 +0.028 on joint targets, where the switch chunks go 0.000 -> 0.219
+            # (benchmarks/results/snap.md; docs/recipe.md, "Snapping discrete dims").
+            _CPU_TRAIN.replace(steps=8000, discrete_levels=8),
             "`small` with residual scalar quantization across the tokens (8 latents of 4 numbers x 2 "
             "base-8 digits), the "
             "decoder's linear read and x-prediction: for absolute joint targets and other "
