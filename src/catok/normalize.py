@@ -12,6 +12,7 @@ so a tokenizer never emits a half-closed gripper that no demonstration contains.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,14 +83,19 @@ class QuantileNormalizer:
     def discrete_dims(self) -> list[int]:
         return [dim for dim, _ in self.levels]
 
+    @functools.cached_property
+    def _normalized_levels(self) -> tuple[tuple[int, np.ndarray], ...]:
+        """The discrete dims' levels in normalized units, computed once (``snap`` runs per decode)."""
+        center, half = self._center_scale()
+        return tuple((dim, np.clip((np.asarray(values, np.float64) - center[dim]) / half[dim], -1.0, 1.0))
+                     for dim, values in self.levels)
+
     def snap(self, x: torch.Tensor) -> torch.Tensor:
         """(..., D) normalized -> the same with each discrete dim moved to its nearest level."""
         if not self.levels:
             return x
-        center, half = self._center_scale()
         x = x.clone()
-        for dim, values in self.levels:
-            lv = np.clip((np.asarray(values, np.float64) - center[dim]) / half[dim], -1.0, 1.0)
+        for dim, lv in self._normalized_levels:
             lv = torch.as_tensor(lv, dtype=x.dtype, device=x.device)
             x[..., dim] = lv[(x[..., dim, None] - lv).abs().argmin(-1)]
         return x
