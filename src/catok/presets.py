@@ -63,9 +63,9 @@ _CPU_SMALL_MODEL = CATokConfig(
 )
 
 # The CPU training recipe (docs/recipe.md): peak lr 4e-3 (was 1e-3), warm-up 200 steps, cosine to
-# zero, batch 64. The recipe study found the learning rate the lever at this scale. `k8` trains
-# 6000 steps (its shipped weights); `small` 8000, which the main job's 12 minutes on 2 cores hold
-# since the VQ's nearest-code search was made cheaper (the main job is limited by steps).
+# zero, batch 64. The recipe study found the learning rate the lever at this scale. `small` and `k8`
+# train 6000 steps: the main job's 12 minutes on 2 cores hold them on a machine that runs about 10
+# steps/s (8000, the shipped `metaworld-mt10` weights, took 15+ minutes there; docs/training.md).
 _CPU_TRAIN = TrainConfig(
     steps=6000,
     batch_size=64,
@@ -85,7 +85,7 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "small",
             _CPU_SMALL_MODEL,
-            _CPU_TRAIN.replace(steps=8000),
+            _CPU_TRAIN,
             "CPU main job: width 64, 2+2 layers, one encoder token per timestep, linear queries, "
             "half of each batch at the zero start, K=16, |C|=4096",
         ),
