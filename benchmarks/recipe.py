@@ -53,6 +53,15 @@ def _rfsq(cfg, groups, levels, center=False):
     return cfg.replace(quantizer=q)
 
 
+def _lincode(cfg, levels=None):
+    """``small-rvq`` with the linear code path (quantizer.linear_code), its latents kept; ``levels``
+    replaces the levels of each latent's numbers."""
+    levels = tuple(levels or cfg.quantizer.fsq_levels)
+    q = dataclasses.replace(cfg.quantizer, linear_code=True, fsq_levels=levels,
+                            codebook_size=int(np.prod(levels)), code_dim=len(levels))
+    return cfg.replace(quantizer=q)
+
+
 def _widen(cfg, width):
     return cfg.replace(width=width)
 
@@ -179,6 +188,16 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                  "--num-tokens 24: 48 numbers of 6 bits)", lambda m, t: (_rfsq(m, 12, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g16": ("scalar quantization across the tokens, 16 latents of 4 numbers x 1 stage of levels 8 "
                  "(3 bits per number)", lambda m, t: (_rfsq(m, 16, (8, 8, 8, 8)), t), 1.0),
+    "lincode": ("the linear code path (quantizer.linear_code; with --preset small-rvq): a linear map of the "
+                "chunk into the latents, started from the principal components on the grid",
+                lambda m, t: (_lincode(m), t), 1.0),
+    "lincode_mix": ("the linear code path with levels (16, 8, 8, 4) per latent (8, 6, 6 and 4 bits over 2 "
+                    "stages): the components of most variance on the finest numbers",
+                    lambda m, t: (_lincode(m, (16, 8, 8, 4)), t), 1.0),
+    "lincode_mix2": ("the linear code path with levels (32, 8, 4, 4) per latent (10, 6, 4 and 4 bits)",
+                     lambda m, t: (_lincode(m, (32, 8, 4, 4)), t), 1.0),
+    "lincode_mix5": ("the linear code path with 5 numbers of levels (8, 8, 4, 4, 4) per latent (6, 6, 4, 4 "
+                     "and 4 bits)", lambda m, t: (_lincode(m, (8, 8, 4, 4, 4)), t), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
     "no_read": ("without the decoder's linear read (decoder.linear_read off)",

@@ -458,3 +458,127 @@ def test_rfsq_tokenizer_trains_saves_loads_decodes_lean_and_refuses_search(mt10,
     assert float((plain - lean).abs().max()) < 1e-5
     with pytest.raises(ValueError, match="needs the VQ codebook; this tokenizer's quantizer is 'rfsq'"):
         tok.encode(chunks, search=2)
+
+
+def _lincode_config(levels=(16, 8, 8, 4), groups=4, num_tokens=8, action_dim=3):
+    import dataclasses
+
+    from catok.presets import get_preset
+
+    cfg = get_preset("small-rvq").model.replace(action_dim=action_dim, horizon=10, num_tokens=num_tokens)
+    q = dataclasses.replace(cfg.quantizer, linear_code=True, fsq_levels=levels, code_dim=len(levels),
+                            codebook_size=int(torch.tensor(levels).prod()), rvq_groups=groups)
+    return cfg.replace(quantizer=q)
+
+
+def _linear_grid_code(x, levels, groups, stages, tail=1e-3):
+    """The linear code by hand (numpy, float64): principal components, the ones of most variance on
+    the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail]."""
+    import numpy as np
+
+    flat = x.reshape(len(x), -1).astype(np.float64)
+    mean = flat.mean(0)
+    _, _, vt = np.linalg.svd(flat - mean, full_matrices=False)
+    d = len(levels)
+    slots = sorted(range(groups * d), key=lambda s: (-levels[s % d], s))
+    out = np.tile(mean, (len(x), 1))
+    for rank, slot in enumerate(slots[: len(vt)]):
+        c = (flat - mean) @ vt[rank]
+        lo, hi = np.quantile(c, tail), np.quantile(c, 1 - tail)
+        z = np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1)
+        cells = levels[slot % d] ** stages
+        j = np.minimum(np.floor((z + 1) / 2 * cells), cells - 1)
+        zq = 2 * (j + 0.5) / cells - 1
+        out += np.outer(zq * (hi - lo) / 2 + (hi + lo) / 2, vt[rank])
+    return out.reshape(x.shape)
+
+
+def test_linear_code_starts_as_the_linear_grid_code_by_hand():
+    """After init_linear_code the tokenizer encodes and decodes (1 step, plain and lean) exactly as
+    the principal components on the grid, computed here independently."""
+    import numpy as np
+
+    from catok.model import CATokModel
+
+    cfg = _lincode_config()
+    torch.manual_seed(0)
+    model = CATokModel(cfg)
+    gen = np.random.default_rng(0)
+    t = np.linspace(0, 1, 10)[None, :, None]
+    x = np.tanh(gen.normal(size=(600, 1, 3)) + gen.normal(size=(600, 1, 3)) * t
+                + 0.3 * gen.normal(size=(600, 10, 3)) * 0.2).astype(np.float32)
+    info = model.init_linear_code(torch.from_numpy(x))
+    assert info["components"] == 16 and 0.0 < info["explained_variance"] <= 1.0
+    want = _linear_grid_code(x, (16, 8, 8, 4), groups=4, stages=2)
+    model.eval()
+    with torch.no_grad():
+        ids = model.encode(torch.from_numpy(x))
+        for lean in (False, True):
+            got = model.decode(ids, 1, lean=lean).numpy()
+            inside = np.abs(want) < 1  # decode_clamp clips to the normalized range
+            assert np.abs(got - np.clip(want, -1, 1)).max() < 1e-4, lean
+            assert inside.mean() > 0.9
+    # The numbers with 16 levels (2 stages: 256 cells) took the components of most variance.
+    with torch.no_grad():
+        z = model.quantizer.latent(model.encoder(torch.from_numpy(x)), torch.from_numpy(x))  # (N, G, d)
+    spread = z.std(0)  # (G, d)
+    assert torch.all(spread[:, 0] > 0.05)
+
+
+def test_linear_code_trains_its_map_and_psi_and_refuses_bad_configs():
+    import dataclasses
+
+    from catok.config import CATokConfig
+    from catok.model import CATokModel
+
+    cfg = _lincode_config()
+    model = CATokModel(cfg)
+    x = torch.rand(64, 10, 3) * 2 - 1
+    model.init_linear_code(x)
+    model.loss(x).loss.backward()
+    q = model.quantizer
+    assert q.skip.weight.grad.abs().sum() > 0 and q.proj_in.weight.grad.abs().sum() > 0
+    # A latent pushed past the grid is clipped in value, but its gradient still passes.
+    z = torch.tensor([[-3.0, 0.5, 2.0]], requires_grad=True)
+    bounded = z + (z.clamp(-1.0, 1.0) - z).detach()
+    bounded.sum().backward()
+    assert bounded.tolist() == [[-1.0, 0.5, 1.0]] and z.grad.tolist() == [[1.0, 1.0, 1.0]]
+    with pytest.raises(ValueError, match="linear_code needs kind='rfsq', got kind='vq'"):
+        QuantizerConfig(linear_code=True)
+    with pytest.raises(ValueError, match=r"needs decoder.linear_read=True and decoder.prediction='data'"):
+        CATokConfig(
+            width=64, quantizer=cfg.quantizer, decoder=dataclasses.replace(cfg.decoder, linear_read=False),
+            horizon=10, action_dim=3, num_tokens=8,
+        )
+    with pytest.raises(ValueError, match="init_linear_code needs a model with quantizer.linear_code=True"):
+        CATokModel(cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False))).init_linear_code(x)
+    with pytest.raises(ValueError, match=r"expects normalized chunks \(N >= 2, 10, 3\), got shape \(4, 10, 2\)"):
+        model.init_linear_code(x[:4, :, :2])
+    assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_linear_code_tokenizer_trains_from_the_linear_code_and_round_trips(mt10, tmp_path):
+    """train() starts a linear_code model from the linear code of its training chunks (the first
+    logged loss is already low), and the saved tokenizer decodes as the trained one."""
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    preset = get_preset("small-rvq")
+    cfg = preset.model.replace(action_dim=mt10.action_dim, width=32)
+    cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=True),
+                      encoder=dataclasses.replace(cfg.encoder, depth=1), decoder=dataclasses.replace(cfg.decoder, depth=1))
+    tcfg = preset.train.replace(steps=10, eval_every=10, save_every=10, log_every=1, warmup_steps=2)
+    lin = train(mt10, cfg, tcfg, tmp_path / "lin", progress=False)
+    plain = train(mt10, cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False)), tcfg,
+                  tmp_path / "plain", progress=False)
+    assert lin.history[0]["l_fm"] < 0.5 * plain.history[0]["l_fm"]
+    tok = CATokTokenizer.from_pretrained(lin.out_dir)
+    assert tok.config.quantizer.linear_code
+    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
+    assert np.array_equal(tok.encode(chunks), lin.tokenizer.encode(chunks))
+    np.testing.assert_allclose(tok.decode(tok.encode(chunks)), lin.tokenizer.decode(tok.encode(chunks)), atol=1e-5)

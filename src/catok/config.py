@@ -84,8 +84,21 @@ class QuantizerConfig:
     # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
+    # "rfsq" only (beyond the paper; docs/recipe.md, "The linear code path"): a linear map of the
+    # whole chunk is added to psi's output, each number is bounded by a straight-through clip to
+    # [-1, 1] in place of tanh, and training starts from the linear code of the training chunks
+    # (``CATokModel.init_linear_code``: principal components on the grid, the numbers with more
+    # levels taking the components of more variance, and the decoder's linear read their inverse).
+    # Needs the decoder's linear read and x-prediction.
+    linear_code: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.linear_code, bool):
+            raise ValueError(f"QuantizerConfig.linear_code must be a bool, got {self.linear_code!r}")
+        if self.linear_code and self.kind != "rfsq":
+            raise ValueError(f"QuantizerConfig.linear_code needs kind='rfsq', got kind={self.kind!r}")
+        if self.linear_code and self.center:
+            raise ValueError("QuantizerConfig.linear_code and center cannot be combined: set center=False")
         if self.kind not in ("vq", "fsq", "rvq", "rfsq"):
             raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got {self.kind!r}")
         if self.kind == "rfsq" and self.l2_normalize:
@@ -272,6 +285,12 @@ class CATokConfig:
             raise ValueError(
                 f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
                 f"{self.quantizer.rvq_groups} (each latent gets num_tokens / rvq_groups stages)"
+            )
+        if self.quantizer.linear_code and not (self.decoder.linear_read and self.decoder.prediction == "data"):
+            raise ValueError(
+                "quantizer.linear_code starts the decoder from a linear read of the tokens: it needs "
+                f"decoder.linear_read=True and decoder.prediction='data', got linear_read="
+                f"{self.decoder.linear_read!r}, prediction={self.decoder.prediction!r}"
             )
         for name, heads in (("encoder", self.encoder.num_heads), ("decoder", self.decoder.num_heads)):
             if self.width % heads:

@@ -62,7 +62,9 @@ class CATokModel(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = DualStreamEncoder(config)
-        self.quantizer = make_quantizer(config.width, config.quantizer, config.num_tokens)
+        self.quantizer = make_quantizer(
+            config.width, config.quantizer, config.num_tokens, config.horizon * config.action_dim
+        )
         self.decoder = FlowDecoder(config)
         self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
         self.lean_decode = True
@@ -80,9 +82,83 @@ class CATokModel(nn.Module):
         """Drop the lean-decoding tables (they are rebuilt on the next decode)."""
         self._lean, self._lean_src = None, None
 
+    def quantize(self, x1: torch.Tensor):
+        """Normalized chunks (B, H, D) -> the bottleneck's ``VQOutput`` (a ``linear_code`` quantizer
+        reads the chunk beside the encoder's queries)."""
+        if self.config.quantizer.linear_code:
+            return self.quantizer(self.encoder(x1), x1)
+        return self.quantizer(self.encoder(x1))
+
     def encode(self, x1: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
-        return self.quantizer(self.encoder(x1)).indices
+        return self.quantize(x1).indices
+
+    @torch.no_grad()
+    def init_linear_code(self, chunks: torch.Tensor, tail: float = 1e-3) -> dict:
+        """Start a ``linear_code`` model from the linear code of ``chunks`` (N, H, D), normalized
+        training chunks; returns what was set (for the training log).
+
+        The principal components of the chunks, in order of variance, go to the G x d numbers in
+        order of their levels (``fsq_levels``; more levels first, then latent by latent). Number n
+        reads its component c as 2 (c - lo) / (hi - lo) - 1, with lo, hi the ``tail`` and 1 - ``tail``
+        quantiles of c over the chunks, so that the grid spans the training range. psi's own output
+        starts at zero, so the tokens are at first exactly the linear code's. The decoder's linear
+        read of the last stage's tokens (the full value of every latent) is set to map the
+        numbers back to the chunk, x = mean + sum_n component_n c_n, and the network's own output
+        starts at zero (as always), so decoding reproduces the linear code until training moves it.
+        Numbers beyond the rank of the chunks stay at 0.
+        """
+        q, cfg = self.quantizer, self.config
+        if getattr(q, "skip", None) is None:
+            raise ValueError("init_linear_code needs a model with quantizer.linear_code=True")
+        if chunks.ndim != 3 or chunks.shape[1:] != (cfg.horizon, cfg.action_dim) or len(chunks) < 2:
+            raise ValueError(
+                f"init_linear_code expects normalized chunks (N >= 2, {cfg.horizon}, {cfg.action_dim}), "
+                f"got shape {tuple(chunks.shape)}"
+            )
+        levels = torch.tensor(cfg.quantizer.fsq_levels, dtype=torch.float64)
+        groups, d, stages, k = q.groups, len(levels), q.num_stages, cfg.num_tokens
+        x = chunks.double().flatten(1)  # (N, H*D)
+        mean = x.mean(0)
+        _, _, vt = torch.linalg.svd(x - mean, full_matrices=False)  # (r, H*D), variance order
+        n = groups * d
+        comps = vt[:n]
+        coef = (x - mean) @ comps.T  # (N, r')
+        lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
+        half = ((hi - lo) / 2).clamp(min=1e-6)
+        mid = (hi + lo) / 2
+        # Slots g * d + i, the numbers with more levels first (stable: latent by latent).
+        slots = sorted(range(n), key=lambda s: (-float(levels[s % d]), s))
+        w_skip = torch.zeros(n, x.shape[1], dtype=torch.float64)
+        b_skip = torch.zeros(n, dtype=torch.float64)
+        to_chunk = torch.zeros(x.shape[1], n, dtype=torch.float64)  # number value -> chunk
+        const = mean.clone()
+        for rank, slot in enumerate(slots[: len(comps)]):
+            w_skip[slot] = comps[rank] / half[rank]
+            b_skip[slot] = -(mean @ comps[rank] + mid[rank]) / half[rank]
+            to_chunk[:, slot] = comps[rank] * half[rank]
+            const += comps[rank] * mid[rank]
+        q.skip.weight.copy_(w_skip)
+        q.skip.bias.copy_(b_skip)
+        q.proj_in.weight.zero_()
+        q.proj_in.bias.zero_()
+        # The read of the masked stream: cond_k = phi(value_k) + token_pos_k for an active token.
+        read = self.decoder.read
+        phi_w, phi_b = q.proj_out.weight.double(), q.proj_out.bias.double()  # (W, d), (W,)
+        inv = torch.linalg.pinv(phi_w)  # (d, W)
+        pos = self.decoder.token_pos[0].double()  # (K, W)
+        weight = torch.zeros(x.shape[1], k, cfg.width, dtype=torch.float64)
+        bias = const
+        for g in range(groups):
+            tok = (stages - 1) * groups + g  # the last stage of latent g
+            block = to_chunk[:, g * d : (g + 1) * d] @ inv  # (H*D, W)
+            weight[:, tok] = block
+            bias = bias - block @ (phi_b + pos[tok])
+        read.weight.copy_(weight.reshape(x.shape[1], k * cfg.width))
+        read.bias.copy_(bias)
+        self.clear_decode_cache()
+        explained = float(coef.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
+        return {"components": len(comps), "explained_variance": explained}
 
     def decode(
         self,
@@ -220,7 +296,7 @@ class CATokModel(nn.Module):
     def loss(self, x1: torch.Tensor) -> LossOutput:
         """x1: normalized chunks (B, H, D) -> L = L_FM + alpha L_smooth + beta L_VQ and metrics."""
         cfg = self.config.loss
-        vq = self.quantizer(self.encoder(x1))
+        vq = self.quantize(x1)
         if self.config.decoder.objective == "direct":
             # VQ-VAE ablations: the same loss terms on the one-pass reconstruction.
             v, target = self._direct(vq.quantized), x1

@@ -331,7 +331,7 @@ class ResidualFSQ(nn.Module):
     there is no commitment loss, and every id sequence decodes; ``ema_count`` tracks usage only.
     """
 
-    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int) -> None:
+    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None) -> None:
         super().__init__()
         if num_tokens % config.rvq_groups:
             raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
@@ -341,6 +341,10 @@ class ResidualFSQ(nn.Module):
         levels = list(config.fsq_levels)
         d = len(levels)
         self.proj_in = nn.Linear(width * num_tokens, d * self.groups)  # psi over all K
+        if config.linear_code and chunk_numel is None:
+            raise ValueError("QuantizerConfig.linear_code needs chunk_numel (H x D) for its linear map")
+        # linear_code: the linear map of the chunk (H x D -> G x d) added to psi's output.
+        self.skip = nn.Linear(chunk_numel, d * self.groups) if config.linear_code else None
         self.proj_out = nn.Linear(d, width)  # phi
         self.center = nn.BatchNorm1d(d, affine=False) if config.center else None
         lv = torch.tensor(levels, dtype=torch.float64)
@@ -362,12 +366,19 @@ class ResidualFSQ(nn.Module):
     def codebook_size(self) -> int:
         return self.config.codebook_size
 
-    def latent(self, latent: torch.Tensor) -> torch.Tensor:
-        """(B, K, W) query outputs -> (B, G, d) bounded latents in (-1, 1)."""
+    def latent(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K, W) query outputs (and, with ``linear_code``, the chunks (B, H, D)) -> (B, G, d)
+        bounded latents: tanh, in (-1, 1); with ``linear_code`` a straight-through clip to [-1, 1]
+        (the forward value is clipped, the gradient passes as if it were not)."""
         z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, len(self.config.fsq_levels))
         if self.center is not None:
             z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
-        return torch.tanh(z)
+        if self.skip is None:
+            return torch.tanh(z)
+        if chunk is None:
+            raise ValueError("a linear_code quantizer reads the chunk too: call it as quantizer(latent, chunk)")
+        z = z + self.skip(chunk.flatten(1)).view_as(z)
+        return z + (z.clamp(-1.0, 1.0) - z).detach()
 
     @torch.no_grad()
     def digits(self, zb: torch.Tensor) -> torch.Tensor:
@@ -399,12 +410,12 @@ class ResidualFSQ(nn.Module):
         bias = self.proj_out.bias
         return self._partial(table[self.token_stage, indices] - bias) + bias
 
-    def project(self, latent: torch.Tensor) -> torch.Tensor:
+    def project(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K, W) -> (B, K, d): the bounded latent each token's digit is taken from."""
-        return self.latent(latent).repeat(1, self.num_stages, 1)
+        return self.latent(latent, chunk).repeat(1, self.num_stages, 1)
 
-    def forward(self, latent: torch.Tensor) -> VQOutput:
-        zb = self.latent(latent)  # (B, G, d)
+    def forward(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> VQOutput:
+        zb = self.latent(latent, chunk)  # (B, G, d)
         indices = self.digits(zb.detach())
         if self.training:
             _track_usage(self.ema_count, indices, self.config.ema_decay)
@@ -414,14 +425,14 @@ class ResidualFSQ(nn.Module):
         return VQOutput(self.proj_out(straight), indices, latent.new_zeros(()), target)
 
 
-def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int) -> nn.Module:
+def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None) -> nn.Module:
     """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq"),
     ``ResidualVQ`` ("rvq") or ``ResidualFSQ`` ("rfsq"; both read all ``num_tokens`` query outputs
     together)."""
     if config.kind == "fsq":
         return FSQBottleneck(width, config)
     if config.kind == "rfsq":
-        return ResidualFSQ(width, config, num_tokens)
+        return ResidualFSQ(width, config, num_tokens, chunk_numel)
     if config.kind == "rvq":
         return ResidualVQ(width, config, num_tokens)
     return FactorizedVQ(width, config)

@@ -37,6 +37,8 @@ BEST_NAME = "best.safetensors"
 # Warn when the held-out MSE is this many times the training MSE (and above OVERFIT_MIN_MSE).
 OVERFIT_RATIO = 3.0
 OVERFIT_MIN_MSE = 1e-3
+# Training chunks the linear code (quantizer.linear_code) is fitted on: evenly spaced over the set.
+LINEAR_CODE_CHUNKS = 20_000
 
 
 @dataclass
@@ -212,6 +214,12 @@ def _run(
         if state.get("best") and (folder / BEST_NAME).is_file():
             best.update(step=state["best"]["step"], mse=state["best"]["mse"],
                         state=load_file(str(folder / BEST_NAME)))
+    if model_config.quantizer.linear_code and not resume:  # the same chunks, so the same start, on every rank
+        pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
+        info = model.init_linear_code(normalizer.normalize(torch.from_numpy(train_ds.chunks(pick))))
+        if acc.is_main_process:
+            logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance)",
+                        info["components"], len(pick), info["explained_variance"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
