@@ -551,8 +551,9 @@ def test_linear_code_trains_its_map_and_psi_and_refuses_bad_configs():
             horizon=10, action_dim=3, num_tokens=8,
         )
     with pytest.raises(ValueError, match="init_linear_code needs a model with quantizer.linear_code=True"):
-        CATokModel(cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False))).init_linear_code(x)
-    with pytest.raises(ValueError, match=r"expects normalized chunks \(N >= 2, 10, 3\), got shape \(4, 10, 2\)"):
+        off = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False))
+        CATokModel(off).init_linear_code(x)
+    with pytest.raises(ValueError, match=r"chunks \(N >= 2, 10, 3\), got shape \(4, 10, 2\)"):
         model.init_linear_code(x[:4, :, :2])
     assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
@@ -571,7 +572,8 @@ def test_linear_code_tokenizer_trains_from_the_linear_code_and_round_trips(mt10,
     preset = get_preset("small-rvq")
     cfg = preset.model.replace(action_dim=mt10.action_dim, width=32)
     cfg = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=True),
-                      encoder=dataclasses.replace(cfg.encoder, depth=1), decoder=dataclasses.replace(cfg.decoder, depth=1))
+                      encoder=dataclasses.replace(cfg.encoder, depth=1),
+                      decoder=dataclasses.replace(cfg.decoder, depth=1))
     tcfg = preset.train.replace(steps=10, eval_every=10, save_every=10, log_every=1, warmup_steps=2)
     lin = train(mt10, cfg, tcfg, tmp_path / "lin", progress=False)
     plain = train(mt10, cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False)), tcfg,
@@ -581,4 +583,5 @@ def test_linear_code_tokenizer_trains_from_the_linear_code_and_round_trips(mt10,
     assert tok.config.quantizer.linear_code
     chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
     assert np.array_equal(tok.encode(chunks), lin.tokenizer.encode(chunks))
-    np.testing.assert_allclose(tok.decode(tok.encode(chunks)), lin.tokenizer.decode(tok.encode(chunks)), atol=1e-5)
+    ids = tok.encode(chunks)
+    np.testing.assert_allclose(tok.decode(ids), lin.tokenizer.decode(ids), atol=1e-5)

@@ -286,7 +286,8 @@ class CATokConfig:
                 f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
                 f"{self.quantizer.rvq_groups} (each latent gets num_tokens / rvq_groups stages)"
             )
-        if self.quantizer.linear_code and not (self.decoder.linear_read and self.decoder.prediction == "data"):
+        reads = self.decoder.linear_read and self.decoder.prediction == "data"
+        if self.quantizer.linear_code and not reads:
             raise ValueError(
                 "quantizer.linear_code starts the decoder from a linear read of the tokens: it needs "
                 f"decoder.linear_read=True and decoder.prediction='data', got linear_read="

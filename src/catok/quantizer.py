@@ -331,7 +331,9 @@ class ResidualFSQ(nn.Module):
     there is no commitment loss, and every id sequence decodes; ``ema_count`` tracks usage only.
     """
 
-    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None) -> None:
+    def __init__(
+        self, width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None
+    ) -> None:
         super().__init__()
         if num_tokens % config.rvq_groups:
             raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
@@ -376,7 +378,7 @@ class ResidualFSQ(nn.Module):
         if self.skip is None:
             return torch.tanh(z)
         if chunk is None:
-            raise ValueError("a linear_code quantizer reads the chunk too: call it as quantizer(latent, chunk)")
+            raise ValueError("a linear_code quantizer reads the chunk too: call quantizer(latent, chunk)")
         z = z + self.skip(chunk.flatten(1)).view_as(z)
         return z + (z.clamp(-1.0, 1.0) - z).detach()
 
@@ -425,7 +427,9 @@ class ResidualFSQ(nn.Module):
         return VQOutput(self.proj_out(straight), indices, latent.new_zeros(()), target)
 
 
-def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None) -> nn.Module:
+def make_quantizer(
+    width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None
+) -> nn.Module:
     """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq"),
     ``ResidualVQ`` ("rvq") or ``ResidualFSQ`` ("rfsq"; both read all ``num_tokens`` query outputs
     together)."""
