@@ -198,6 +198,10 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                      lambda m, t: (_lincode(m, (32, 8, 4, 4)), t), 1.0),
     "lincode_mix5": ("the linear code path with 5 numbers of levels (8, 8, 4, 4, 4) per latent (6, 6, 4, 4 "
                      "and 4 bits)", lambda m, t: (_lincode(m, (8, 8, 4, 4, 4)), t), 1.0),
+    "lc_slow10": ("the layers the linear code sets at 1/10 of the learning rate (linear_code_lr_scale)",
+                  lambda m, t: (m, t.replace(linear_code_lr_scale=0.1)), 1.0),
+    "lc_slow30": ("the layers the linear code sets at 1/30 of the learning rate (linear_code_lr_scale)",
+                  lambda m, t: (m, t.replace(linear_code_lr_scale=1 / 30)), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
     "no_read": ("without the decoder's linear read (decoder.linear_read off)",

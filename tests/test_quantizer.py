@@ -585,3 +585,44 @@ def test_linear_code_tokenizer_trains_from_the_linear_code_and_round_trips(mt10,
     assert np.array_equal(tok.encode(chunks), lin.tokenizer.encode(chunks))
     ids = tok.encode(chunks)
     np.testing.assert_allclose(tok.decode(ids), lin.tokenizer.decode(ids), atol=1e-5)
+
+
+def test_linear_code_lr_scale_slows_exactly_the_layers_the_linear_code_sets():
+    """param_groups puts psi, phi, the chunk map and the read in groups of their own, whose lr the
+    loop scales; every parameter is in exactly one group; other models keep the two groups."""
+    import dataclasses
+
+    import numpy as np
+
+    from catok.model import CATokModel
+    from catok.train import LINEAR_CODE_LAYERS, param_groups
+    from catok.training import LoopConfig, run_loop
+
+    cfg = _lincode_config()
+    model = CATokModel(cfg)
+    name_of = {id(p): n for n, p in model.named_parameters()}
+    groups = param_groups(model, 0.01, linear_code_lr_scale=0.1)
+    seen = [name_of[id(p)] for g in groups for p in g["params"]]
+    assert sorted(seen) == sorted(name_of.values())
+    slow = {name_of[id(p)] for g in groups if g["lr_scale"] == 0.1 for p in g["params"]}
+    assert slow == {n for n in name_of.values() if n.startswith(LINEAR_CODE_LAYERS)}
+    layers = {"quantizer.skip", "quantizer.proj_in", "quantizer.proj_out", "decoder.read"}
+    assert {n.rsplit(".", 1)[0] for n in slow} == layers
+    plain = CATokModel(cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False)))
+    assert [g["lr_scale"] for g in param_groups(plain, 0.01, linear_code_lr_scale=0.1)] == [1.0, 1.0]
+    x = torch.rand(8, 10, 3) * 2 - 1
+    model.init_linear_code(x)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+
+    def loss_fn(m, batch):
+        out = m(batch)
+        return out.loss, out.metrics
+
+    # Adam's first step moves every parameter with a gradient by its group's lr (|m / sqrt(v)| = 1).
+    loop = LoopConfig(steps=1, lr=1e-3, log_every=1, save_every=10**6)
+    run_loop(model, groups, lambda step, rng: x, loss_fn, loop, None, write_model=lambda folder: None,
+             progress=False)
+    moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in model.named_parameters()}
+    fast = max(v for n, v in moved.items() if n not in slow)
+    assert np.isclose(fast, 1e-3, rtol=0.05)
+    assert np.isclose(max(moved[n] for n in slow), 1e-4, rtol=0.05)

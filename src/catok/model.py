@@ -51,6 +51,11 @@ class LeanTables(NamedTuple):
     start: tuple  # ``FlowDecoder.zero_start`` at t = 0
 
 
+# init_linear_code leaves out principal components whose training range (normalized units) is
+# below this.
+MIN_COMPONENT_RANGE = 1e-4
+
+
 class CATokModel(nn.Module):
     """Encoder -> factorized VQ -> flow decoder.
 
@@ -106,7 +111,8 @@ class CATokModel(nn.Module):
         read of the last stage's tokens (the full value of every latent) is set to map the
         numbers back to the chunk, x = mean + sum_n component_n c_n, and the network's own output
         starts at zero (as always), so decoding reproduces the linear code until training moves it.
-        Numbers beyond the rank of the chunks stay at 0.
+        Numbers beyond the rank of the chunks (components whose range is below
+        ``MIN_COMPONENT_RANGE``) stay at 0.
         """
         q, cfg = self.quantizer, self.config
         if getattr(q, "skip", None) is None:
@@ -125,8 +131,11 @@ class CATokModel(nn.Module):
         comps = vt[:n]
         coef = (x - mean) @ comps.T  # (N, r')
         lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
-        half = ((hi - lo) / 2).clamp(min=1e-6)
-        mid = (hi + lo) / 2
+        # A component that spans almost nothing (beyond the rank of the chunks) is left out: its
+        # grid would need a huge weight to stretch it.
+        keep = (hi - lo) > MIN_COMPONENT_RANGE
+        comps, coef, lo, hi = comps[keep], coef[:, keep], lo[keep], hi[keep]
+        half, mid = (hi - lo) / 2, (hi + lo) / 2
         # Slots g * d + i, the numbers with more levels first (stable: latent by latent).
         slots = sorted(range(n), key=lambda s: (-float(levels[s % d]), s))
         w_skip = torch.zeros(n, x.shape[1], dtype=torch.float64)

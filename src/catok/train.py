@@ -94,12 +94,33 @@ def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
     return None
 
 
-def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
-    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings."""
-    decay, no_decay = [], []
+# The layers a linear-code start sets (CATokModel.init_linear_code); TrainConfig.linear_code_lr_scale
+# scales their learning rate.
+LINEAR_CODE_LAYERS = ("quantizer.skip.", "quantizer.proj_in.", "quantizer.proj_out.", "decoder.read.")
+
+
+def param_groups(
+    model: torch.nn.Module, weight_decay: float, linear_code_lr_scale: float = 1.0
+) -> list[dict]:
+    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings.
+
+    With ``linear_code_lr_scale`` != 1 and a ``linear_code`` model, the layers of
+    ``LINEAR_CODE_LAYERS`` form groups of their own whose learning rate is scaled by it (the loop
+    reads a group's ``lr_scale``).
+    """
+    linear = getattr(getattr(model, "quantizer", None), "skip", None) is not None
+    slow = linear_code_lr_scale != 1.0 and linear
+    groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
-        (decay if p.dim() >= 2 and "pos" not in name and "queries" not in name else no_decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        decay = p.dim() >= 2 and "pos" not in name and "queries" not in name
+        groups.setdefault((slow and name.startswith(LINEAR_CODE_LAYERS), decay), []).append(p)
+    out = []
+    for (is_slow, decay) in ((False, True), (False, False), (True, True), (True, False)):
+        if (is_slow, decay) in groups or not is_slow:
+            out.append({"params": groups.get((is_slow, decay), []),
+                        "weight_decay": weight_decay if decay else 0.0,
+                        "lr_scale": linear_code_lr_scale if is_slow else 1.0})
+    return out
 
 
 def fit_normalizer(
@@ -294,7 +315,8 @@ def _run(
         schedule_seconds=cfg.schedule_seconds, ema_decay=cfg.ema_decay,
     )
     result = run_loop(
-        model, param_groups(model, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
+        model, param_groups(model, cfg.weight_decay, cfg.linear_code_lr_scale), batch_fn, loss_fn, loop_cfg,
+        out,
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
         accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
         on_log=on_log, callback=user_callback if callback is not None else None,

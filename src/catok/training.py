@@ -349,7 +349,7 @@ def run_loop(
         frac = schedule_progress(step, elapsed, cfg)
         factor = lr_factor(step, frac, cfg.warmup_steps, cfg.min_lr_ratio)
         for group in optimizer.param_groups:
-            group["lr"] = cfg.lr * factor
+            group["lr"] = cfg.lr * factor * group.get("lr_scale", 1.0)
         if before_step is not None:
             before_step(step, frac)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
