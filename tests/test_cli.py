@@ -197,7 +197,7 @@ def test_data_info(capsys):
 def test_presets_listed(capsys):
     assert main(["presets"]) == 0
     out = capsys.readouterr().out
-    for name in ("libero", "bridge", "robotwin", "small", "small-rvq", "k8", "tiny"):
+    for name in ("libero", "bridge", "robotwin", "small", "small-rvq", "small-lin", "k8", "tiny"):
         assert name in out
 
 

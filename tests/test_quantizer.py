@@ -326,7 +326,7 @@ def test_rvq_tokenizer_trains_saves_loads_decodes_lean_and_searches(mt10, tmp_pa
     assert bool((err_search <= err_plain + 1e-6).all())
 
 
-@pytest.mark.parametrize("name", ["small", "small-rvq", "k8"])
+@pytest.mark.parametrize("name", ["small", "small-rvq", "small-lin", "k8"])
 def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
     from catok import get_preset
     from catok.model import CATokModel
@@ -343,9 +343,11 @@ def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
         ids = model.encode(x)
         assert ids.shape == (8, cfg.num_tokens) and int(ids.max()) < cfg.quantizer.codebook_size
         assert model.decode(ids, 1).shape == x.shape
-    if name == "small-rvq":
+    if name in ("small-rvq", "small-lin"):
         q = cfg.quantizer
-        assert (q.kind, q.rvq_groups, q.fsq_levels, q.codebook_size) == ("rfsq", 8, (8, 8, 8, 8), 4096)
+        levels = (8, 8, 8, 8) if name == "small-rvq" else (8, 8, 4, 4, 4)
+        assert (q.kind, q.rvq_groups, q.fsq_levels, q.codebook_size) == ("rfsq", 8, levels, 4096)
+        assert q.linear_code == (name == "small-lin")
 
 
 def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3, center=False):

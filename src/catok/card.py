@@ -81,7 +81,9 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             *(
                 [("quantizer", f"residual across the tokens: {config.quantizer.rvq_groups} latent(s) x "
                   f"{config.num_tokens // config.quantizer.rvq_groups} stages"
-                  + (" of scalar digits" if config.quantizer.kind == "rfsq" else ""))]
+                  + (" of scalar digits" if config.quantizer.kind == "rfsq" else "")
+                  + (", started from the linear code of the training chunks (principal components on "
+                     "the grid)" if config.quantizer.linear_code else ""))]
                 if config.quantizer.kind in ("rvq", "rfsq")
                 else []
             ),

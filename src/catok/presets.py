@@ -62,6 +62,22 @@ _CPU_SMALL_MODEL = CATokConfig(
     loss=LossConfig(zero_start_fraction=0.5),
 )
 
+# Residual scalar quantization across the token positions: 8 latents of 4 numbers per chunk, 2
+# base-8 digits each (6 bits per number) on a fixed grid (docs/recipe.md, "Residual scalar
+# quantization"); beyond the paper, for level-dominated data such as absolute joint targets, whose
+# held-out chunks a fitted codebook does not cover. The decoder's linear read of the tokens
+# (docs/recipe.md, "The decoder's linear read"), beyond the paper: held-out MSE -56 to -69% on joint
+# targets at 1000 steps.
+_SMALL_RVQ_MODEL = _CPU_SMALL_MODEL.replace(
+    quantizer=QuantizerConfig(
+        codebook_size=4096, code_dim=4, kind="rfsq", fsq_levels=(8, 8, 8, 8), l2_normalize=False,
+        rvq_groups=8,
+    ),
+    # x-prediction with the read: -9 to -28% held-out MSE over the read alone in 6 of 6 screen pairs
+    # (docs/recipe.md, "The decoder's linear read").
+    decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
+)
+
 # The CPU training recipe (docs/recipe.md): peak lr 4e-3 (was 1e-3), warm-up 200 steps, cosine to
 # zero, batch 64. The recipe study found the learning rate the lever at this scale. `small` and `k8`
 # train 6000 steps: the main job's 12 minutes on 2 cores hold them on a machine that runs about 10
@@ -91,21 +107,7 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "small-rvq",
-            # Residual scalar quantization across the token positions: 8 latents of 4 numbers per
-            # chunk, 2 base-8 digits each (6 bits per number) on a fixed grid (docs/recipe.md,
-            # "Residual scalar quantization"); beyond the paper, for level-dominated data such as
-            # absolute joint targets, whose held-out chunks a fitted codebook does not cover.
-            # The decoder's linear read of the tokens (docs/recipe.md, "The decoder's linear read"),
-            # beyond the paper: held-out MSE -56 to -69% on joint targets at 1000 steps.
-            _CPU_SMALL_MODEL.replace(
-                quantizer=QuantizerConfig(
-                    codebook_size=4096, code_dim=4, kind="rfsq", fsq_levels=(8, 8, 8, 8), l2_normalize=False,
-                    rvq_groups=8,
-                ),
-                # x-prediction with the read: -9 to -28% held-out MSE over the read alone in 6 of 6
-                # screen pairs (docs/recipe.md, "The decoder's linear read").
-                decoder=dataclasses.replace(_CPU_SMALL_MODEL.decoder, linear_read=True, prediction="data"),
-            ),
+            _SMALL_RVQ_MODEL,
             # Snap the discrete dims (a gripper's open/closed commands) when decoding: held-out
             # VRR@0.02 +0.028 on joint targets, where the switch chunks go 0.000 -> 0.219
             # (benchmarks/results/snap.md; docs/recipe.md, "Snapping discrete dims").
@@ -114,6 +116,23 @@ PRESETS: dict[str, Preset] = {
             "base-8 digits), the "
             "decoder's linear read and x-prediction: for absolute joint targets and other "
             "level-dominated data",
+        ),
+        Preset(
+            "small-lin",
+            # `small-rvq` started from the linear code of the training chunks (docs/recipe.md, "The
+            # linear code path"; beyond the paper): a linear map of the chunk into the latents, each
+            # latent 5 numbers of levels (8, 8, 4, 4, 4) x 2 stages (6, 6, 4, 4, 4 bits: more numbers
+            # than 4 x 6 bits in the same 12 bits per token), the principal components of most
+            # variance on the finest numbers, and the layers that start set training at 1/30 of the
+            # learning rate, so that training refines the start rather than overwriting it.
+            _SMALL_RVQ_MODEL.replace(
+                quantizer=dataclasses.replace(
+                    _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True
+                ),
+            ),
+            _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=1 / 30),
+            "`small-rvq` started from the linear code of the training chunks (a linear map of the chunk "
+            "into 8 latents of 5 numbers of levels 8, 8, 4, 4, 4 x 2 stages): for data unlike Meta-World",
         ),
         Preset(
             "k8",
