@@ -608,7 +608,7 @@ def test_linear_code_lr_scale_slows_exactly_the_layers_the_linear_code_sets():
     assert sorted(seen) == sorted(name_of.values())
     slow = {name_of[id(p)] for g in groups if g["lr_scale"] == 0.1 for p in g["params"]}
     assert slow == {n for n in name_of.values() if n.startswith(LINEAR_CODE_LAYERS)}
-    layers = {"quantizer.skip", "quantizer.proj_in", "quantizer.proj_out", "decoder.read"}
+    layers = {"quantizer.skip", "quantizer.proj_in", "quantizer.proj_out", "decoder.read", "decoder"}
     assert {n.rsplit(".", 1)[0] for n in slow} == layers
     plain = CATokModel(cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code=False)))
     assert [g["lr_scale"] for g in param_groups(plain, 0.01, linear_code_lr_scale=0.1)] == [1.0, 1.0]

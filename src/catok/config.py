@@ -411,14 +411,16 @@ class TrainConfig:
     # nearest recorded value (catok.normalize; beyond the paper). 0 = off (8 in `small-rvq`).
     discrete_levels: int = 0
     # With quantizer.linear_code: the learning rate of the layers the linear code sets (psi, phi,
-    # the linear map of the chunk and the decoder's linear read) is the schedule's times this, so
-    # that the start is refined rather than overwritten (docs/recipe.md, "The linear code path").
+    # the linear map of the chunk, the decoder's linear read and the slot embeddings it reads) is
+    # the schedule's times this, so that the start is refined rather than overwritten; 0 keeps
+    # them as they start: the ids stay the linear code's and the networks learn to decode them
+    # better (docs/recipe.md, "The linear code path").
     linear_code_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         scale = self.linear_code_lr_scale
-        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 < scale <= 1.0):
-            raise ValueError(f"linear_code_lr_scale must be in (0, 1], got {self.linear_code_lr_scale!r}")
+        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 <= scale <= 1.0):
+            raise ValueError(f"linear_code_lr_scale must be in [0, 1], got {self.linear_code_lr_scale!r}")
         if self.steps <= 0:
             raise ValueError(f"steps must be positive, got {self.steps}")
         if self.batch_size <= 0:

@@ -123,14 +123,16 @@ PRESETS: dict[str, Preset] = {
             # linear code path"; beyond the paper): a linear map of the chunk into the latents, each
             # latent 5 numbers of levels (8, 8, 4, 4, 4) x 2 stages (6, 6, 4, 4, 4 bits: more numbers
             # than 4 x 6 bits in the same 12 bits per token), the principal components of most
-            # variance on the finest numbers, and the layers that start set training at 1/30 of the
-            # learning rate, so that training refines the start rather than overwriting it.
+            # variance on the finest numbers. The layers that start sets stay as they start
+            # (linear_code_lr_scale 0): at 1/30 of the learning rate held-out VRR@0.02 on teleop
+            # (K = 30) fell from the start's 0.980 to 0.505 by step 500 and 0.884 at 1500; kept, it
+            # ends at 0.986, the networks learning to decode the ids a little better.
             _SMALL_RVQ_MODEL.replace(
                 quantizer=dataclasses.replace(
                     _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True
                 ),
             ),
-            _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=1 / 30),
+            _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=0.0),
             "`small-rvq` started from the linear code of the training chunks (a linear map of the chunk "
             "into 8 latents of 5 numbers of levels 8, 8, 4, 4, 4 x 2 stages): for data unlike Meta-World",
         ),

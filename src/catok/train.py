@@ -96,7 +96,9 @@ def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
 
 # The layers a linear-code start sets (CATokModel.init_linear_code); TrainConfig.linear_code_lr_scale
 # scales their learning rate.
-LINEAR_CODE_LAYERS = ("quantizer.skip.", "quantizer.proj_in.", "quantizer.proj_out.", "decoder.read.")
+LINEAR_CODE_LAYERS = (
+    "quantizer.skip.", "quantizer.proj_in.", "quantizer.proj_out.", "decoder.read.", "decoder.token_pos"
+)
 
 
 def param_groups(
