@@ -202,6 +202,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                   lambda m, t: (m, t.replace(linear_code_lr_scale=0.1)), 1.0),
     "lc_slow30": ("the layers the linear code sets at 1/30 of the learning rate (linear_code_lr_scale)",
                   lambda m, t: (m, t.replace(linear_code_lr_scale=1 / 30)), 1.0),
+    "lc_keep": ("the layers the linear code sets stay as they start (linear_code_lr_scale 0)",
+                lambda m, t: (m, t.replace(linear_code_lr_scale=0.0)), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
     "no_read": ("without the decoder's linear read (decoder.linear_read off)",
