@@ -202,6 +202,8 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
                   lambda m, t: (m, t.replace(linear_code_lr_scale=0.1)), 1.0),
     "lc_slow30": ("the layers the linear code sets at 1/30 of the learning rate (linear_code_lr_scale)",
                   lambda m, t: (m, t.replace(linear_code_lr_scale=1 / 30)), 1.0),
+    "lc_train": ("the layers the linear code sets train at the full learning rate (linear_code_lr_scale 1)",
+                 lambda m, t: (m, t.replace(linear_code_lr_scale=1.0)), 1.0),
     "lc_keep": ("the layers the linear code sets stay as they start (linear_code_lr_scale 0)",
                 lambda m, t: (m, t.replace(linear_code_lr_scale=0.0)), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
