@@ -124,9 +124,9 @@ PRESETS: dict[str, Preset] = {
             # latent 5 numbers of levels (8, 8, 4, 4, 4) x 2 stages (6, 6, 4, 4, 4 bits: more numbers
             # than 4 x 6 bits in the same 12 bits per token), the principal components of most
             # variance on the finest numbers. The layers that start sets stay as they start
-            # (linear_code_lr_scale 0): at 1/30 of the learning rate held-out VRR@0.02 on teleop
-            # (K = 30) fell from the start's 0.980 to 0.505 by step 500 and 0.884 at 1500; kept, it
-            # ends at 0.986, the networks learning to decode the ids a little better.
+            # (linear_code_lr_scale 0): on teleop (K = 30, 2 seeds, 1000 steps) held-out VRR@0.02
+            # is 0.976 kept, 0.933 at 1/30 of the learning rate and 0.000 at the full rate
+            # (benchmarks/results/recipe_lc_teleop.md).
             _SMALL_RVQ_MODEL.replace(
                 quantizer=dataclasses.replace(
                     _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True
