@@ -112,17 +112,16 @@ def param_groups(
     """
     linear = getattr(getattr(model, "quantizer", None), "skip", None) is not None
     slow = linear_code_lr_scale != 1.0 and linear
-    groups: dict[tuple[bool, bool], list] = {}
+    # (slowed, decayed) -> parameters; the two plain groups come first (the log reads group 0's lr).
+    groups: dict[tuple[bool, bool], list] = {(False, True): [], (False, False): []}
     for name, p in model.named_parameters():
         decay = p.dim() >= 2 and "pos" not in name and "queries" not in name
         groups.setdefault((slow and name.startswith(LINEAR_CODE_LAYERS), decay), []).append(p)
-    out = []
-    for (is_slow, decay) in ((False, True), (False, False), (True, True), (True, False)):
-        if (is_slow, decay) in groups or not is_slow:
-            out.append({"params": groups.get((is_slow, decay), []),
-                        "weight_decay": weight_decay if decay else 0.0,
-                        "lr_scale": linear_code_lr_scale if is_slow else 1.0})
-    return out
+    return [
+        {"params": params, "weight_decay": weight_decay if decay else 0.0,
+         "lr_scale": linear_code_lr_scale if is_slow else 1.0}
+        for (is_slow, decay), params in groups.items()
+    ]
 
 
 def fit_normalizer(
