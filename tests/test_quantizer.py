@@ -345,9 +345,9 @@ def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
         assert model.decode(ids, 1).shape == x.shape
     if name in ("small-rvq", "small-lin"):
         q = cfg.quantizer
-        levels = (8, 8, 8, 8) if name == "small-rvq" else (8, 8, 4, 4, 4)
-        assert (q.kind, q.rvq_groups, q.fsq_levels, q.codebook_size) == ("rfsq", 8, levels, 4096)
-        assert q.linear_code == (name == "small-lin")
+        levels, groups = ((8, 8, 8, 8), 8) if name == "small-rvq" else ((8, 8, 4, 4, 4), 16)
+        assert (q.kind, q.rvq_groups, q.fsq_levels, q.codebook_size) == ("rfsq", groups, levels, 4096)
+        assert q.linear_code == q.allocate_levels == (name == "small-lin")
 
 
 def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3, center=False):
@@ -467,28 +467,29 @@ def _lincode_config(levels=(16, 8, 8, 4), groups=4, num_tokens=8, action_dim=3):
 
     from catok.presets import get_preset
 
-    cfg = get_preset("small-rvq").model.replace(action_dim=action_dim, horizon=10, num_tokens=num_tokens)
+    cfg = get_preset("small-rvq").model.replace(action_dim=action_dim, horizon=10)
     q = dataclasses.replace(cfg.quantizer, linear_code=True, fsq_levels=levels, code_dim=len(levels),
                             codebook_size=int(torch.tensor(levels).prod()), rvq_groups=groups)
-    return cfg.replace(quantizer=q)
+    return cfg.replace(quantizer=q, num_tokens=num_tokens)
 
 
 def _linear_grid_code(x, levels, groups, stages, tail=1e-3):
     """The linear code by hand (numpy, float64): principal components, the ones of most variance on
-    the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail]."""
+    the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail].
+    ``levels``: the d levels of every latent, or (token_levels) one tuple per latent."""
     import numpy as np
 
     flat = x.reshape(len(x), -1).astype(np.float64)
     mean = flat.mean(0)
     _, _, vt = np.linalg.svd(flat - mean, full_matrices=False)
-    d = len(levels)
-    slots = sorted(range(groups * d), key=lambda s: (-levels[s % d], s))
+    per_slot = [n for row in levels for n in row] if isinstance(levels[0], tuple) else list(levels) * groups
+    slots = sorted((s for s in range(len(per_slot)) if per_slot[s] > 1), key=lambda s: (-per_slot[s], s))
     out = np.tile(mean, (len(x), 1))
     for rank, slot in enumerate(slots[: len(vt)]):
         c = (flat - mean) @ vt[rank]
         lo, hi = np.quantile(c, tail), np.quantile(c, 1 - tail)
         z = np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1)
-        cells = levels[slot % d] ** stages
+        cells = per_slot[slot] ** stages
         j = np.minimum(np.floor((z + 1) / 2 * cells), cells - 1)
         zq = 2 * (j + 0.5) / cells - 1
         out += np.outer(zq * (hi - lo) / 2 + (hi + lo) / 2, vt[rank])
@@ -628,3 +629,160 @@ def test_linear_code_lr_scale_slows_exactly_the_layers_the_linear_code_sets():
     fast = max(v for n, v in moved.items() if n not in slow)
     assert np.isclose(fast, 1e-3, rtol=0.05)
     assert np.isclose(max(moved[n] for n in slow), 1e-4, rtol=0.05)
+
+
+# ---- allocated levels (token_levels, allocate_levels) ---------------------------------------------
+
+
+def test_allocate_token_levels_matches_the_exhaustive_optimum_and_fills_every_token():
+    """On uniform coefficients (convex errors) the greedy allocation of one 6-bit token is the best
+    of every split of the bits; levels are powers of two, most first, within the vocabulary."""
+    import itertools
+
+    import numpy as np
+
+    from catok.allocation import allocate_token_levels, grid_errors
+
+    gen = np.random.default_rng(0)
+    coef = gen.uniform(-1, 1, size=(4000, 3)) * np.array([4.0, 1.5, 0.7])
+    lo, hi = coef.min(0), coef.max(0)
+    levels = allocate_token_levels(coef, lo, hi, num_tokens=1, slots=3, codebook_size=64)
+    err = grid_errors(coef, lo, hi, 6)
+    best = min((b for b in itertools.product(range(7), repeat=3) if sum(b) == 6),
+               key=lambda b: sum(err[i, bi] for i, bi in enumerate(b)))
+    assert levels == (tuple(sorted((2**b for b in best), reverse=True)),)
+    assert math_prod(levels[0]) == 64
+    # More tokens: every token's bits are spent, on at most `slots` numbers each.
+    coef = gen.normal(size=(4000, 40)) * np.geomspace(3.0, 0.01, 40)
+    lo, hi = np.quantile(coef, 1e-3, 0), np.quantile(coef, 1 - 1e-3, 0)
+    levels = allocate_token_levels(coef, lo, hi, num_tokens=6, slots=4, codebook_size=4096)
+    assert len(levels) == 6 and all(len(row) == 4 for row in levels)
+    assert all(math_prod(row) == 4096 and list(row) == sorted(row, reverse=True) for row in levels)
+    assert all(n & (n - 1) == 0 for row in levels for n in row)
+    # Too few numbers per token for the bits: at most 2 components of at most 12 bits each per token.
+    levels = allocate_token_levels(coef[:, :1].repeat(8, 1), lo[:1].repeat(8), hi[:1].repeat(8),
+                                   num_tokens=2, slots=2, codebook_size=4096)
+    assert all(sum(n > 1 for n in row) <= 2 for row in levels)
+    with pytest.raises(ValueError, match=r"coefficients \(N >= 2, n >= 1\), got shape \(5,\)"):
+        allocate_token_levels(np.zeros(5), lo, hi, 2, 2, 4096)
+    with pytest.raises(ValueError, match="codebook_size must be >= 2"):
+        allocate_token_levels(coef, lo, hi, 2, 2, 1)
+
+
+def math_prod(row):
+    import math
+
+    return math.prod(row)
+
+
+def _token_levels_quantizer(token_levels, width=3):
+    from catok.quantizer import ResidualFSQ
+
+    d = len(token_levels[0])
+    cfg = QuantizerConfig(kind="rfsq", l2_normalize=False, fsq_levels=(4,) * d, code_dim=d,
+                          codebook_size=4**d, rvq_groups=len(token_levels), token_levels=token_levels)
+    return ResidualFSQ(width=width, config=cfg, num_tokens=len(token_levels))
+
+
+def test_token_levels_digits_and_midpoints_by_hand_and_every_id_decodes():
+    """Each token is its own latent with its own levels; a number of one level is always 0."""
+    q = _token_levels_quantizer(((8, 2), (4, 1)))
+    zb = torch.tensor([[[0.3, -0.9], [-0.6, 0.8]]])  # (B=1, G=2, d=2)
+    ids = q.digits(zb)
+    # token 0: u = (0.65, 0.05) -> digits (5, 0) of levels (8, 2) -> 5 + 8 * 0; token 1: u = 0.2 -> 0.
+    assert ids.tolist() == [[5, 0]]
+    values = q.values(ids)
+    want = torch.tensor([[[2 * 5.5 / 8 - 1, 2 * 0.5 / 2 - 1], [2 * 0.5 / 4 - 1, 0.0]]])
+    assert torch.allclose(values, want)
+    every = torch.arange(16)[:, None].repeat(1, 2)  # ids 0..15 on both tokens (beyond 4: wraps)
+    v = q.values(every)
+    assert torch.isfinite(v).all() and bool((v[:, 1, 1] == 0).all()) and float(v.abs().max()) < 1
+    # Lean lookups agree with the plain ones.
+    table = q.proj_out(q.codebook)
+    assert torch.allclose(q.table_lookup(every, table), q.lookup(every), atol=1e-6)
+
+
+def test_token_levels_config_is_checked_and_round_trips():
+    import dataclasses
+
+    from catok.config import CATokConfig
+
+    base = _lincode_config(levels=(4, 4), groups=4, num_tokens=4)
+    q = dataclasses.replace(base.quantizer, token_levels=((16, 1), (4, 4), (2, 2), (2, 1)), codebook_size=16)
+    cfg = base.replace(quantizer=q)
+    assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match=r"token_levels\[1\] = \(8, 4\) gives 32 ids"):
+        dataclasses.replace(q, token_levels=((16, 1), (8, 4), (2, 2), (2, 1)))
+    with pytest.raises(ValueError, match=r"token_levels\[0\] must be 2 \(code_dim\) ints >= 1"):
+        dataclasses.replace(q, token_levels=((16,), (4, 4), (2, 2), (2, 1)))
+    with pytest.raises(ValueError, match="so rvq_groups must be 3, got 4"):
+        dataclasses.replace(q, token_levels=((16, 1), (4, 4), (2, 2)))
+    with pytest.raises(ValueError, match="allocate_levels .* needs linear_code=True"):
+        dataclasses.replace(q, allocate_levels=True, linear_code=False)
+    with pytest.raises(ValueError, match="rvq_groups must be num_tokens = 8, got 4"):
+        base.replace(num_tokens=8, quantizer=dataclasses.replace(base.quantizer, allocate_levels=True))
+    with pytest.raises(ValueError, match="token_levels fixes the levels of 4 tokens"):
+        cfg.with_num_tokens(6)
+    moved = cfg.replace(quantizer=dataclasses.replace(q, allocate_levels=True)).with_num_tokens(6)
+    assert (moved.num_tokens, moved.quantizer.rvq_groups, moved.quantizer.token_levels) == (6, 6, ())
+
+
+def test_allocated_linear_code_starts_as_the_linear_grid_code_by_hand():
+    """With token_levels the start is the per-token grid code, computed here independently."""
+    import dataclasses
+
+    import numpy as np
+
+    from catok.allocation import levels_for_chunks
+    from catok.model import CATokModel
+
+    gen = np.random.default_rng(1)
+    t = np.linspace(0, 1, 10)[None, :, None]
+    x = np.tanh(gen.normal(size=(600, 1, 3)) + gen.normal(size=(600, 1, 3)) * t
+                + 0.3 * gen.normal(size=(600, 10, 3)) * 0.2).astype(np.float32)
+    base = _lincode_config(levels=(8, 8, 4), groups=6, num_tokens=6)
+    base = base.replace(quantizer=dataclasses.replace(base.quantizer, allocate_levels=True))
+    levels = levels_for_chunks(torch.from_numpy(x), 6, 3, 256)
+    assert len(levels) == 6 and all(math_prod(row) <= 256 for row in levels)
+    cfg = base.replace(quantizer=dataclasses.replace(base.quantizer, token_levels=levels))
+    model = CATokModel(cfg)
+    info = model.init_linear_code(torch.from_numpy(x))
+    assert info["components"] == sum(n > 1 for row in levels for n in row)
+    want = _linear_grid_code(x, levels, groups=6, stages=1)
+    model.eval()
+    with torch.no_grad():
+        ids = model.encode(torch.from_numpy(x))
+        for lean in (False, True):
+            got = model.decode(ids, 1, lean=lean).numpy()
+            assert np.abs(got - np.clip(want, -1, 1)).max() < 1e-4, lean
+    # The allocated code is finer than the same bits as fixed levels (8, 8, 4) x 6 latents.
+    fixed = _linear_grid_code(x, (8, 8, 4), groups=6, stages=1)
+    assert ((want - x) ** 2).mean() < ((fixed - x) ** 2).mean()
+
+
+def test_allocate_levels_trains_saves_the_levels_and_round_trips(mt10, tmp_path):
+    """train() allocates the levels before step 1, saves them in config.json, and the saved
+    tokenizer encodes and decodes as the trained one; K = 15 (odd) is fine."""
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    preset = get_preset("small-lin")
+    cfg = preset.model.replace(action_dim=mt10.action_dim, width=32).with_num_tokens(15)
+    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
+                      decoder=dataclasses.replace(cfg.decoder, depth=1))
+    tcfg = preset.train.replace(steps=6, eval_every=6, save_every=6, log_every=1, warmup_steps=2)
+    res = train(mt10, cfg, tcfg, tmp_path / "alloc", progress=False)
+    saved = json.loads((res.out_dir / "config.json").read_text())["quantizer"]
+    assert len(saved["token_levels"]) == 15
+    assert sum(round(np.log2(math_prod(row))) for row in saved["token_levels"]) == 15 * 12
+    tok = CATokTokenizer.from_pretrained(res.out_dir)
+    assert tok.config.quantizer.token_levels == tuple(tuple(r) for r in saved["token_levels"])
+    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
+    ids = tok.encode(chunks)
+    assert ids.shape == (16, 15) and np.array_equal(ids, res.tokenizer.encode(chunks))
+    np.testing.assert_allclose(tok.decode(ids), res.tokenizer.decode(ids), atol=1e-5)

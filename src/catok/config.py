@@ -91,8 +91,18 @@ class QuantizerConfig:
     # levels taking the components of more variance, and the decoder's linear read their inverse).
     # Needs the decoder's linear read and x-prediction.
     linear_code: bool = False
+    # "rfsq" only (beyond the paper; docs/recipe.md, "Allocated levels"): the levels of each token,
+    # one tuple of code_dim levels per token (1 = the number is not used), each token its own latent
+    # of one stage (rvq_groups = num_tokens); the product of a token's levels is at most
+    # codebook_size. Empty: every token has ``fsq_levels``. With ``allocate_levels`` and
+    # ``linear_code``, ``catok train`` fills it from the training chunks before step 1
+    # (``catok.allocation.allocate_token_levels``: the bits of the K tokens given greedily to the
+    # principal components where they remove the most training error) and saves it in config.json.
+    token_levels: tuple[tuple[int, ...], ...] = ()
+    allocate_levels: bool = False
 
     def __post_init__(self) -> None:
+        self._check_token_levels()
         if not isinstance(self.linear_code, bool):
             raise ValueError(f"QuantizerConfig.linear_code must be a bool, got {self.linear_code!r}")
         if self.linear_code and self.kind != "rfsq":
@@ -138,6 +148,36 @@ class QuantizerConfig:
                 f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
                 f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
             )
+
+    def _check_token_levels(self) -> None:
+        if not isinstance(self.allocate_levels, bool):
+            raise ValueError(f"QuantizerConfig.allocate_levels must be a bool, got {self.allocate_levels!r}")
+        if self.allocate_levels and not self.linear_code:
+            raise ValueError("QuantizerConfig.allocate_levels allocates over the linear code's principal "
+                             "components: it needs linear_code=True")
+        try:  # JSON lists when loaded from config.json
+            table = tuple(tuple(row) for row in self.token_levels)
+        except TypeError:
+            raise ValueError(f"QuantizerConfig.token_levels must be a sequence of level tuples, got "
+                             f"{self.token_levels!r}") from None
+        object.__setattr__(self, "token_levels", table)
+        if not table:
+            return
+        if self.kind != "rfsq":
+            raise ValueError(f"QuantizerConfig.token_levels needs kind='rfsq', got kind={self.kind!r}")
+        if self.rvq_groups != len(table):
+            raise ValueError(f"QuantizerConfig.token_levels gives each of its {len(table)} tokens a latent "
+                             f"of its own, so rvq_groups must be {len(table)}, got {self.rvq_groups}")
+        for k, row in enumerate(table):
+            if len(row) != self.code_dim or any(
+                not isinstance(n, int) or isinstance(n, bool) or n < 1 for n in row
+            ):
+                raise ValueError(
+                    f"token_levels[{k}] must be {self.code_dim} (code_dim) ints >= 1, got {row!r}"
+                )
+            if math.prod(row) > self.codebook_size or math.prod(row) < 2:
+                raise ValueError(f"token_levels[{k}] = {row} gives {math.prod(row)} ids; a token needs "
+                                 f"2 to codebook_size = {self.codebook_size}")
 
     @property
     def grid(self) -> bool:
@@ -281,6 +321,16 @@ class CATokConfig:
                 f"factorized codes need code_dim < width, got code_dim={self.quantizer.code_dim}, "
                 f"width={self.width}"
             )
+        if self.quantizer.allocate_levels and self.quantizer.rvq_groups != self.num_tokens:
+            raise ValueError(
+                f"quantizer.allocate_levels gives each token a latent of its own: rvq_groups must be "
+                f"num_tokens = {self.num_tokens}, got {self.quantizer.rvq_groups}"
+            )
+        if self.quantizer.token_levels and len(self.quantizer.token_levels) != self.num_tokens:
+            raise ValueError(
+                f"quantizer.token_levels has {len(self.quantizer.token_levels)} tokens but num_tokens is "
+                f"{self.num_tokens}"
+            )
         if self.num_tokens % self.quantizer.rvq_groups:
             raise ValueError(
                 f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
@@ -328,8 +378,20 @@ class CATokConfig:
         keeps its stages per latent, the depth of each latent's refinement, and gets ``K / stages``
         latents, so more tokens buy more numbers at the same precision rather than finer digits of
         the same numbers. A K that is not a multiple of the stages is refused, naming the valid ones.
+        Allocated levels (``quantizer.allocate_levels``) are dropped, to be allocated again for the
+        new K; fixed ``token_levels`` of another K are refused.
         """
         groups = self.quantizer.rvq_groups
+        q = self.quantizer
+        if q.token_levels and num_tokens != self.num_tokens:
+            if not q.allocate_levels:
+                raise ValueError(
+                    f"num_tokens {num_tokens!r}: quantizer.token_levels fixes the levels of "
+                    f"{self.num_tokens} tokens; set new token_levels, or allocate_levels=True to "
+                    "allocate them again from the training chunks"
+                )
+            q = dataclasses.replace(q, token_levels=())
+            return self.replace(quantizer=q).with_num_tokens(num_tokens)
         if groups == 1:
             return self.replace(num_tokens=num_tokens)
         stages = self.num_tokens // groups

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from . import flow
+from .allocation import MIN_COMPONENT_RANGE, principal_components  # noqa: F401 (re-exported)
 from .config import CATokConfig
 from .decoder import FlowDecoder, StepConstants
 from .encoder import DualStreamEncoder
@@ -50,10 +51,6 @@ class LeanTables(NamedTuple):
     steps: dict[int, list[StepConstants]]  # num_steps -> one per Euler time
     start: tuple  # ``FlowDecoder.zero_start`` at t = 0
 
-
-# init_linear_code leaves out principal components whose training range (normalized units) is
-# below this.
-MIN_COMPONENT_RANGE = 1e-4
 
 
 class CATokModel(nn.Module):
@@ -104,7 +101,8 @@ class CATokModel(nn.Module):
         training chunks; returns what was set (for the training log).
 
         The principal components of the chunks, in order of variance, go to the G x d numbers in
-        order of their levels (``fsq_levels``; more levels first, then latent by latent). Number n
+        order of their levels (``fsq_levels`` or ``token_levels``; more levels first, then latent by
+        latent; a number of one level takes none). Number n
         reads its component c as 2 (c - lo) / (hi - lo) - 1, with lo, hi the ``tail`` and 1 - ``tail``
         quantiles of c over the chunks, so that the grid spans the training range. psi's own output
         starts at zero, so the tokens are at first exactly the linear code's. The decoder's linear
@@ -122,25 +120,17 @@ class CATokModel(nn.Module):
                 f"init_linear_code expects normalized chunks (N >= 2, {cfg.horizon}, {cfg.action_dim}), "
                 f"got shape {tuple(chunks.shape)}"
             )
-        levels = torch.tensor(cfg.quantizer.fsq_levels, dtype=torch.float64)
-        groups, d, stages, k = q.groups, len(levels), q.num_stages, cfg.num_tokens
+        levels = q.levels.double().flatten()  # (G * d,) slot g * d + i
+        groups, d, stages, k = q.groups, q.levels.shape[1], q.num_stages, cfg.num_tokens
         x = chunks.double().flatten(1)  # (N, H*D)
-        mean = x.mean(0)
-        _, _, vt = torch.linalg.svd(x - mean, full_matrices=False)  # (r, H*D), variance order
-        n = groups * d
-        comps = vt[:n]
-        coef = (x - mean) @ comps.T  # (N, r')
-        lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
-        # A component that spans almost nothing (beyond the rank of the chunks) is left out: its
-        # grid would need a huge weight to stretch it.
-        keep = (hi - lo) > MIN_COMPONENT_RANGE
-        comps, coef, lo, hi = comps[keep], coef[:, keep], lo[keep], hi[keep]
+        n = int((levels > 1).sum())  # a number of one level (token_levels) carries nothing
+        mean, comps, coef, lo, hi = principal_components(chunks, n, tail)
         half, mid = (hi - lo) / 2, (hi + lo) / 2
         # Slots g * d + i, the numbers with more levels first (stable: latent by latent).
-        slots = sorted(range(n), key=lambda s: (-float(levels[s % d]), s))
-        w_skip = torch.zeros(n, x.shape[1], dtype=torch.float64)
-        b_skip = torch.zeros(n, dtype=torch.float64)
-        to_chunk = torch.zeros(x.shape[1], n, dtype=torch.float64)  # number value -> chunk
+        slots = sorted((s for s in range(groups * d) if levels[s] > 1), key=lambda s: (-float(levels[s]), s))
+        w_skip = torch.zeros(groups * d, x.shape[1], dtype=torch.float64)
+        b_skip = torch.zeros(groups * d, dtype=torch.float64)
+        to_chunk = torch.zeros(x.shape[1], groups * d, dtype=torch.float64)  # number value -> chunk
         const = mean.clone()
         for rank, slot in enumerate(slots[: len(comps)]):
             w_skip[slot] = comps[rank] / half[rank]

@@ -127,14 +127,22 @@ PRESETS: dict[str, Preset] = {
             # (linear_code_lr_scale 0): on teleop (K = 30, 2 seeds, 1000 steps) held-out VRR@0.02
             # is 0.976 kept, 0.933 at 1/30 of the learning rate and 0.000 at the full rate
             # (benchmarks/results/recipe_lc_teleop.md).
+            # The levels of each token are allocated from the training chunks (docs/recipe.md,
+            # "Allocated levels"): every token its own latent of 5 numbers, the K x 12 bits given to
+            # the principal components where they remove the most training error. Linear start,
+            # held-out VRR@0.02: joint targets 0.809 -> 0.944 (K = 14), teleop 0.984 -> 0.994 (30),
+            # 8 episodes 0.954 -> 1.000 (30), bimanual 0.707 -> 0.748 (44)
+            # (benchmarks/results/linear_start.md). (8, 8, 4, 4, 4) are the levels before allocation.
             _SMALL_RVQ_MODEL.replace(
                 quantizer=dataclasses.replace(
-                    _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True
+                    _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True,
+                    rvq_groups=16, allocate_levels=True,
                 ),
             ),
             _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=0.0),
             "`small-rvq` started from the linear code of the training chunks (a linear map of the chunk "
-            "into 8 latents of 5 numbers of levels 8, 8, 4, 4, 4 x 2 stages): for data unlike Meta-World",
+            "into one latent of 5 numbers per token, their levels allocated from the data): for data "
+            "unlike Meta-World",
         ),
         Preset(
             "k8",

@@ -46,6 +46,11 @@ def _track_usage(ema_count: torch.Tensor, indices: torch.Tensor, decay: float) -
     ema_count.mul_(decay).add_(counts, alpha=1 - decay)
 
 
+def _radix(levels: torch.Tensor) -> torch.Tensor:
+    """(..., d) levels -> (..., d) mixed-radix place values, the first number the least significant."""
+    return torch.cumprod(torch.cat([torch.ones_like(levels[..., :1]), levels[..., :-1]], -1), -1)
+
+
 def _stage_sums(codes: torch.Tensor, stages: int, groups: int) -> torch.Tensor:
     """(B, K, X) per-token values, token s * G + g -> the running sum over each latent's stages."""
     b, k, x = codes.shape
@@ -342,6 +347,9 @@ class ResidualFSQ(nn.Module):
         self.num_stages = num_tokens // config.rvq_groups
         levels = list(config.fsq_levels)
         d = len(levels)
+        if config.token_levels and self.num_stages != 1:
+            raise ValueError(f"token_levels gives each token a latent of its own: rvq_groups must be "
+                             f"num_tokens = {num_tokens}, got {config.rvq_groups}")
         self.proj_in = nn.Linear(width * num_tokens, d * self.groups)  # psi over all K
         if config.linear_code and chunk_numel is None:
             raise ValueError("QuantizerConfig.linear_code needs chunk_numel (H x D) for its linear map")
@@ -349,17 +357,32 @@ class ResidualFSQ(nn.Module):
         self.skip = nn.Linear(chunk_numel, d * self.groups) if config.linear_code else None
         self.proj_out = nn.Linear(d, width)  # phi
         self.center = nn.BatchNorm1d(d, affine=False) if config.center else None
-        lv = torch.tensor(levels, dtype=torch.float64)
-        radix = torch.cumprod(torch.cat([torch.ones(1, dtype=torch.float64), lv[:-1]]), 0)  # (d,)
-        digits = (torch.arange(config.codebook_size, dtype=torch.float64)[:, None] // radix) % lv  # (C, d)
-        stage = torch.arange(self.num_stages, dtype=torch.float64)[:, None, None]
-        # Stage 0: the cell midpoint 2 (j + 1/2) / L - 1; stage s > 0: what the finer digit adds to
-        # the midpoint of the coarser cell, 2 (j + 1/2) / L^(s+1) - 1 / L^s.
-        values = 2 * (digits + 0.5) / lv ** (stage + 1) - torch.where(stage == 0, 1.0, 1.0 / lv**stage)
-        self.register_buffer("codebook", values.float(), persistent=False)  # (S, C, d)
-        self.register_buffer("levels", lv.float(), persistent=False)
-        self.register_buffer("radix", radix.long(), persistent=False)
-        self.register_buffer("token_stage", torch.arange(num_tokens) // self.groups, persistent=False)
+        ids = torch.arange(config.codebook_size, dtype=torch.float64)[:, None]
+        if config.token_levels:
+            # One stage per token, each with levels of its own: a table per distinct level tuple.
+            lv = torch.tensor(config.token_levels, dtype=torch.float64)  # (G, d)
+            books = sorted(set(config.token_levels))
+            radix = _radix(lv)
+            values = torch.stack([
+                2 * ((ids // _radix(b)) % b + 0.5) / b - 1
+                for b in (torch.tensor(row, dtype=torch.float64) for row in books)
+            ])  # (U, C, d); a number of 1 level is always 0
+            token_book = torch.tensor([books.index(row) for row in config.token_levels])
+        else:
+            lv = torch.tensor(levels, dtype=torch.float64).expand(self.groups, d)  # (G, d)
+            radix = _radix(lv)
+            digits = (ids // radix[0]) % lv[0]  # (C, d)
+            stage = torch.arange(self.num_stages, dtype=torch.float64)[:, None, None]
+            # Stage 0: the cell midpoint 2 (j + 1/2) / L - 1; stage s > 0: what the finer digit adds
+            # to the midpoint of the coarser cell, 2 (j + 1/2) / L^(s+1) - 1 / L^s.
+            values = 2 * (digits + 0.5) / lv[0] ** (stage + 1) - torch.where(
+                stage == 0, 1.0, 1.0 / lv[0] ** stage
+            )  # (S, C, d)
+            token_book = torch.arange(num_tokens) // self.groups  # a table per stage
+        self.register_buffer("codebook", values.float(), persistent=False)  # (S or U, C, d)
+        self.register_buffer("levels", lv.float().contiguous(), persistent=False)  # (G, d)
+        self.register_buffer("radix", radix.long(), persistent=False)  # (G, d)
+        self.register_buffer("token_book", token_book, persistent=False)  # (K,) token -> table
         self.register_buffer("ema_count", torch.zeros(config.codebook_size))
         self.restarts_enabled = False
         self.last_num_restarts = torch.zeros((), dtype=torch.long)
@@ -401,7 +424,7 @@ class ResidualFSQ(nn.Module):
 
     def values(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, d) each token's stage value."""
-        return self.codebook[self.token_stage, indices]
+        return self.codebook[self.token_book, indices]
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, W) phi of each token's cell midpoint."""
@@ -410,7 +433,7 @@ class ResidualFSQ(nn.Module):
     def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
         """phi is affine, so phi(sum e) = sum (phi(e) - b) + b from ``table`` = phi(codebook) (S, C, W)."""
         bias = self.proj_out.bias
-        return self._partial(table[self.token_stage, indices] - bias) + bias
+        return self._partial(table[self.token_book, indices] - bias) + bias
 
     def project(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K, W) -> (B, K, d): the bounded latent each token's digit is taken from."""

@@ -10,6 +10,7 @@ from (seed, step, rank)), data parallel via Accelerate.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -23,6 +24,7 @@ from safetensors.torch import load_file, save_file
 
 from . import metrics
 from ._io import atomic_write_bytes, atomic_write_json
+from .allocation import levels_for_chunks
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from .model import CATokModel
@@ -223,6 +225,18 @@ def _run(
         logger.info("discrete action dims (decoding snaps them to these raw values): %s",
                     "; ".join(f"{dim}: {list(values)}" for dim, values in normalizer.levels))
 
+    lin_chunks = None
+    if model_config.quantizer.linear_code:  # the same chunks, so the same start, on every rank
+        pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
+        lin_chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
+    q = model_config.quantizer
+    if q.allocate_levels and not q.token_levels:
+        levels = levels_for_chunks(lin_chunks, model_config.num_tokens, q.code_dim, q.codebook_size)
+        model_config = model_config.replace(quantizer=dataclasses.replace(q, token_levels=levels))
+        if acc.is_main_process:
+            bits = [round(math.log2(math.prod(row))) for row in levels]
+            logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
+                        sum(bits), sum(n > 1 for row in levels for n in row), len(levels), bits)
     torch.manual_seed(cfg.seed)
     model = CATokModel(model_config)
     best: dict = {"step": None, "mse": math.inf, "state": None}
@@ -236,12 +250,11 @@ def _run(
         if state.get("best") and (folder / BEST_NAME).is_file():
             best.update(step=state["best"]["step"], mse=state["best"]["mse"],
                         state=load_file(str(folder / BEST_NAME)))
-    if model_config.quantizer.linear_code and not resume:  # the same chunks, so the same start, on every rank
-        pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
-        info = model.init_linear_code(normalizer.normalize(torch.from_numpy(train_ds.chunks(pick))))
+    if lin_chunks is not None and not resume:
+        info = model.init_linear_code(lin_chunks)
         if acc.is_main_process:
             logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance)",
-                        info["components"], len(pick), info["explained_variance"])
+                        info["components"], len(lin_chunks), info["explained_variance"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
