@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import shlex
 import sys
@@ -37,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from catok import get_preset, metrics  # noqa: E402
-from catok.allocation import levels_for_chunks  # noqa: E402
+from catok.allocation import allocated_quantizer  # noqa: E402
 from catok.data import load_data  # noqa: E402
 from catok.data.episodes import ChunkDataset, split_data  # noqa: E402
 from catok.model import CATokModel  # noqa: E402
@@ -47,30 +46,33 @@ RUNS = ("synthetic-joint:14,15,16;synthetic-teleop:30;synthetic-small:30;synthet
         "metaworld-mt10:8,16")
 
 
-def fixed_config(base):
-    """``small-lin`` before allocated levels: (8, 8, 4, 4, 4) x 2 stages on every latent."""
-    q = dataclasses.replace(base.quantizer, allocate_levels=False, token_levels=(),
-                            rvq_groups=base.num_tokens // 2)
+VARIANTS = ("fixed", "allocated", "patterns")
+
+
+def variant_config(base, variant: str):
+    """``small-lin`` as it is ("patterns"), without the pattern token ("allocated"), or before
+    allocated levels ("fixed": (8, 8, 4, 4, 4) x 2 stages on every latent)."""
+    q = base.quantizer
+    if variant in ("allocated", "fixed"):
+        q = dataclasses.replace(q, discrete_patterns=False, discrete_dims=())
+    if variant == "fixed":
+        q = dataclasses.replace(q, allocate_levels=False, token_levels=(), rvq_groups=base.num_tokens // 2)
     return base.replace(quantizer=q)
 
 
-def one(name: str, k: int, allocated: bool, seed: int) -> dict | None:
+def one(name: str, k: int, variant: str, seed: int) -> dict | None:
+    if variant == "fixed" and k % 2:
+        return None
+    preset = get_preset("small-lin")
     data = load_data(name)
     split = split_data(data, 0.1, seed)
-    norm = fit_normalizer(data, split.train, seed)
-    base = get_preset("small-lin").model.replace(action_dim=data.action_dim)
-    cfg = base if allocated else fixed_config(base)
-    if not allocated and k % 2:
-        return None
-    cfg = cfg.with_num_tokens(k)
+    norm = fit_normalizer(data, split.train, seed, max_levels=preset.train.discrete_levels)
+    cfg = variant_config(preset.model.replace(action_dim=data.action_dim), variant).with_num_tokens(k)
     train_ds = ChunkDataset(data, split.train, cfg.horizon)
     val_ds = ChunkDataset(data, split.val, cfg.horizon)
     pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
     x = norm.normalize(torch.from_numpy(train_ds.chunks(pick)))
-    if allocated:
-        q = cfg.quantizer
-        levels = levels_for_chunks(x, k, q.code_dim, q.codebook_size)
-        cfg = cfg.replace(quantizer=dataclasses.replace(q, token_levels=levels))
+    cfg = cfg.replace(quantizer=allocated_quantizer(cfg.quantizer, k, x, norm.discrete_dims))
     torch.manual_seed(seed)
     model = CATokModel(cfg)
     info = model.init_linear_code(x)
@@ -80,13 +82,15 @@ def one(name: str, k: int, allocated: bool, seed: int) -> dict | None:
         pred = model.decode(model.encode(xv), 1)
     out = metrics.reconstruction_metrics(pred.numpy(), xv.numpy())
     q = model.quantizer
-    bits = [round(math.log2(math.prod(int(n) for n in row))) for row in q.levels.tolist()]
-    return {"data": name, "num_tokens": k, "levels": "allocated" if allocated else "fixed",
+    rows = q.levels.tolist()
+    return {"data": name, "num_tokens": k, "levels": variant,
             "vrr": {s: float(v) for s, v in out["vrr"].items()}, "mse": float(out["mse"]),
             "components": info["components"], "explained_variance": info["explained_variance"],
-            "bits_per_latent": bits,
-            "numbers_per_latent": [sum(int(n) > 1 for n in row) for row in q.levels.tolist()],
-            "levels_per_latent": [[int(n) for n in row] for row in q.levels.tolist()],
+            "discrete_dims": list(cfg.quantizer.discrete_dims),
+            **{key: info[key] for key in ("patterns", "patterns_kept", "pattern_coverage",
+                                             "patterns_added", "pattern_switches") if key in info},
+            "numbers_per_latent": [sum(int(n) > 1 for n in row) for row in rows],
+            "levels_per_latent": [[int(n) for n in row] for row in rows],
             "stages": q.num_stages, "val_chunks": len(xv)}
 
 
@@ -105,8 +109,8 @@ def main() -> None:
     load0, t0 = os.getloadavg()[0], time.perf_counter()
     rows = []
     for name, k in plan:
-        for allocated in (False, True):
-            row = one(name, k, allocated, args.seed)
+        for variant in VARIANTS:
+            row = one(name, k, variant, args.seed)
             if row is not None:
                 rows.append(row)
                 print(f"{name} K={k} {row['levels']}: VRR@0.02 {row['vrr']['0.02']:.3f}, "
@@ -115,7 +119,8 @@ def main() -> None:
 
     result = {
         "what": "held-out VRR@0.02 and MSE of the small-lin linear start (before any training step), "
-                "1 flow step, fixed levels (8, 8, 4, 4, 4) x 2 stages against allocated levels",
+                "1 flow step: fixed levels (8, 8, 4, 4, 4) x 2 stages, allocated levels, and allocated "
+                "levels with the pattern token for the discrete dims",
         "command": shlex.join(["python", "benchmarks/linear_start.py", *sys.argv[1:]]),
         "seed": args.seed, "threads": args.threads, "load_average_start": load0,
         "load_average_end": os.getloadavg()[0], "seconds": time.perf_counter() - t0,
@@ -125,22 +130,25 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = ["# The `small-lin` linear start: fixed against allocated levels", "",
+    lines = ["# The `small-lin` linear start: fixed levels, allocated levels, and the pattern token", "",
              f"`{result['command']}` (seed {args.seed}, {args.threads} threads, load average {load0:.2f} -> "
              f"{result['load_average_end']:.2f}, {result['seconds']:.0f} s). Held-out VRR@0.02 / MSE, 1 flow "
-             "step, before any training step; fixed = (8, 8, 4, 4, 4) x 2 stages per latent, allocated = "
-             "one latent per token with the bits allocated to the principal components.", "",
-             "| data | K | fixed | allocated | components (fixed / allocated) "
-             "| numbers per token (allocated) |",
-             "|---|---|---|---|---|---|"]
+             "step, before any training step. fixed: (8, 8, 4, 4, 4) x 2 stages per latent (K/2 latents); "
+             "allocated: one latent per token, the K x 12 bits allocated to the principal components; "
+             "patterns: token 0 the nearest training pattern of the discrete dims, the other K - 1 "
+             "allocated over the other dims (`small-lin`).", "",
+             "| data | K | fixed | allocated | patterns (`small-lin`) | components (fixed / allocated / "
+             "patterns) | discrete dims: distinct training patterns (kept) |",
+             "|---|---|---|---|---|---|---|"]
     for name, k in plan:
         got = {r["levels"]: r for r in rows if r["data"] == name and r["num_tokens"] == k}
         cell = {key: f"{r['vrr']['0.02']:.3f} / {r['mse']:.1e}" for key, r in got.items()}
-        comps = " / ".join(str(got[key]["components"]) if key in got else "-"
-                           for key in ("fixed", "allocated"))
-        bits = got["allocated"]["numbers_per_latent"] if "allocated" in got else []
+        comps = " / ".join(str(got[key]["components"]) if key in got else "-" for key in VARIANTS)
+        pat = got.get("patterns", {})
+        seen = (f"{pat['discrete_dims']}: {pat['patterns']} ({pat['patterns_kept']})" if "patterns" in pat
+                else "none")
         lines.append(f"| {name} | {k} | {cell.get('fixed', '- (odd K)')} | {cell.get('allocated', '-')} | "
-                     f"{comps} | {' '.join(map(str, bits))} |")
+                     f"{cell.get('patterns', '-')} | {comps} | {seen} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -786,3 +786,126 @@ def test_allocate_levels_trains_saves_the_levels_and_round_trips(mt10, tmp_path)
     ids = tok.encode(chunks)
     assert ids.shape == (16, 15) and np.array_equal(ids, res.tokenizer.encode(chunks))
     np.testing.assert_allclose(tok.decode(ids), res.tokenizer.decode(ids), atol=1e-5)
+
+
+# ---- discrete dims in a token of their own (discrete_patterns) ------------------------------------
+
+
+def _pattern_chunks(n=400, seed=0):
+    """(n, 10, 3) normalized chunks: 2 smooth dims and a binary gripper (dim 2) that switches at most
+    once, at a random step."""
+    import numpy as np
+
+    gen = np.random.default_rng(seed)
+    t = np.linspace(0, 1, 10)[None, :]
+    smooth = np.tanh(gen.normal(size=(n, 1, 2)) + gen.normal(size=(n, 1, 2)) * t[..., None])
+    start = gen.choice([-1.0, 1.0], size=(n, 1))
+    switch = gen.integers(1, 20, size=(n, 1))  # >= 10: no switch in the chunk
+    grip = np.where(np.arange(10)[None, :] < switch, start, -start)
+    return np.concatenate([smooth, grip[..., None]], axis=2).astype(np.float32)
+
+
+def _pattern_config(num_tokens=4):
+    import dataclasses
+
+    base = _lincode_config(levels=(8, 8, 4), groups=num_tokens, num_tokens=num_tokens)
+    q = dataclasses.replace(base.quantizer, allocate_levels=True, discrete_patterns=True)
+    return base.replace(quantizer=q)
+
+
+def test_pattern_token_codes_the_discrete_dims_exactly_and_the_rest_linearly():
+    """Token 0 is the index of the chunk's gripper pattern in the table (most frequent first), and
+    decoding writes it back exactly; the other tokens are the linear code of the other dims."""
+    import numpy as np
+
+    from catok.allocation import allocated_quantizer
+    from catok.model import CATokModel
+
+    x = _pattern_chunks()
+    cfg = _pattern_config()
+    q = allocated_quantizer(cfg.quantizer, cfg.num_tokens, torch.from_numpy(x), discrete_dims=[2])
+    assert q.discrete_dims == (2,) and q.token_levels[0] == (256, 1, 1) and len(q.token_levels) == 4
+    cfg = cfg.replace(quantizer=q)
+    model = CATokModel(cfg)
+    info = model.init_linear_code(torch.from_numpy(x))
+    # Patterns: 2 starts x (9 switch steps + no switch) = 20 distinct, all kept.
+    assert (info["patterns"], info["patterns_kept"], info["pattern_coverage"]) == (20, 20, 1.0)
+    grips = x[:, :, 2]
+    uniq, counts = np.unique(grips, axis=0, return_counts=True)
+    assert np.array_equal(model.patterns[0, :, 0].numpy(), uniq[counts.argmax()])
+    assert float(model.quantizer.skip.weight.detach().view(-1, 10, 3)[:, :, 2].abs().max()) < 1e-6
+    model.eval()
+    with torch.no_grad():
+        ids = model.encode(torch.from_numpy(x))
+        table = model.patterns[:, :, 0].numpy()
+        assert np.array_equal(table[ids[:, 0].numpy()], grips)
+        for lean in (False, True):
+            got = model.decode(ids, 1, lean=lean).numpy()
+            assert np.array_equal(got[:, :, 2], grips), lean
+        # The other dims are the linear code of those dims alone (their principal components).
+        other = x.copy()
+        other[:, :, 2] = 0
+        want = _linear_grid_code(other, q.token_levels[1:], groups=3, stages=1)
+        assert np.abs(got[:, :, :2] - np.clip(want[:, :, :2], -1, 1)).max() < 1e-4
+        # Token 0 left out (prefix decoding): the dims are the network's, not a pattern.
+        keep = torch.ones_like(ids, dtype=torch.bool)
+        keep[:, 0] = False
+        masked = model.decode(ids, 1, keep=keep).numpy()
+        assert not np.array_equal(masked[:, :, 2], grips)
+    # Every id decodes.
+    with torch.no_grad():
+        assert torch.isfinite(model.decode(torch.full((2, 4), 255), 1)).all()
+
+
+def test_pattern_token_config_is_checked_and_round_trips():
+    import dataclasses
+
+    from catok.config import CATokConfig
+
+    cfg = _pattern_config()
+    q = cfg.quantizer
+    with pytest.raises(ValueError, match="discrete_patterns needs linear_code=True and one latent per token"):
+        dataclasses.replace(q, allocate_levels=False)
+    with pytest.raises(ValueError, match=r"discrete_dims \(2,\) needs discrete_patterns=True"):
+        dataclasses.replace(q, discrete_patterns=False, discrete_dims=(2,))
+    with pytest.raises(ValueError, match="distinct ints >= 0 in order, got \\(2, 1\\)"):
+        dataclasses.replace(q, discrete_dims=(2, 1))
+    with pytest.raises(ValueError, match=r"token_levels\[0\] must be \(256, 1, 1\), got \(8, 8, 4\)"):
+        dataclasses.replace(q, discrete_dims=(2,), token_levels=((8, 8, 4),) * 4)
+    with pytest.raises(ValueError, match="discrete_dims \\(3,\\) must be below action_dim = 3"):
+        cfg.replace(quantizer=dataclasses.replace(q, discrete_dims=(3,)))
+    full = cfg.replace(quantizer=dataclasses.replace(
+        q, discrete_dims=(2,), token_levels=((256, 1, 1),) + ((8, 8, 4),) * 3))
+    assert CATokConfig.from_dict(json.loads(json.dumps(full.to_dict()))) == full
+    moved = full.with_num_tokens(6)  # allocated again for 6 tokens; the dims stay
+    assert moved.quantizer.discrete_dims == (2,) and moved.quantizer.token_levels == ()
+
+
+def test_pattern_token_trains_saves_and_round_trips(tmp_path):
+    """train() finds the discrete dims (discrete_levels), makes token 0 their pattern, saves the
+    table with the weights; the reloaded tokenizer decodes the gripper of held-in chunks exactly."""
+    import dataclasses
+
+    import numpy as np
+
+    from catok import CATokTokenizer, get_preset
+    from catok.data.episodes import ChunkDataset
+    from catok.data.synthetic import generate
+    from catok.train import train
+
+    data = generate("joint", num_episodes=6, seed=0, mean_length=80)
+    preset = get_preset("small-lin")
+    cfg = preset.model.replace(action_dim=data.action_dim, width=32).with_num_tokens(9)
+    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
+                      decoder=dataclasses.replace(cfg.decoder, depth=1))
+    tcfg = preset.train.replace(steps=4, eval_every=4, save_every=4, log_every=1, warmup_steps=1)
+    res = train(data, cfg, tcfg, tmp_path / "pat", progress=False)
+    saved = json.loads((res.out_dir / "config.json").read_text())["quantizer"]
+    assert saved["discrete_dims"] == [7] and saved["token_levels"][0] == [4096, 1, 1, 1, 1]
+    tok = CATokTokenizer.from_pretrained(res.out_dir)
+    chunks = ChunkDataset(data, np.asarray(res.split["train"]), 20).chunks()[::7]  # their patterns are kept
+    ids = tok.encode(chunks)
+    assert np.array_equal(ids, res.tokenizer.encode(chunks))
+    out = tok.decode(ids)
+    np.testing.assert_allclose(out, res.tokenizer.decode(ids), atol=1e-5)
+    np.testing.assert_allclose(out[:, :, 7], chunks[:, :, 7], atol=1e-5)

@@ -25,12 +25,19 @@ variance, on the numbers in order of their levels.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["allocate_token_levels", "grid_errors", "levels_for_chunks", "principal_components"]
+from .config import QuantizerConfig
+
+__all__ = [
+    "allocate_token_levels", "allocated_quantizer", "grid_errors", "levels_for_chunks",
+    "principal_components",
+]
 
 # Components whose training range (normalized units) is below this are left out: their grid would
 # need a huge weight to stretch it (beyond the rank of the chunks).
@@ -179,3 +186,24 @@ def allocate_token_levels(
             row = [2]
         out.append(tuple(row + [1] * (slots - len(row))))
     return tuple(out)
+
+
+def allocated_quantizer(config: QuantizerConfig, num_tokens: int, chunks: torch.Tensor,
+                        discrete_dims: Sequence[int] = ()) -> QuantizerConfig:
+    """The quantizer config ``catok train`` builds the model with, from (N, H, D) normalized
+    training chunks: with ``discrete_patterns``, ``discrete_dims`` filled from ``discrete_dims`` (the
+    dims the normalizer found discrete); with ``allocate_levels``, ``token_levels`` allocated (token 0
+    the pattern token when there are discrete dims, the other tokens over the other dims). A config
+    that has them already, or asks for neither, comes back as it is."""
+    q = config
+    if q.discrete_patterns and not q.discrete_dims and len(discrete_dims):
+        q = dataclasses.replace(q, discrete_dims=tuple(int(i) for i in discrete_dims))
+    if not q.allocate_levels or q.token_levels:
+        return q
+    head: tuple[tuple[int, ...], ...] = ()
+    if q.discrete_dims:
+        head = (q.pattern_row,)
+        chunks = chunks.clone()
+        chunks[:, :, list(q.discrete_dims)] = 0.0
+    levels = levels_for_chunks(chunks, num_tokens - len(head), q.code_dim, q.codebook_size)
+    return dataclasses.replace(q, token_levels=head + levels)

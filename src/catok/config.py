@@ -100,6 +100,15 @@ class QuantizerConfig:
     # principal components where they remove the most training error) and saves it in config.json.
     token_levels: tuple[tuple[int, ...], ...] = ()
     allocate_levels: bool = False
+    # "rfsq" with linear_code and one latent per token only (beyond the paper; docs/recipe.md,
+    # "Discrete dims in a token of their own"): token 0 codes the discrete dims' part of the chunk
+    # (a gripper's open/closed over the H steps) as the nearest of up to codebook_size patterns, the
+    # most frequent ones of the training chunks, and decoding writes that pattern into those dims;
+    # the principal components are taken over the other dims. ``catok train`` fills
+    # ``discrete_dims`` with the dims it finds discrete (``TrainConfig.discrete_levels``); with none,
+    # every token codes the components as before.
+    discrete_patterns: bool = False
+    discrete_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self._check_token_levels()
@@ -161,6 +170,7 @@ class QuantizerConfig:
             raise ValueError(f"QuantizerConfig.token_levels must be a sequence of level tuples, got "
                              f"{self.token_levels!r}") from None
         object.__setattr__(self, "token_levels", table)
+        self._check_discrete()
         if not table:
             return
         if self.kind != "rfsq":
@@ -178,6 +188,33 @@ class QuantizerConfig:
             if math.prod(row) > self.codebook_size or math.prod(row) < 2:
                 raise ValueError(f"token_levels[{k}] = {row} gives {math.prod(row)} ids; a token needs "
                                  f"2 to codebook_size = {self.codebook_size}")
+
+    def _check_discrete(self) -> None:
+        if not isinstance(self.discrete_patterns, bool):
+            raise ValueError(
+                f"QuantizerConfig.discrete_patterns must be a bool, got {self.discrete_patterns!r}"
+            )
+        dims = tuple(self.discrete_dims)  # a JSON list when loaded from config.json
+        object.__setattr__(self, "discrete_dims", dims)
+        if self.discrete_patterns and not (self.linear_code and (self.allocate_levels or self.token_levels)):
+            raise ValueError("QuantizerConfig.discrete_patterns needs linear_code=True and one latent per "
+                             "token (allocate_levels=True or token_levels)")
+        if dims and not self.discrete_patterns:
+            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs discrete_patterns=True")
+        if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in dims) or list(dims) != sorted(
+            set(dims)
+        ):
+            raise ValueError(
+                f"QuantizerConfig.discrete_dims must be distinct ints >= 0 in order, got {dims!r}"
+            )
+        if dims and self.token_levels and tuple(self.token_levels[0]) != self.pattern_row:
+            raise ValueError(f"with discrete_dims, token 0 codes the patterns: token_levels[0] must be "
+                             f"{self.pattern_row}, got {tuple(self.token_levels[0])}")
+
+    @property
+    def pattern_row(self) -> tuple[int, ...]:
+        """The levels of the pattern token (token 0 with ``discrete_dims``): one number of |C| levels."""
+        return (self.codebook_size,) + (1,) * (self.code_dim - 1)
 
     @property
     def grid(self) -> bool:
@@ -326,6 +363,12 @@ class CATokConfig:
                 f"quantizer.allocate_levels gives each token a latent of its own: rvq_groups must be "
                 f"num_tokens = {self.num_tokens}, got {self.quantizer.rvq_groups}"
             )
+        if any(i >= self.action_dim for i in self.quantizer.discrete_dims):
+            raise ValueError(f"quantizer.discrete_dims {self.quantizer.discrete_dims} must be below "
+                             f"action_dim = {self.action_dim}")
+        if self.quantizer.discrete_dims and self.num_tokens < 2:
+            raise ValueError("quantizer.discrete_dims takes token 0 for the patterns: num_tokens must be "
+                             f">= 2, got {self.num_tokens}")
         if self.quantizer.token_levels and len(self.quantizer.token_levels) != self.num_tokens:
             raise ValueError(
                 f"quantizer.token_levels has {len(self.quantizer.token_levels)} tokens but num_tokens is "

@@ -29,6 +29,72 @@ from .encoder import DualStreamEncoder
 from .quantizer import make_quantizer
 
 
+def _switch_sequences(levels: torch.Tensor, horizon: int, switches: int, limit: int) -> torch.Tensor | None:
+    """Every sequence of ``horizon`` values from ``levels`` (L,) that changes value at most
+    ``switches`` times, as (M, horizon); None when there are more than ``limit``."""
+    out: list[list[float]] = []
+
+    def grow(seq: list[float], left: int) -> bool:
+        if len(out) > limit:
+            return False
+        if len(seq) == horizon:
+            out.append(seq)
+            return True
+        ok = grow(seq + [seq[-1]], left)
+        if left:
+            for v in levels.tolist():
+                if v != seq[-1]:
+                    ok = grow(seq + [v], left - 1) and ok
+        return ok
+
+    for v in levels.tolist():
+        if not grow([v], switches):
+            return None
+    return torch.tensor(out, dtype=torch.float64) if len(out) <= limit else None
+
+
+def discrete_pattern_table(sub: torch.Tensor, size: int) -> tuple[torch.Tensor, dict]:
+    """(N, H, n) discrete-dim parts of normalized training chunks -> a (size, H, n) pattern table.
+
+    First the distinct parts seen, most frequent first (ties in ``torch.unique``'s order); then, while
+    there is room, every part whose dims each change value at most s times between the levels seen
+    in that dim, for s = 1, 2, ... as long as all of them fit: a gripper's held-out switch at a step
+    no training chunk switched at is still coded exactly. A shorter table is padded with its last
+    entry, which nearest-pattern search never prefers to the first copy.
+    """
+    n_chunks, horizon, n = sub.shape
+    sub = sub.double().round(decimals=4)
+    uniq, counts = torch.unique(sub.flatten(1), dim=0, return_counts=True)
+    order = torch.sort(counts, descending=True, stable=True).indices
+    rows = [tuple(r) for r in uniq[order[:size]].tolist()]
+    seen = set(rows)
+    levels = [torch.unique(sub[:, :, j]) for j in range(n)]
+    added, switches = 0, 0
+    for s in range(1, horizon):
+        per_dim = []
+        for lv in levels:
+            seq = _switch_sequences(lv, horizon, s, size)
+            if seq is None:
+                break
+            per_dim.append(seq)
+        if len(per_dim) < n or math.prod(len(p) for p in per_dim) > size:
+            break
+        grids = torch.meshgrid(*[torch.arange(len(p)) for p in per_dim], indexing="ij")
+        # (M, H, n): every combination of the dims' sequences
+        combos = torch.stack([p[g.flatten()] for p, g in zip(per_dim, grids, strict=True)], dim=2)
+        fresh = [r for r in (tuple(c) for c in combos.flatten(1).tolist()) if r not in seen]
+        if len(rows) + len(fresh) > size:
+            break
+        rows += fresh
+        seen.update(fresh)
+        added, switches = added + len(fresh), s
+    table = torch.tensor(rows, dtype=torch.float64)
+    table = table[torch.arange(size).clamp(max=len(table) - 1)].view(size, horizon, n)
+    covered = float(counts[order[:size]].sum() / counts.sum())
+    return table, {"patterns": len(uniq), "patterns_kept": min(len(uniq), size), "pattern_coverage": covered,
+                   "patterns_added": added, "pattern_switches": switches}
+
+
 def dct_matrix(n: int) -> torch.Tensor:
     """Orthonormal DCT-II matrix M (n, n): dct(x) = M @ x along time (matches scipy norm='ortho')."""
     k = torch.arange(n, dtype=torch.float64)[:, None]
@@ -69,6 +135,11 @@ class CATokModel(nn.Module):
         )
         self.decoder = FlowDecoder(config)
         self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
+        dims = config.quantizer.discrete_dims
+        if dims:  # the pattern token's table (quantizer.discrete_dims), set by init_linear_code
+            self.register_buffer("discrete_index", torch.tensor(dims, dtype=torch.long), persistent=False)
+            size = config.quantizer.codebook_size
+            self.register_buffer("patterns", torch.zeros(size, config.horizon, len(dims)))
         self.lean_decode = True
         self._lean: LeanTables | None = None
         self._lean_src: list[torch.Tensor] | None = None
@@ -86,10 +157,22 @@ class CATokModel(nn.Module):
 
     def quantize(self, x1: torch.Tensor):
         """Normalized chunks (B, H, D) -> the bottleneck's ``VQOutput`` (a ``linear_code`` quantizer
-        reads the chunk beside the encoder's queries)."""
+        reads the chunk beside the encoder's queries; with ``discrete_dims`` token 0 is the id of the
+        nearest pattern)."""
         if self.config.quantizer.linear_code:
-            return self.quantizer(self.encoder(x1), x1)
+            pattern = None
+            if self.config.quantizer.discrete_dims:
+                size = self.patterns.shape[0]
+                pattern = 2 * (self.pattern_ids(x1).to(x1.dtype) + 0.5) / size - 1  # its cell's midpoint
+            return self.quantizer(self.encoder(x1), x1, pattern)
         return self.quantizer(self.encoder(x1))
+
+    @torch.no_grad()
+    def pattern_ids(self, x1: torch.Tensor) -> torch.Tensor:
+        """Normalized chunks (B, H, D) -> (B,) the nearest pattern of their discrete dims (Euclidean;
+        the first, most frequent, of equally near ones)."""
+        sub = x1[:, :, self.discrete_index].flatten(1)  # (B, H * n)
+        return torch.cdist(sub.float(), self.patterns.flatten(1).float()).argmin(dim=1)
 
     def encode(self, x1: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
@@ -122,6 +205,13 @@ class CATokModel(nn.Module):
             )
         levels = q.levels.double().flatten()  # (G * d,) slot g * d + i
         groups, d, stages, k = q.groups, q.levels.shape[1], q.num_stages, cfg.num_tokens
+        dims = list(cfg.quantizer.discrete_dims)
+        info = {}
+        if dims:  # token 0 is the pattern token: its numbers take no component
+            info = self._fit_patterns(chunks)
+            levels[:d] = 1
+            chunks = chunks.clone()
+            chunks[:, :, dims] = 0.0  # the components of the other dims
         x = chunks.double().flatten(1)  # (N, H*D)
         n = int((levels > 1).sum())  # a number of one level (token_levels) carries nothing
         mean, comps, coef, lo, hi = principal_components(chunks, n, tail)
@@ -157,7 +247,14 @@ class CATokModel(nn.Module):
         read.bias.copy_(bias)
         self.clear_decode_cache()
         explained = float(coef.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
-        return {"components": len(comps), "explained_variance": explained}
+        return {"components": len(comps), "explained_variance": explained, **info}
+
+    def _fit_patterns(self, chunks: torch.Tensor) -> dict:
+        """The pattern table from ``chunks`` (N, H, D): ``discrete_pattern_table`` of their
+        discrete dims' parts, copied into ``patterns``."""
+        table, info = discrete_pattern_table(chunks[:, :, self.discrete_index], self.patterns.shape[0])
+        self.patterns.copy_(table.to(self.patterns.dtype))
+        return info
 
     def decode(
         self,
@@ -179,6 +276,12 @@ class CATokModel(nn.Module):
         its ground truth.
         """
         x = self._decode(indices, num_steps, x0, keep, lean)
+        if self.config.quantizer.discrete_dims:  # token 0 names the discrete dims' pattern exactly
+            known = indices[:, 0] if keep is None else indices[:, 0].where(keep[:, 0], -1)
+            sub = self.patterns[known.clamp(min=0) % self.patterns.shape[0]]  # (B, H, n)
+            write = (known >= 0).view(-1, 1, 1)
+            x = x.clone()
+            x[:, :, self.discrete_index] = torch.where(write, sub.to(x.dtype), x[:, :, self.discrete_index])
         return x.clamp(-1.0, 1.0) if self.config.decode_clamp else x
 
     def _decode(

@@ -391,10 +391,13 @@ class ResidualFSQ(nn.Module):
     def codebook_size(self) -> int:
         return self.config.codebook_size
 
-    def latent(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> torch.Tensor:
+    def latent(
+        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(B, K, W) query outputs (and, with ``linear_code``, the chunks (B, H, D)) -> (B, G, d)
         bounded latents: tanh, in (-1, 1); with ``linear_code`` a straight-through clip to [-1, 1]
-        (the forward value is clipped, the gradient passes as if it were not)."""
+        (the forward value is clipped, the gradient passes as if it were not). ``pattern`` (B,):
+        the first number of latent 0 (the pattern token, ``discrete_dims``), its other numbers 0."""
         z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, len(self.config.fsq_levels))
         if self.center is not None:
             z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
@@ -403,7 +406,12 @@ class ResidualFSQ(nn.Module):
         if chunk is None:
             raise ValueError("a linear_code quantizer reads the chunk too: call quantizer(latent, chunk)")
         z = z + self.skip(chunk.flatten(1)).view_as(z)
-        return z + (z.clamp(-1.0, 1.0) - z).detach()
+        z = z + (z.clamp(-1.0, 1.0) - z).detach()
+        if pattern is None:
+            return z
+        first = torch.zeros_like(z[:, :1])
+        first[:, 0, 0] = pattern
+        return torch.cat([first, z[:, 1:]], dim=1)
 
     @torch.no_grad()
     def digits(self, zb: torch.Tensor) -> torch.Tensor:
@@ -435,12 +443,16 @@ class ResidualFSQ(nn.Module):
         bias = self.proj_out.bias
         return self._partial(table[self.token_book, indices] - bias) + bias
 
-    def project(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> torch.Tensor:
+    def project(
+        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(B, K, W) -> (B, K, d): the bounded latent each token's digit is taken from."""
-        return self.latent(latent, chunk).repeat(1, self.num_stages, 1)
+        return self.latent(latent, chunk, pattern).repeat(1, self.num_stages, 1)
 
-    def forward(self, latent: torch.Tensor, chunk: torch.Tensor | None = None) -> VQOutput:
-        zb = self.latent(latent, chunk)  # (B, G, d)
+    def forward(
+        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
+    ) -> VQOutput:
+        zb = self.latent(latent, chunk, pattern)  # (B, G, d)
         indices = self.digits(zb.detach())
         if self.training:
             _track_usage(self.ema_count, indices, self.config.ema_decay)

@@ -10,7 +10,6 @@ from (seed, step, rank)), data parallel via Accelerate.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -24,7 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from . import metrics
 from ._io import atomic_write_bytes, atomic_write_json
-from .allocation import levels_for_chunks
+from .allocation import allocated_quantizer
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from .model import CATokModel
@@ -229,14 +228,18 @@ def _run(
     if model_config.quantizer.linear_code:  # the same chunks, so the same start, on every rank
         pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
         lin_chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
-    q = model_config.quantizer
-    if q.allocate_levels and not q.token_levels:
-        levels = levels_for_chunks(lin_chunks, model_config.num_tokens, q.code_dim, q.codebook_size)
-        model_config = model_config.replace(quantizer=dataclasses.replace(q, token_levels=levels))
-        if acc.is_main_process:
-            bits = [round(math.log2(math.prod(row))) for row in levels]
-            logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
-                        sum(bits), sum(n > 1 for row in levels for n in row), len(levels), bits)
+    if lin_chunks is not None:
+        q = allocated_quantizer(model_config.quantizer, model_config.num_tokens, lin_chunks,
+                                normalizer.discrete_dims)
+        if q != model_config.quantizer:
+            model_config = model_config.replace(quantizer=q)
+            if acc.is_main_process:
+                if q.discrete_dims:
+                    logger.info("discrete dims %s: token 0 codes their patterns", list(q.discrete_dims))
+                rows = q.token_levels[1:] if q.discrete_dims else q.token_levels
+                bits = [round(math.log2(math.prod(row))) for row in rows]
+                logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
+                            sum(bits), sum(n > 1 for row in rows for n in row), len(rows), bits)
     torch.manual_seed(cfg.seed)
     model = CATokModel(model_config)
     best: dict = {"step": None, "mse": math.inf, "state": None}
@@ -255,6 +258,10 @@ def _run(
         if acc.is_main_process:
             logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance)",
                         info["components"], len(lin_chunks), info["explained_variance"])
+            if "patterns" in info:
+                logger.info("discrete dims: %d distinct patterns in those chunks, the %d most frequent "
+                            "kept (%.4f of the chunks)", info["patterns"], info["patterns_kept"],
+                            info["pattern_coverage"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
