@@ -46,13 +46,16 @@ RUNS = ("synthetic-joint:14,15,16;synthetic-teleop:30;synthetic-small:30;synthet
         "metaworld-mt10:8,16")
 
 
-VARIANTS = ("fixed", "allocated", "patterns")
+VARIANTS = ("fixed", "allocated", "patterns", "small-lin")
 
 
 def variant_config(base, variant: str):
-    """``small-lin`` as it is ("patterns"), without the pattern token ("allocated"), or before
-    allocated levels ("fixed": (8, 8, 4, 4, 4) x 2 stages on every latent)."""
+    """``small-lin`` as it is ("small-lin"), without the margin ("patterns"), also without the
+    pattern token ("allocated"), or before allocated levels ("fixed": (8, 8, 4, 4, 4) x 2 stages
+    on every latent)."""
     q = base.quantizer
+    if variant != "small-lin":
+        q = dataclasses.replace(q, linear_code_margin=0.0)
     if variant in ("allocated", "fixed"):
         q = dataclasses.replace(q, discrete_patterns=False, discrete_dims=())
     if variant == "fixed":
@@ -119,8 +122,8 @@ def main() -> None:
 
     result = {
         "what": "held-out VRR@0.02 and MSE of the small-lin linear start (before any training step), "
-                "1 flow step: fixed levels (8, 8, 4, 4, 4) x 2 stages, allocated levels, and allocated "
-                "levels with the pattern token for the discrete dims",
+                "1 flow step: fixed levels (8, 8, 4, 4, 4) x 2 stages, allocated levels, allocated "
+                "levels with the pattern token for the discrete dims, and with a 10% margin (small-lin)",
         "command": shlex.join(["python", "benchmarks/linear_start.py", *sys.argv[1:]]),
         "seed": args.seed, "threads": args.threads, "load_average_start": load0,
         "load_average_end": os.getloadavg()[0], "seconds": time.perf_counter() - t0,
@@ -130,25 +133,26 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = ["# The `small-lin` linear start: fixed levels, allocated levels, and the pattern token", "",
+    lines = ["# The `small-lin` linear start, step by step", "",
              f"`{result['command']}` (seed {args.seed}, {args.threads} threads, load average {load0:.2f} -> "
              f"{result['load_average_end']:.2f}, {result['seconds']:.0f} s). Held-out VRR@0.02 / MSE, 1 flow "
              "step, before any training step. fixed: (8, 8, 4, 4, 4) x 2 stages per latent (K/2 latents); "
              "allocated: one latent per token, the K x 12 bits allocated to the principal components; "
-             "patterns: token 0 the nearest training pattern of the discrete dims, the other K - 1 "
-             "allocated over the other dims (`small-lin`).", "",
-             "| data | K | fixed | allocated | patterns (`small-lin`) | components (fixed / allocated / "
-             "patterns) | discrete dims: distinct training patterns (kept) |",
-             "|---|---|---|---|---|---|---|"]
+             "patterns: token 0 the nearest pattern of the discrete dims, the other K - 1 allocated over "
+             "the other dims; small-lin: the same with a 10% margin on each component's grid (the preset).",
+             "",
+             "| data | K | fixed | allocated | patterns | small-lin (+ margin) | components (each variant) "
+             "| discrete dims: distinct training patterns (kept) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, k in plan:
         got = {r["levels"]: r for r in rows if r["data"] == name and r["num_tokens"] == k}
         cell = {key: f"{r['vrr']['0.02']:.3f} / {r['mse']:.1e}" for key, r in got.items()}
         comps = " / ".join(str(got[key]["components"]) if key in got else "-" for key in VARIANTS)
-        pat = got.get("patterns", {})
+        pat = got.get("small-lin", {})
         seen = (f"{pat['discrete_dims']}: {pat['patterns']} ({pat['patterns_kept']})" if "patterns" in pat
                 else "none")
         lines.append(f"| {name} | {k} | {cell.get('fixed', '- (odd K)')} | {cell.get('allocated', '-')} | "
-                     f"{cell.get('patterns', '-')} | {comps} | {seen} |")
+                     f"{cell.get('patterns', '-')} | {cell.get('small-lin', '-')} | {comps} | {seen} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -473,7 +473,7 @@ def _lincode_config(levels=(16, 8, 8, 4), groups=4, num_tokens=8, action_dim=3):
     return cfg.replace(quantizer=q, num_tokens=num_tokens)
 
 
-def _linear_grid_code(x, levels, groups, stages, tail=1e-3):
+def _linear_grid_code(x, levels, groups, stages, tail=1e-3, margin=0.0):
     """The linear code by hand (numpy, float64): principal components, the ones of most variance on
     the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail].
     ``levels``: the d levels of every latent, or (token_levels) one tuple per latent."""
@@ -488,6 +488,7 @@ def _linear_grid_code(x, levels, groups, stages, tail=1e-3):
     for rank, slot in enumerate(slots[: len(vt)]):
         c = (flat - mean) @ vt[rank]
         lo, hi = np.quantile(c, tail), np.quantile(c, 1 - tail)
+        lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
         z = np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1)
         cells = per_slot[slot] ** stages
         j = np.minimum(np.floor((z + 1) / 2 * cells), cells - 1)
@@ -758,6 +759,18 @@ def test_allocated_linear_code_starts_as_the_linear_grid_code_by_hand():
     # The allocated code is finer than the same bits as fixed levels (8, 8, 4) x 6 latents.
     fixed = _linear_grid_code(x, (8, 8, 4), groups=6, stages=1)
     assert ((want - x) ** 2).mean() < ((fixed - x) ** 2).mean()
+    # A margin widens every component's grid: the start is the by-hand code on the wider ranges.
+    wide = cfg.replace(quantizer=dataclasses.replace(cfg.quantizer, linear_code_margin=0.25))
+    model = CATokModel(wide)
+    model.init_linear_code(torch.from_numpy(x))
+    model.eval()
+    with torch.no_grad():
+        got = model.decode(model.encode(torch.from_numpy(x)), 1).numpy()
+    want_wide = _linear_grid_code(x, levels, groups=6, stages=1, margin=0.25)
+    assert np.abs(got - np.clip(want_wide, -1, 1)).max() < 1e-4
+    assert np.abs(want_wide - want).max() > 1e-3  # a different grid
+    with pytest.raises(ValueError, match=r"linear_code_margin must be in \[0, 1\], got 2"):
+        dataclasses.replace(cfg.quantizer, linear_code_margin=2)
 
 
 def test_allocate_levels_trains_saves_the_levels_and_round_trips(mt10, tmp_path):
@@ -909,3 +922,7 @@ def test_pattern_token_trains_saves_and_round_trips(tmp_path):
     out = tok.decode(ids)
     np.testing.assert_allclose(out, res.tokenizer.decode(ids), atol=1e-5)
     np.testing.assert_allclose(out[:, :, 7], chunks[:, :, 7], atol=1e-5)
+    from catok.card import model_card
+
+    card = model_card(tok)
+    assert "token 0 the pattern of the discrete dims [7]" in card and "in 8 tokens" in card

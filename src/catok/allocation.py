@@ -44,11 +44,13 @@ __all__ = [
 MIN_COMPONENT_RANGE = 1e-4
 
 
-def principal_components(chunks: torch.Tensor, n: int, tail: float = 1e-3) -> tuple[torch.Tensor, ...]:
+def principal_components(
+    chunks: torch.Tensor, n: int, tail: float = 1e-3, margin: float = 0.0
+) -> tuple[torch.Tensor, ...]:
     """(N, H, D) chunks -> mean (H*D,), components (n', H*D), coefficients (N, n'), lo (n',), hi (n',)
     in float64: the first n principal components, in order of variance, each with the ``tail`` and
-    1 - ``tail`` quantiles of its coefficient as its range; components of a range below
-    ``MIN_COMPONENT_RANGE`` are left out (n' <= n)."""
+    1 - ``tail`` quantiles of its coefficient as its range, widened by ``margin`` x the range on each
+    side; components of a range below ``MIN_COMPONENT_RANGE`` are left out (n' <= n)."""
     x = chunks.double().flatten(1)  # (N, H*D)
     mean = x.mean(0)
     _, _, vt = torch.linalg.svd(x - mean, full_matrices=False)  # (r, H*D), variance order
@@ -56,14 +58,15 @@ def principal_components(chunks: torch.Tensor, n: int, tail: float = 1e-3) -> tu
     coef = (x - mean) @ comps.T  # (N, n)
     lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
     keep = (hi - lo) > MIN_COMPONENT_RANGE
+    lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
     return mean, comps[keep], coef[:, keep], lo[keep], hi[keep]
 
 
 def levels_for_chunks(chunks: torch.Tensor, num_tokens: int, slots: int, codebook_size: int,
-                      tail: float = 1e-3) -> tuple[tuple[int, ...], ...]:
+                      tail: float = 1e-3, margin: float = 0.0) -> tuple[tuple[int, ...], ...]:
     """``allocate_token_levels`` over the principal components of (N, H, D) normalized training
     chunks, on the ranges ``CATokModel.init_linear_code`` codes them over."""
-    _, _, coef, lo, hi = principal_components(chunks, chunks.shape[1] * chunks.shape[2], tail)
+    _, _, coef, lo, hi = principal_components(chunks, chunks.shape[1] * chunks.shape[2], tail, margin)
     return allocate_token_levels(coef.numpy(), lo.numpy(), hi.numpy(), num_tokens, slots, codebook_size)
 
 
@@ -205,5 +208,6 @@ def allocated_quantizer(config: QuantizerConfig, num_tokens: int, chunks: torch.
         head = (q.pattern_row,)
         chunks = chunks.clone()
         chunks[:, :, list(q.discrete_dims)] = 0.0
-    levels = levels_for_chunks(chunks, num_tokens - len(head), q.code_dim, q.codebook_size)
+    levels = levels_for_chunks(chunks, num_tokens - len(head), q.code_dim, q.codebook_size,
+                               margin=q.linear_code_margin)
     return dataclasses.replace(q, token_levels=head + levels)

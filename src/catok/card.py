@@ -52,6 +52,24 @@ def _fmt(value: Any, digits: int = 5) -> str:
     return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
 
 
+def _quantizer_row(config: Any) -> str:
+    """The model card's quantizer row for a residual quantizer across the tokens."""
+    q = config.quantizer
+    if q.token_levels:
+        rows = q.token_levels[1:] if q.discrete_dims else q.token_levels
+        numbers = sum(n > 1 for row in rows for n in row)
+        text = (f"one latent per token, levels allocated from the training chunks ({numbers} principal "
+                f"components in {len(rows)} tokens)")
+        if q.discrete_dims:
+            text += f"; token 0 the pattern of the discrete dims {list(q.discrete_dims)}"
+    else:
+        text = (f"residual across the tokens: {q.rvq_groups} latent(s) x {config.num_tokens // q.rvq_groups} "
+                "stages" + (" of scalar digits" if q.kind == "rfsq" else ""))
+    if q.linear_code:
+        text += ", started from the linear code of the training chunks (principal components on the grid)"
+    return text
+
+
 def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
     """(one sentence, rows of the layout table) for a CATokTokenizer or a baseline tokenizer."""
     h, d, k, c = tokenizer.horizon, tokenizer.action_dim, tokenizer.num_tokens, tokenizer.vocab_size
@@ -76,14 +94,12 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             (
                 ("code dim", str(config.quantizer.code_dim))
                 if not config.quantizer.grid
-                else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
+                else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels)
+                      if not config.quantizer.token_levels
+                      else "per token, allocated (config.json: quantizer.token_levels)")
             ),
             *(
-                [("quantizer", f"residual across the tokens: {config.quantizer.rvq_groups} latent(s) x "
-                  f"{config.num_tokens // config.quantizer.rvq_groups} stages"
-                  + (" of scalar digits" if config.quantizer.kind == "rfsq" else "")
-                  + (", started from the linear code of the training chunks (principal components on "
-                     "the grid)" if config.quantizer.linear_code else ""))]
+                [("quantizer", _quantizer_row(config))]
                 if config.quantizer.kind in ("rvq", "rfsq")
                 else []
             ),

@@ -91,6 +91,10 @@ class QuantizerConfig:
     # levels taking the components of more variance, and the decoder's linear read their inverse).
     # Needs the decoder's linear read and x-prediction.
     linear_code: bool = False
+    # linear_code only: each component's grid spans its training range widened by this fraction of
+    # the range on each side, so that held-out chunks a little beyond the training chunks are not
+    # clipped (docs/recipe.md, "A margin on the grid"); 0 is the training range itself.
+    linear_code_margin: float = 0.0
     # "rfsq" only (beyond the paper; docs/recipe.md, "Allocated levels"): the levels of each token,
     # one tuple of code_dim levels per token (1 = the number is not used), each token its own latent
     # of one stage (rvq_groups = num_tokens); the product of a token's levels is at most
@@ -116,6 +120,11 @@ class QuantizerConfig:
             raise ValueError(f"QuantizerConfig.linear_code must be a bool, got {self.linear_code!r}")
         if self.linear_code and self.kind != "rfsq":
             raise ValueError(f"QuantizerConfig.linear_code needs kind='rfsq', got kind={self.kind!r}")
+        margin = self.linear_code_margin
+        if isinstance(margin, bool) or not (isinstance(margin, (int, float)) and 0.0 <= margin <= 1.0):
+            raise ValueError(
+                f"QuantizerConfig.linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}"
+            )
         if self.linear_code and self.center:
             raise ValueError("QuantizerConfig.linear_code and center cannot be combined: set center=False")
         if self.kind not in ("vq", "fsq", "rvq", "rfsq"):

@@ -187,7 +187,8 @@ class CATokModel(nn.Module):
         order of their levels (``fsq_levels`` or ``token_levels``; more levels first, then latent by
         latent; a number of one level takes none). Number n
         reads its component c as 2 (c - lo) / (hi - lo) - 1, with lo, hi the ``tail`` and 1 - ``tail``
-        quantiles of c over the chunks, so that the grid spans the training range. psi's own output
+        quantiles of c over the chunks (widened by ``quantizer.linear_code_margin`` x (hi - lo) on each
+        side), so that the grid spans the training range. psi's own output
         starts at zero, so the tokens are at first exactly the linear code's. The decoder's linear
         read of the last stage's tokens (the full value of every latent) is set to map the
         numbers back to the chunk, x = mean + sum_n component_n c_n, and the network's own output
@@ -214,7 +215,7 @@ class CATokModel(nn.Module):
             chunks[:, :, dims] = 0.0  # the components of the other dims
         x = chunks.double().flatten(1)  # (N, H*D)
         n = int((levels > 1).sum())  # a number of one level (token_levels) carries nothing
-        mean, comps, coef, lo, hi = principal_components(chunks, n, tail)
+        mean, comps, coef, lo, hi = principal_components(chunks, n, tail, cfg.quantizer.linear_code_margin)
         half, mid = (hi - lo) / 2, (hi + lo) / 2
         # Slots g * d + i, the numbers with more levels first (stable: latent by latent).
         slots = sorted((s for s in range(groups * d) if levels[s] > 1), key=lambda s: (-float(levels[s]), s))

@@ -136,7 +136,7 @@ PRESETS: dict[str, Preset] = {
             _SMALL_RVQ_MODEL.replace(
                 quantizer=dataclasses.replace(
                     _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True,
-                    rvq_groups=16, allocate_levels=True, discrete_patterns=True,
+                    rvq_groups=16, allocate_levels=True, discrete_patterns=True, linear_code_margin=0.1,
                 ),
             ),
             _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=0.0),

@@ -334,6 +334,13 @@ class ResidualFSQ(nn.Module):
     stage (``codebook``, (S, C, d), fixed), so lookups are a table gather and a running sum. The
     straight-through gradient of every partial value goes to its bounded latent. No entry can die,
     there is no commitment loss, and every id sequence decodes; ``ema_count`` tracks usage only.
+
+    With ``token_levels`` (allocated levels, ``catok.allocation``) every token is a latent of its own
+    (G = K, one stage) with levels of its own, ``levels`` (G, d); a number of one level is always 0
+    and carries nothing, and ids beyond a token's product of levels wrap onto its grid (they still
+    decode). ``codebook`` then holds one table per distinct level tuple, ``token_book`` naming each
+    token's. With ``discrete_dims`` the first number of latent 0 is set by the model (``pattern``:
+    the cell of the nearest pattern's index) rather than by psi.
     """
 
     def __init__(
