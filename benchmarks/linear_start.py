@@ -85,6 +85,15 @@ def one(name: str, k: int, variant: str, seed: int) -> dict | None:
         pred = model.decode(model.encode(xv), 1)
     out = metrics.reconstruction_metrics(pred.numpy(), xv.numpy())
     q = model.quantizer
+    # Chunks with a component beyond its grid (clipped): psi is 0 at the start, so the latent
+    # before the clip is the chunk map's output; the pattern token's number is not a component.
+    with torch.no_grad():
+        pre = q.skip(xv.flatten(1)).view(len(xv), q.groups, -1)
+    used = q.levels > 1
+    if cfg.quantizer.discrete_dims:
+        used[0] = False
+    clipped = ((pre.abs() > 1) & used).flatten(1).any(1).numpy()
+    missed = metrics.chunk_errors(pred.numpy(), xv.numpy()) >= 0.02
     rows = q.levels.tolist()
     return {"data": name, "num_tokens": k, "levels": variant,
             "vrr": {s: float(v) for s, v in out["vrr"].items()}, "mse": float(out["mse"]),
@@ -94,7 +103,9 @@ def one(name: str, k: int, variant: str, seed: int) -> dict | None:
                                              "patterns_added", "pattern_switches") if key in info},
             "numbers_per_latent": [sum(int(n) > 1 for n in row) for row in rows],
             "levels_per_latent": [[int(n) for n in row] for row in rows],
-            "stages": q.num_stages, "val_chunks": len(xv)}
+            "stages": q.num_stages, "val_chunks": len(xv),
+            "clipped_share_of_missed": float(clipped[missed].mean()) if missed.any() else None,
+            "clipped_share_of_coded": float(clipped[~missed].mean()) if (~missed).any() else None}
 
 
 def main() -> None:
@@ -142,8 +153,9 @@ def main() -> None:
              "the other dims; small-lin: the same with a 10% margin on each component's grid (the preset).",
              "",
              "| data | K | fixed | allocated | patterns | small-lin (+ margin) | components (each variant) "
-             "| discrete dims: distinct training patterns (kept) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| discrete dims: distinct training patterns (kept) | chunks with a clipped component, "
+             "missed / coded within 0.02 (patterns ; small-lin) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, k in plan:
         got = {r["levels"]: r for r in rows if r["data"] == name and r["num_tokens"] == k}
         cell = {key: f"{r['vrr']['0.02']:.3f} / {r['mse']:.1e}" for key, r in got.items()}
@@ -151,8 +163,14 @@ def main() -> None:
         pat = got.get("small-lin", {})
         seen = (f"{pat['discrete_dims']}: {pat['patterns']} ({pat['patterns_kept']})" if "patterns" in pat
                 else "none")
+        def share(r: dict) -> str:
+            a, b = r["clipped_share_of_missed"], r["clipped_share_of_coded"]
+            return f"{'-' if a is None else f'{a:.2f}'} / {'-' if b is None else f'{b:.2f}'}"
+
+        clip = " ; ".join(share(got[key]) for key in ("patterns", "small-lin") if key in got)
         lines.append(f"| {name} | {k} | {cell.get('fixed', '- (odd K)')} | {cell.get('allocated', '-')} | "
-                     f"{cell.get('patterns', '-')} | {cell.get('small-lin', '-')} | {comps} | {seen} |")
+                     f"{cell.get('patterns', '-')} | {cell.get('small-lin', '-')} | {comps} | {seen} "
+                     f"| {clip} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

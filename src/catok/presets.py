@@ -128,11 +128,14 @@ PRESETS: dict[str, Preset] = {
             # is 0.976 kept, 0.933 at 1/30 of the learning rate and 0.000 at the full rate
             # (benchmarks/results/recipe_lc_teleop.md).
             # The levels of each token are allocated from the training chunks (docs/recipe.md,
-            # "Allocated levels"): every token its own latent of 5 numbers, the K x 12 bits given to
-            # the principal components where they remove the most training error. Linear start,
-            # held-out VRR@0.02: joint targets 0.809 -> 0.944 (K = 14), teleop 0.984 -> 0.994 (30),
-            # 8 episodes 0.954 -> 1.000 (30), bimanual 0.707 -> 0.748 (44)
-            # (benchmarks/results/linear_start.md). (8, 8, 4, 4, 4) are the levels before allocation.
+            # "Allocated levels"): every token its own latent of up to 5 numbers, the K x 12 bits
+            # given to the principal components where they remove the most training error. Token 0
+            # is the pattern of the discrete dims ("Discrete dims in a token of their own"), and
+            # each component's grid spans its training range plus 10% on each side ("A margin on
+            # the grid"). Linear start, held-out VRR@0.02, fixed levels -> small-lin: joint targets
+            # 0.734 -> 0.985 (K = 12), teleop 0.779 -> 1.000 (24), 8 episodes 0.954 -> 1.000 (30),
+            # bimanual 0.707 -> 0.952 (44) (benchmarks/results/linear_start.md).
+            # (8, 8, 4, 4, 4) are the levels before allocation.
             _SMALL_RVQ_MODEL.replace(
                 quantizer=dataclasses.replace(
                     _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True,
