@@ -773,22 +773,31 @@ def test_allocated_linear_code_starts_as_the_linear_grid_code_by_hand():
         dataclasses.replace(cfg.quantizer, linear_code_margin=2)
 
 
+def _tiny_small_lin(action_dim, num_tokens, steps):
+    """``small-lin`` at width 32 with 1 + 1 layers, for a few training steps."""
+    import dataclasses
+
+    from catok import get_preset
+
+    preset = get_preset("small-lin")
+    cfg = preset.model.replace(action_dim=action_dim, width=32).with_num_tokens(num_tokens)
+    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
+                      decoder=dataclasses.replace(cfg.decoder, depth=1))
+    tcfg = preset.train.replace(steps=steps, eval_every=steps, save_every=steps, log_every=1, warmup_steps=1)
+    return cfg, tcfg
+
+
 def test_allocate_levels_trains_saves_the_levels_and_round_trips(mt10, tmp_path):
     """train() allocates the levels before step 1, saves them in config.json, and the saved
     tokenizer encodes and decodes as the trained one; K = 15 (odd) is fine."""
-    import dataclasses
 
     import numpy as np
 
-    from catok import CATokTokenizer, get_preset
+    from catok import CATokTokenizer
     from catok.data.episodes import ChunkDataset
     from catok.train import train
 
-    preset = get_preset("small-lin")
-    cfg = preset.model.replace(action_dim=mt10.action_dim, width=32).with_num_tokens(15)
-    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
-                      decoder=dataclasses.replace(cfg.decoder, depth=1))
-    tcfg = preset.train.replace(steps=6, eval_every=6, save_every=6, log_every=1, warmup_steps=2)
+    cfg, tcfg = _tiny_small_lin(mt10.action_dim, 15, steps=6)
     res = train(mt10, cfg, tcfg, tmp_path / "alloc", progress=False)
     saved = json.loads((res.out_dir / "config.json").read_text())["quantizer"]
     assert len(saved["token_levels"]) == 15
@@ -897,21 +906,16 @@ def test_pattern_token_config_is_checked_and_round_trips():
 def test_pattern_token_trains_saves_and_round_trips(tmp_path):
     """train() finds the discrete dims (discrete_levels), makes token 0 their pattern, saves the
     table with the weights; the reloaded tokenizer decodes the gripper of held-in chunks exactly."""
-    import dataclasses
 
     import numpy as np
 
-    from catok import CATokTokenizer, get_preset
+    from catok import CATokTokenizer
     from catok.data.episodes import ChunkDataset
     from catok.data.synthetic import generate
     from catok.train import train
 
     data = generate("joint", num_episodes=6, seed=0, mean_length=80)
-    preset = get_preset("small-lin")
-    cfg = preset.model.replace(action_dim=data.action_dim, width=32).with_num_tokens(9)
-    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
-                      decoder=dataclasses.replace(cfg.decoder, depth=1))
-    tcfg = preset.train.replace(steps=4, eval_every=4, save_every=4, log_every=1, warmup_steps=1)
+    cfg, tcfg = _tiny_small_lin(data.action_dim, 9, steps=4)
     res = train(data, cfg, tcfg, tmp_path / "pat", progress=False)
     saved = json.loads((res.out_dir / "config.json").read_text())["quantizer"]
     assert saved["discrete_dims"] == [7] and saved["token_levels"][0] == [4096, 1, 1, 1, 1]
