@@ -894,13 +894,16 @@ def test_pattern_token_config_is_checked_and_round_trips():
         dataclasses.replace(q, discrete_dims=(2, 1))
     with pytest.raises(ValueError, match=r"token_levels\[0\] must be \(256, 1, 1\), got \(8, 8, 4\)"):
         dataclasses.replace(q, discrete_dims=(2,), token_levels=((8, 8, 4),) * 4)
+    with pytest.raises(ValueError, match=r"discrete_dims \(2,\) needs token_levels, token 0 the pattern"):
+        dataclasses.replace(q, discrete_dims=(2,))
+    table = ((256, 1, 1),) + ((8, 8, 4),) * 3
     with pytest.raises(ValueError, match="discrete_dims \\(3,\\) must be below action_dim = 3"):
-        cfg.replace(quantizer=dataclasses.replace(q, discrete_dims=(3,)))
-    full = cfg.replace(quantizer=dataclasses.replace(
-        q, discrete_dims=(2,), token_levels=((256, 1, 1),) + ((8, 8, 4),) * 3))
+        cfg.replace(quantizer=dataclasses.replace(q, discrete_dims=(3,), token_levels=table))
+    full = cfg.replace(quantizer=dataclasses.replace(q, discrete_dims=(2,), token_levels=table))
+    assert full.quantizer.component_token_levels == table[1:]
     assert CATokConfig.from_dict(json.loads(json.dumps(full.to_dict()))) == full
-    moved = full.with_num_tokens(6)  # allocated again for 6 tokens; the dims stay
-    assert moved.quantizer.discrete_dims == (2,) and moved.quantizer.token_levels == ()
+    moved = full.with_num_tokens(6)  # levels and dims dropped, to be found again for 6 tokens
+    assert (moved.num_tokens, moved.quantizer.discrete_dims, moved.quantizer.token_levels) == (6, (), ())
 
 
 def test_pattern_token_trains_saves_and_round_trips(tmp_path):

@@ -56,7 +56,7 @@ def _quantizer_row(config: Any) -> str:
     """The model card's quantizer row for a residual quantizer across the tokens."""
     q = config.quantizer
     if q.token_levels:
-        rows = q.token_levels[1:] if q.discrete_dims else q.token_levels
+        rows = q.component_token_levels
         numbers = sum(n > 1 for row in rows for n in row)
         text = (f"one latent per token, levels allocated from the training chunks ({numbers} principal "
                 f"components in {len(rows)} tokens)")

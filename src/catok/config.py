@@ -216,9 +216,17 @@ class QuantizerConfig:
             raise ValueError(
                 f"QuantizerConfig.discrete_dims must be distinct ints >= 0 in order, got {dims!r}"
             )
-        if dims and self.token_levels and tuple(self.token_levels[0]) != self.pattern_row:
+        if dims and not self.token_levels:
+            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs token_levels, token 0 the pattern "
+                             f"token {self.pattern_row} (catok train allocates both together)")
+        if dims and tuple(self.token_levels[0]) != self.pattern_row:
             raise ValueError(f"with discrete_dims, token 0 codes the patterns: token_levels[0] must be "
                              f"{self.pattern_row}, got {tuple(self.token_levels[0])}")
+
+    @property
+    def component_token_levels(self) -> tuple[tuple[int, ...], ...]:
+        """``token_levels`` of the tokens that code principal components (all but the pattern token)."""
+        return self.token_levels[1:] if self.discrete_dims else self.token_levels
 
     @property
     def pattern_row(self) -> tuple[int, ...]:
@@ -430,8 +438,9 @@ class CATokConfig:
         keeps its stages per latent, the depth of each latent's refinement, and gets ``K / stages``
         latents, so more tokens buy more numbers at the same precision rather than finer digits of
         the same numbers. A K that is not a multiple of the stages is refused, naming the valid ones.
-        Allocated levels (``quantizer.allocate_levels``) are dropped, to be allocated again for the
-        new K; fixed ``token_levels`` of another K are refused.
+        Allocated levels (``quantizer.allocate_levels``) and the discrete dims beside them are
+        dropped, to be found again for the new K by ``catok train``; fixed ``token_levels`` of another
+        K are refused.
         """
         groups = self.quantizer.rvq_groups
         q = self.quantizer
@@ -442,7 +451,7 @@ class CATokConfig:
                     f"{self.num_tokens} tokens; set new token_levels, or allocate_levels=True to "
                     "allocate them again from the training chunks"
                 )
-            q = dataclasses.replace(q, token_levels=())
+            q = dataclasses.replace(q, token_levels=(), discrete_dims=())  # both found again by train
             return self.replace(quantizer=q).with_num_tokens(num_tokens)
         if groups == 1:
             return self.replace(num_tokens=num_tokens)

@@ -236,7 +236,7 @@ def _run(
             if acc.is_main_process:
                 if q.discrete_dims:
                     logger.info("discrete dims %s: token 0 codes their patterns", list(q.discrete_dims))
-                rows = q.token_levels[1:] if q.discrete_dims else q.token_levels
+                rows = q.component_token_levels
                 bits = [round(math.log2(math.prod(row))) for row in rows]
                 logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
                             sum(bits), sum(n > 1 for row in rows for n in row), len(rows), bits)
