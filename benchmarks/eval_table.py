@@ -20,8 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from catok.baselines.catok_adapter import variant_of  # noqa: E402
 from catok.config import CATokConfig  # noqa: E402
+from catok.tokenizer import variant_of  # noqa: E402
 
 
 def row(label: str, folder: Path) -> dict:

@@ -9,7 +9,6 @@ import torch
 from scipy.fft import dct
 
 from catok.baselines import TOKENIZERS, ActionTokenizer, load_tokenizer, make_tokenizer
-from catok.baselines.catok_adapter import CATokAdapter
 from catok.baselines.oat import OATConfig, OATTrainConfig, register_attention_mask
 from catok.normalize import QuantileNormalizer
 from catok.presets import ablation_config, get_preset
@@ -264,7 +263,7 @@ def test_oat_budget():
 TINY = get_preset("tiny")
 
 
-def tiny_catok(variant: str) -> CATokAdapter:
+def tiny_catok(variant: str) -> CATokTokenizer:
     return make_tokenizer(variant, H, D, model_config=TINY.model, train_config=TINY.train)
 
 
@@ -309,12 +308,12 @@ def test_catok_trains_prefix_and_save_load(catok_tok, tmp_path):
 def test_catok_variants_round_trip_their_name(variant, tmp_path):
     letter = {"catok": "a", "catok-b": "b", "catok-c": "c", "catok-d": "d"}[variant]
     config = ablation_config(TINY.model, letter)
-    assert tiny_catok(variant).model_config == config
+    assert tiny_catok(variant).config == config
     norm = QuantileNormalizer.fit(TRAIN.reshape(-1, D))
-    tok = CATokAdapter.from_tokenizer(CATokTokenizer(config, norm))
+    tok = CATokTokenizer(config, norm)
     assert tok.name == variant
     again = assert_save_load_bit_exact(tok, tmp_path)
-    assert again.model_config == config
+    assert again.config == config
     ids = tok.encode(VAL[:4])
     np.testing.assert_array_equal(again.prefix_decode(ids, 2), tok.prefix_decode(ids, 2))
 

@@ -207,7 +207,6 @@ def test_presets_listed(capsys):
 )
 def test_train_ablation_writes_the_variant(tmp_path, variant, annealing, objective, mask):
     from catok import CATokTokenizer
-    from catok.baselines.catok_adapter import CATokAdapter
 
     out = tmp_path / variant
     argv = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(out), "--steps", "4",
@@ -216,7 +215,7 @@ def test_train_ablation_writes_the_variant(tmp_path, variant, annealing, objecti
     dec = CATokTokenizer.from_pretrained(out).config.decoder
     got = (dec.conditional_annealing, dec.objective, dec.random_token_mask_prob)
     assert got == (annealing, objective, mask)
-    assert CATokAdapter.from_pretrained(out).name == f"catok-{variant.lower()}"
+    assert CATokTokenizer.from_pretrained(out).name == f"catok-{variant.lower()}"
 
 
 def test_train_ablation_rejects_unknown_variant(capsys):

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from catok import CATokTokenizer
-from catok.baselines.catok_adapter import CATokAdapter
 from catok.model import CATokModel
 from catok.normalize import QuantileNormalizer
 from catok.presets import ablation_config, get_preset
@@ -100,12 +99,11 @@ def test_shipped_tokenizer_lean_equals_plain(name):
         for row in ids[:2]:  # batch 1, as a policy decodes
             plain_one = tok.decode(row, num_steps=num_steps, lean=False)
             np.testing.assert_allclose(tok.decode(row, num_steps=num_steps), plain_one, rtol=0, atol=1e-6)
-        adapter = CATokAdapter.from_tokenizer(tok)
         for k in (1, 5, tok.num_tokens - 1):  # anytime decoding, the tail masked
-            lean = adapter.prefix_decode(ids, k, num_steps=num_steps)
+            lean = tok.prefix_decode(ids, k, num_steps=num_steps)
             tok.model.lean_decode = False
             try:
-                plain = adapter.prefix_decode(ids, k, num_steps=num_steps)
+                plain = tok.prefix_decode(ids, k, num_steps=num_steps)
             finally:
                 tok.model.lean_decode = True
             assert np.abs(lean - plain).max() <= TOL

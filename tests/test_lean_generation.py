@@ -9,7 +9,6 @@ from torch import nn
 
 from catok import CATokTokenizer
 from catok.baselines import make_tokenizer
-from catok.baselines.catok_adapter import CATokAdapter
 from catok.normalize import QuantileNormalizer
 from catok.policy.config import BACKBONES
 from catok.policy.generation import action_head
@@ -36,7 +35,7 @@ def tokenizers(chunks):
     catok = CATokTokenizer(get_preset("tiny").model, QuantileNormalizer.fit(chunks))  # untrained, K=8
     return {
         "bin": make_tokenizer("bin", H, D).fit(chunks),
-        "catok": CATokAdapter.from_tokenizer(catok),
+        "catok": catok,
         "fast": make_tokenizer("fast", H, D, vocab_size=256).fit(chunks),
     }
 

@@ -138,7 +138,6 @@ def test_eval_fractions_outside_the_run_are_refused(tmp_path):
 
 def test_a_catok_folder_with_encode_time_search(tmp_path):
     from catok import get_preset
-    from catok.baselines.catok_adapter import CATokAdapter
     from catok.model import CATokModel
     from catok.normalize import QuantileNormalizer
     from catok.policy.compare import get_tokenizer
@@ -148,7 +147,7 @@ def test_a_catok_folder_with_encode_time_search(tmp_path):
     norm = QuantileNormalizer(np.full(4, -1.0, np.float32), np.ones(4, np.float32))
     CATokTokenizer(cfg, norm, CATokModel(cfg)).save_pretrained(tmp_path / "tok")
     tok, info = get_tokenizer(f"{tmp_path / 'tok'}@search3", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
-    assert isinstance(tok, CATokAdapter) and tok.encode_search == 3 and info["encode_search"] == 3
+    assert isinstance(tok, CATokTokenizer) and tok.encode_search == 3 and info["encode_search"] == 3
     plain, _ = get_tokenizer(str(tmp_path / "tok"), 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
     assert plain.encode_search == 0
     with pytest.raises(ValueError, match="expected FOLDER@searchM with M >= 2, got @search1"):

@@ -16,11 +16,10 @@ import torch
 
 import catok.pretrained
 from catok.baselines import load_tokenizer, make_tokenizer
-from catok.baselines.catok_adapter import CATokAdapter
-from catok.baselines.protocol import UndecodableTokensError
 from catok.card import model_card, write_model_card
 from catok.data.episodes import ChunkDataset
 from catok.evaluate import evaluate_tokenizer, format_report
+from catok.interface import UndecodableTokensError
 from catok.normalize import QuantileNormalizer
 from catok.presets import get_preset
 from catok.processor import ActionRangeWarning, CATokProcessor
@@ -338,7 +337,7 @@ def every_tokenizer(tok, mt10):
         "bin": make_tokenizer("bin", H, D).fit(train),
         "fast": make_tokenizer("fast", H, D).fit(train),
         "oat": make_tokenizer("oat", H, D).fit(train, steps=3),
-        "catok": CATokAdapter.from_tokenizer(tok),
+        "catok": tok,
         "processor": CATokProcessor(tok),
     }
 

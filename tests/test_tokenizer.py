@@ -214,7 +214,7 @@ def test_failed_save_leaves_old_folder_intact(tok, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr("catok.tokenizer.save_file", boom)
+    monkeypatch.setattr("catok.interface.save_file", boom)
     with pytest.raises(OSError, match="disk full"):
         tok.save_pretrained(path)
     assert {p.name: p.read_bytes() for p in path.iterdir()} == before

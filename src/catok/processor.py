@@ -48,8 +48,8 @@ from transformers import ProcessorMixin
 
 from . import __version__
 from ._io import atomic_write_dir, atomic_write_json
-from .baselines.protocol import ActionTokenizer, batch_of_actions, check_layout, format_ids
 from .card import EVAL_NAME, load_metrics, write_model_card
+from .interface import ActionTokenizer, batch_of_actions, check_layout, format_ids
 from .pretrained import resolve
 from .tokenizer import CONFIG_NAME, CATokTokenizer
 from .validation import ArrayLike, check_actions, check_tokens

@@ -1,5 +1,13 @@
 """CATokTokenizer: the public API. Raw action chunks <-> K discrete tokens.
 
+``CATokTokenizer`` is an ``ActionTokenizer`` (``catok.interface``), so CATok, its Table-3 ablations
+and the baselines run through the same code. By registry name (``catok.baselines.make_tokenizer``):
+
+``catok``   the method (conditional annealing), ``catok-b`` without conditional annealing,
+``catok-c`` VQ-VAE with the same MMDiT decoder trained with random token masking,
+``catok-d`` VQ-VAE with the same MMDiT decoder (``catok.presets.ablation_config``);
+``CATokTokenizer.build`` makes an unfitted one and ``fit`` trains it on chunks in memory.
+
 A tokenizer folder holds ``config.json`` (architecture), ``model.safetensors`` (weights and the EMA
 codebook buffers) and ``normalizer.json`` (per-dim q01/q99 fitted on the training data).
 """
@@ -7,31 +15,64 @@ codebook buffers) and ``normalizer.json`` (per-dim q01/q99 fitted on the trainin
 from __future__ import annotations
 
 import json
+import logging
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
 from ._io import atomic_write_dir, require_files
-from .config import CATokConfig
+from .config import CATokConfig, TrainConfig
+from .interface import (
+    CONFIG_NAME,
+    NORMALIZER_NAME,
+    WEIGHTS_NAME,
+    ActionTokenizer,
+    DecodeOutput,
+    UndecodableTokensError,
+    check_layout,
+    check_mode,
+    check_num_steps,
+    check_prefix_length,
+    load_weights,
+    save_weights,
+)
 from .model import CATokModel
 from .normalize import QuantileNormalizer
+from .presets import ablation_config, get_preset
 from .validation import ArrayLike, check_actions, check_tokens
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-NORMALIZER_NAME = "normalizer.json"
+logger = logging.getLogger(__name__)
+
+__all__ = ["CONFIG_NAME", "NORMALIZER_NAME", "VARIANTS", "WEIGHTS_NAME", "CATokTokenizer", "variant_of"]
+
+# registry name -> the paper's Table 3 row (``ablation_config``)
+VARIANTS = {"catok": "a", "catok-b": "b", "catok-c": "c", "catok-d": "d"}
+# Fraction of the budget left after setup that the time-based schedule gets (saving takes the rest).
+_BUDGET_SAFETY = 0.95
+_UNBOUNDED_STEPS = 10**9  # step cap when only a time budget bounds the run
 
 
-class CATokTokenizer:
+def variant_of(config: CATokConfig) -> str:
+    """The registry name of a CATok config, read off its decoder settings."""
+    dec = config.decoder
+    if dec.objective == "direct":
+        return "catok-c" if dec.random_token_mask_prob > 0 else "catok-d"
+    return "catok" if dec.conditional_annealing else "catok-b"
+
+
+class CATokTokenizer(ActionTokenizer):
     """Causal action tokenizer.
 
     Args:
         config: the architecture.
-        normalizer: quantile normalizer fitted on training actions (raw units <-> [-1, 1]).
-        model: an existing ``CATokModel`` (a fresh randomly initialised one if None).
+        normalizer: quantile normalizer fitted on training actions (raw units <-> [-1, 1]); None
+            for an unfitted tokenizer (``build``), which ``fit`` trains.
+        model: an existing ``CATokModel`` (a fresh randomly initialised one if None and a
+            normalizer is given).
+        train_config: the run settings ``fit`` trains with (default: the ``small`` preset's).
 
     ``decode`` is deterministic by default: the ODE starts from x_0 = 0 (the mean of the training
     noise), so the same tokens give the same actions on every call. Pass ``seed`` to draw
@@ -40,20 +81,60 @@ class CATokTokenizer:
     Decoding takes the model's lean path by default (``CATokModel``: the code projections and the
     decoder's per-time constants are computed once and reused while the weights stay the same);
     ``decode(..., lean=False)`` or ``tokenizer.model.lean_decode = False`` runs the plain one.
+
+    ``encode`` and ``decode`` return the array type they are given (numpy or torch); the other
+    ``ActionTokenizer`` methods return numpy. ``encode_search`` / ``encode_sweeps`` set the
+    encode-time search (``catok.search``) that ``encode`` uses when called without ``search``.
     """
 
-    def __init__(self, config: CATokConfig, normalizer: QuantileNormalizer, model: CATokModel | None = None):
-        if normalizer.action_dim != config.action_dim:
+    fixed_length = True
+    supports_prefix = True
+
+    def __init__(self, config: CATokConfig, normalizer: QuantileNormalizer | None = None,
+                 model: CATokModel | None = None, *, train_config: TrainConfig | None = None):
+        if normalizer is not None and normalizer.action_dim != config.action_dim:
             raise ValueError(
                 f"normalizer has {normalizer.action_dim} dims but the config has "
                 f"action_dim={config.action_dim}"
             )
         self.config = config
         self.normalizer = normalizer
-        self.model = (model or CATokModel(config)).eval()
+        if model is None and normalizer is not None:
+            model = CATokModel(config)
+        self.model = model.eval() if model is not None else None
+        self.train_config = train_config
         self.batch_size = 4096  # chunks per forward pass inside encode/decode
+        self.encode_search, self.encode_sweeps = 0, 1
+        self.fit_info: dict[str, Any] = {}
+
+    @classmethod
+    def build(cls, horizon: int, action_dim: int, variant: str = "catok",
+              model_config: CATokConfig | None = None, train_config: TrainConfig | None = None,
+              mask_prob: float = 0.5) -> CATokTokenizer:
+        """An unfitted CATok variant of H x D chunks, to ``fit``.
+
+        Args:
+            horizon, action_dim: H and D (they override those of ``model_config``).
+            variant: ``"catok"``, ``"catok-b"``, ``"catok-c"`` or ``"catok-d"``.
+            model_config: base architecture (default: the ``small`` preset's); the variant is
+                applied to it with ``ablation_config``.
+            train_config: run settings (default: the ``small`` preset's). ``fit`` overrides
+                ``val_fraction`` (0), ``seed`` and, when given, ``steps``.
+            mask_prob: random token masking probability of variant C.
+        """
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown CATok variant {variant!r}; expected one of {list(VARIANTS)}")
+        preset = get_preset("small")
+        base = (model_config or preset.model).replace(horizon=int(horizon), action_dim=int(action_dim))
+        config = ablation_config(base, VARIANTS[variant], mask_prob)
+        return cls(config, train_config=train_config or preset.train)
 
     # ---- properties other code relies on -------------------------------------------------------
+    @property
+    def name(self) -> str:
+        """Registry name of the variant (``catok``, ``catok-b``, ...), read off the config."""
+        return variant_of(self.config)
+
     @property
     def vocab_size(self) -> int:
         return self.config.vocab_size
@@ -72,18 +153,69 @@ class CATokTokenizer:
 
     @property
     def device(self) -> torch.device:
-        return next(self.model.parameters()).device
+        return next(self._require_model().parameters()).device
 
     def to(self, device: str | torch.device) -> CATokTokenizer:
-        self.model.to(device)
+        self._require_model().to(device)
         return self
 
-    # ---- encode / decode -----------------------------------------------------------------------
+    def _require_model(self) -> CATokModel:
+        self._require_fitted()
+        assert self.model is not None
+        return self.model
+
+    # ---- fit -----------------------------------------------------------------------------------
+    def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
+            budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
+            progress: bool = False) -> CATokTokenizer:
+        """Train on raw chunks (N, H, D) in memory for ``steps`` or as many as fit in ``budget_seconds``.
+
+        The package's training loop (``catok.train.train_on_chunks``) runs with ``train_config``;
+        the normalizer is fitted once on all the chunks' rows, as for the baselines. No validation
+        split is taken inside, and ``val_chunks`` never steer training (they are often a
+        benchmark's test chunks): they only give a held-out MSE in ``fit_info``.
+
+        With a budget, the warm-up + cosine schedule is laid over wall-clock seconds
+        (``TrainConfig.schedule_seconds``) and training stops when the time is up (or at ``steps``,
+        whichever comes first), so the schedule ends with the budget whatever the machine's load.
+        """
+        from .train import train_on_chunks  # the trainer builds tokenizers: imported when fitting
+
+        start = time.perf_counter()
+        self._fit_normalizer(train_chunks)  # checks the chunks too
+        cfg = (self.train_config or get_preset("small").train).replace(val_fraction=0.0, seed=seed)
+        total = int(steps) if steps is not None else cfg.steps
+        if steps is not None and total <= 0:
+            raise ValueError(f"steps must be positive, got {steps!r}")
+        if budget_seconds is not None:
+            if not budget_seconds > 0:
+                raise ValueError(f"budget_seconds must be positive, got {budget_seconds!r}")
+            left = budget_seconds - (time.perf_counter() - start)
+            cfg = cfg.replace(schedule_seconds=max(_BUDGET_SAFETY * left, 1e-3))
+            total = total if steps is not None else _UNBOUNDED_STEPS
+            warmup = cfg.warmup_steps
+        else:
+            warmup = min(cfg.warmup_steps, total // 5)
+        cfg = cfg.replace(steps=total, warmup_steps=warmup, save_every=total,
+                          eval_every=min(cfg.eval_every, total), log_every=min(cfg.log_every, total))
+        result = train_on_chunks(train_chunks, self.config, cfg, normalizer=self.normalizer,
+                                 progress=progress)
+        trained = result.tokenizer
+        self.config, self.normalizer, self.model = trained.config, trained.normalizer, trained.model
+        last = result.history[-1] if result.history else {}
+        self.fit_info = {"steps": result.steps, "seconds": time.perf_counter() - start,
+                         "train_loss": last.get("loss", float("nan"))}
+        if val_chunks is not None:
+            self.fit_info["val_mse"] = self._held_out_mse(val_chunks)
+        logger.info("%s: %s", self.name, self.fit_info)
+        return self
+
+    # ---- encode / decode in normalized units ---------------------------------------------------
     @torch.inference_mode()
     def encode_normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) float tensor -> (B, K) int64, no checks."""
-        self.model.eval()
-        out = [self.model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
+        model = self._require_model().eval()
+        out = [model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
         return torch.cat(out).cpu()
 
     @torch.inference_mode()
@@ -94,16 +226,17 @@ class CATokTokenizer:
 
         Discrete dims of the normalizer (a gripper's open/closed commands) are snapped to their
         nearest recorded value (``QuantileNormalizer.snap``)."""
-        lean = self.model.lean_decode if lean is None else lean
-        if not lean or self.model.training or self.model.decoder.training:
-            self.model.eval()  # the lean path skips this walk over every submodule when it is not needed
+        model = self._require_model()
+        lean = model.lean_decode if lean is None else lean
+        if not lean or model.training or model.decoder.training:
+            model.eval()  # the lean path skips this walk over every submodule when it is not needed
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
         out = []
         for part in ids.split(self.batch_size):
             x0 = None
             if gen is not None:
                 x0 = torch.randn(part.shape[0], self.horizon, self.action_dim, generator=gen).to(self.device)
-            out.append(self.model.decode(part.to(self.device), num_steps, x0, lean=lean).cpu())
+            out.append(model.decode(part.to(self.device), num_steps, x0, lean=lean).cpu())
         return self.normalizer.snap(out[0] if len(out) == 1 else torch.cat(out))
 
     @torch.inference_mode()
@@ -111,58 +244,112 @@ class CATokTokenizer:
         """Normalized chunks (B, H, D) -> (B, K) int64 by encode-time search (``catok.search``)."""
         from .search import search_ids
 
-        self.model.eval()
+        model = self._require_model().eval()
         # each trial decodes ``candidates`` copies of a part
         step = max(1, self.batch_size // candidates)
-        out = [search_ids(self.model, part.to(self.device), candidates, sweeps) for part in x.split(step)]
+        out = [search_ids(model, part.to(self.device), candidates, sweeps) for part in x.split(step)]
         return torch.cat(out).cpu()
 
-    def encode(self, actions: ArrayLike, *, search: int = 0, sweeps: int = 1) -> ArrayLike:
+    @torch.inference_mode()
+    def decode_with_zeroed_tail(self, ids: torch.Tensor, k: int, num_steps: int = 1) -> torch.Tensor:
+        """(B, K) ids -> normalized (B, H, D), with the token embeddings at positions >= k set to zeros.
+
+        CATok has no mask token: a masked slot is an exact-zero embedding (``flow.apply_token_mask``,
+        the value conditional annealing and ablation C train with), so the dropped tail is zeroed
+        the same way (``CATokModel.decode(keep=...)``) before the decoder adds its slot positions.
+        Annealing masks the *leading* floor(tK) tokens, so a zeroed tail at t=0 is not a pattern
+        the flow decoders (catok, catok-b) saw in training; ablation C's random masking covers it.
+        """
+        model = self._require_model().eval()
+        ids = ids.to(self.device)
+        keep = torch.arange(self.num_tokens, device=ids.device)[None].expand(ids.shape[0], -1) < k  # (B, K)
+        return self.normalizer.snap(model.decode(ids, num_steps, keep=keep).cpu())  # as decode_normalized
+
+    # ---- encode / decode in raw units ----------------------------------------------------------
+    def encode(self, actions: ArrayLike, *, search: int | None = None,
+               sweeps: int | None = None) -> ArrayLike:
         """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K].
 
         Args:
-            search: 0 (the default) for the VQ's nearest codes; M >= 2 for encode-time search
-                (``catok.search``): each token position tries its M nearest codes and keeps the one
-                whose 1-step decoding is closest to the chunk (about K * M * sweeps decodes per chunk).
-            sweeps: passes of that search over the K positions.
+            search: 0 for the VQ's nearest codes; M >= 2 for encode-time search (``catok.search``):
+                each token position tries its M nearest codes and keeps the one whose 1-step
+                decoding is closest to the chunk (about K * M * sweeps decodes per chunk). None:
+                ``encode_search`` (0 unless set).
+            sweeps: passes of that search over the K positions (None: ``encode_sweeps``).
         """
         from .search import check_search
 
-        check_search(search)
+        search = check_search(self.encode_search if search is None else search)
+        sweeps = self.encode_sweeps if sweeps is None else sweeps
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
-        x = self.normalizer.normalize(x)
+        x = self._require_fitted().normalize(x)
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
         ids = ids if batched else ids[0]
         return ids.numpy() if was_numpy else ids
 
-    def decode(
-        self, tokens: ArrayLike, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None
-    ) -> ArrayLike:
+    def decode(self, tokens: ArrayLike, time_horizon: int | None = None, action_dim: int | None = None, *,
+               mode: str = "strict", num_steps: int = 1, seed: int | None = None,
+               lean: bool | None = None) -> ArrayLike:
         """Tokens [B, K] or [K] -> raw action chunks [B, H, D] or [H, D], same array type as given.
 
         Args:
             tokens: integer ids in [0, vocab_size).
+            time_horizon, action_dim: optional, as FAST's processor takes them; when given they
+                must equal ``horizon`` / ``action_dim`` (ValueError otherwise).
+            mode: ``"strict"`` or ``"relaxed"``; the same for CATok (every K ids decode).
             num_steps: Euler steps of the flow ODE; 1 is the single-step decoding used inside a VLA.
             seed: None for the deterministic x_0 = 0; an int draws x_0 ~ N(0, I) from that seed.
             lean: the lean decode path (True) or the plain one (False); None: the model's
                 ``lean_decode`` (True unless changed). Both give the same actions up to float rounding.
+
+        Raises:
+            UndecodableTokensError: a sequence decodes to non-finite values.
         """
-        if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
-            raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+        check_layout(time_horizon, action_dim, self.horizon, self.action_dim)
+        check_mode(mode)
+        check_num_steps(num_steps)
+        norm = self._require_fitted()
         ids, was_numpy, batched = check_tokens(tokens, self.num_tokens, self.vocab_size)
-        x = self.normalizer.unnormalize(self.decode_normalized(ids, num_steps, seed, lean=lean))
+        x = norm.unnormalize(self.decode_normalized(ids, num_steps, seed, lean=lean))  # (B, H, D)
+        finite = torch.isfinite(x).flatten(1).all(dim=1)
+        if not finite.all():
+            bad = [int(i) for i in torch.nonzero(~finite).flatten()]
+            raise UndecodableTokensError(
+                f"{len(bad)} of {len(x)} catok id sequences decode to non-finite values (sequence "
+                f"{', '.join(map(str, bad[:8]))}); decode_with_validity() returns a validity mask instead",
+                bad,
+            )
         x = x if batched else x[0]
         return x.numpy() if was_numpy else x
+
+    def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
+                             num_steps: int = 1) -> DecodeOutput:
+        check_mode(mode)
+        check_num_steps(num_steps)
+        self._require_fitted()
+        ids, batched = self._fixed_tokens(tokens)
+        x = self._raw(self.decode_normalized(ids, num_steps))
+        return self._finish(x, np.ones(x.shape[0], bool), batched)
+
+    def prefix_decode(self, tokens: ArrayLike, k: int, *, num_steps: int = 1) -> np.ndarray:
+        """Decode from the first k tokens, the rest zeroed (see ``decode_with_zeroed_tail``)."""
+        k = check_prefix_length(k, self.num_tokens)
+        check_num_steps(num_steps)
+        self._require_fitted()
+        ids, batched = self._fixed_tokens(tokens)
+        parts = [self.decode_with_zeroed_tail(p, k, num_steps) for p in ids.split(self.batch_size)]
+        x = self._raw(torch.cat(parts))
+        return x if batched else x[0]
 
     # ---- persistence ---------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the tokenizer folder atomically (a crash never leaves a half-written one)."""
+        norm, model = self._require_fitted(), self._require_model()
 
         def write(tmp: Path) -> None:
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
-            state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "library": "catok"})
-            self.normalizer.save(tmp / NORMALIZER_NAME)
+            save_weights(model, tmp / WEIGHTS_NAME)
+            norm.save(tmp / NORMALIZER_NAME)
 
         return atomic_write_dir(path, write)
 
@@ -178,31 +365,28 @@ class CATokTokenizer:
         path = resolve(path)
         require_files(path, (CONFIG_NAME, WEIGHTS_NAME, NORMALIZER_NAME))
         try:
-            config = CATokConfig.from_dict(json.loads((path / CONFIG_NAME).read_text()))
-        except (json.JSONDecodeError, TypeError) as e:
+            raw = json.loads((path / CONFIG_NAME).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path / CONFIG_NAME} is not a valid CATok config: {e}") from e
+        if isinstance(raw, dict) and "tokenizer_type" in raw:
+            raise ValueError(f"{path} is a {raw['tokenizer_type']!r} tokenizer folder, not a CATok one; "
+                             f"catok.baselines.load_tokenizer loads any tokenizer folder")
+        try:
+            config = CATokConfig.from_dict(raw)
+        except TypeError as e:
             raise ValueError(f"{path / CONFIG_NAME} is not a valid CATok config: {e}") from e
         try:
             normalizer = QuantileNormalizer.load(path / NORMALIZER_NAME)
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"{path / NORMALIZER_NAME} is not a valid normalizer file: {e}") from e
-        try:
-            state = load_file(str(path / WEIGHTS_NAME))
-        except (SafetensorError, OSError, RuntimeError) as e:
-            raise ValueError(f"{path / WEIGHTS_NAME} is corrupted or not a safetensors file: {e}") from e
         model = CATokModel(config)
-        try:
-            model.load_state_dict(state, strict=True)
-        except RuntimeError as e:
-            raise ValueError(f"{path / WEIGHTS_NAME} does not match {path / CONFIG_NAME}: {e}") from e
+        load_weights(model, path / WEIGHTS_NAME, path / CONFIG_NAME)
         return cls(config, normalizer, model.to(device))
 
     def __repr__(self) -> str:
-        n = sum(p.numel() for p in self.model.parameters())
+        n = sum(p.numel() for p in self.model.parameters()) if self.model is not None else 0
+        fitted = "" if self.normalizer is not None else ", not fitted"
         return (
-            f"CATokTokenizer(horizon={self.horizon}, action_dim={self.action_dim}, "
-            f"num_tokens={self.num_tokens}, vocab_size={self.vocab_size}, params={n / 1e6:.2f}M)"
+            f"CATokTokenizer(name={self.name!r}, horizon={self.horizon}, action_dim={self.action_dim}, "
+            f"num_tokens={self.num_tokens}, vocab_size={self.vocab_size}, params={n / 1e6:.2f}M{fitted})"
         )
-
-
-def to_numpy(x: ArrayLike) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)

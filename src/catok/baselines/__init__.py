@@ -1,4 +1,4 @@
-"""Every tokenizer behind one interface: BIN, FAST, OAT, CATok and its Table-3 ablations.
+"""The baseline tokenizers (BIN, FAST, OAT) and the registry of every tokenizer, CATok included.
 
     from catok.baselines import make_tokenizer, load_tokenizer
     tok = make_tokenizer("fast", horizon=20, action_dim=4).fit(train_chunks)
@@ -6,19 +6,13 @@
     actions, valid = tok.decode_with_validity(ids, mode="strict")
     tok.save_pretrained("fast-tok"); tok = load_tokenizer("fast-tok")
 
-The concrete classes live in ``bin``, ``fast``, ``oat`` and ``catok_adapter``; they are imported on
-first use, so FAST needs ``tokenizers`` and OAT ``vector-quantize-pytorch`` only when used.
+All of them implement ``catok.interface.ActionTokenizer``. The classes live in ``bin``, ``fast``,
+``oat`` and ``catok.tokenizer`` (``catok``, ``catok-b``, ``catok-c``, ``catok-d``); they are imported
+on first use, so FAST needs ``tokenizers`` and OAT ``vector-quantize-pytorch`` only when used.
 """
 
-from .protocol import (
-    DECODE_MODES,
-    TOKENIZERS,
-    ActionTokenizer,
-    DecodeOutput,
-    load_tokenizer,
-    make_tokenizer,
-    tokenizer_class,
-)
+from ..interface import DECODE_MODES, ActionTokenizer, DecodeOutput, UndecodableTokensError
+from .registry import TOKENIZERS, load_tokenizer, make_tokenizer, tokenizer_class
 
-__all__ = ["DECODE_MODES", "TOKENIZERS", "ActionTokenizer", "DecodeOutput", "load_tokenizer", 
-           "make_tokenizer", "tokenizer_class"]
+__all__ = ["DECODE_MODES", "TOKENIZERS", "ActionTokenizer", "DecodeOutput", "UndecodableTokensError",
+           "load_tokenizer", "make_tokenizer", "tokenizer_class"]

@@ -10,24 +10,13 @@ centres, the 256th id unused); here all 256 ids are bins.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_dir
+from ..interface import ActionTokenizer, DecodeOutput, check_mode, check_num_steps
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
-from .protocol import (
-    CONFIG_NAME,
-    NORMALIZER_NAME,
-    ActionTokenizer,
-    DecodeOutput,
-    check_mode,
-    check_num_steps,
-    expect_type,
-    read_config,
-)
 
 
 class BinTokenizer(ActionTokenizer):
@@ -85,18 +74,9 @@ class BinTokenizer(ActionTokenizer):
         return self._finish(x, np.ones(x.shape[0], bool), batched)
 
     def save_pretrained(self, path: str | Path) -> Path:
-        norm = self._require_fitted()
-
-        def write(tmp: Path) -> None:
-            cfg = {**self._base_config(), "num_bins": self.num_bins}
-            (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
-            norm.save(tmp / NORMALIZER_NAME)
-
-        return atomic_write_dir(path, write)
+        return self._save_folder(path, {"num_bins": self.num_bins})
 
     @classmethod
     def from_pretrained(cls, path: str | Path) -> BinTokenizer:
-        cfg = read_config(path)
-        expect_type(cfg, cls.name, path)
-        norm = QuantileNormalizer.load(Path(path) / NORMALIZER_NAME)
+        _, cfg, norm = cls._open_folder(path)
         return cls(cfg["horizon"], cfg["action_dim"], cfg["num_bins"], norm)

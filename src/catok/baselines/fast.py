@@ -29,28 +29,18 @@ sequences and their coefficient counts instead of handing back the made-up chunk
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import torch
 from scipy.fft import dct, idct
 
-from .._io import atomic_write_dir, require_files
+from ..interface import ActionTokenizer, DecodeOutput, check_mode, check_num_steps
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
-from .protocol import (
-    CONFIG_NAME,
-    NORMALIZER_NAME,
-    ActionTokenizer,
-    DecodeOutput,
-    check_mode,
-    check_num_steps,
-    check_variable_tokens,
-    expect_type,
-    read_config,
-)
 
 logger = logging.getLogger(__name__)
 
@@ -227,31 +217,67 @@ class FASTTokenizer(ActionTokenizer):
     # ---- persistence ---------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path) -> Path:
         bpe = self._require_bpe()
-        norm = self._require_fitted()
-
-        def write(tmp: Path) -> None:
-            cfg = {**self._base_config(), "scale": self.scale, "vocab_size": self.requested_vocab_size,
-                   "min_frequency": self.min_frequency, "min_token": self.min_token,
-                   "max_token": self.max_token}
-            (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2) + "\n")
-            (tmp / BPE_NAME).write_text(bpe.to_str())
-            norm.save(tmp / NORMALIZER_NAME)
-
-        return atomic_write_dir(path, write)
+        cfg = {"scale": self.scale, "vocab_size": self.requested_vocab_size,
+               "min_frequency": self.min_frequency, "min_token": self.min_token, "max_token": self.max_token}
+        return self._save_folder(path, cfg, lambda tmp: (tmp / BPE_NAME).write_text(bpe.to_str()))
 
     @classmethod
     def from_pretrained(cls, path: str | Path) -> FASTTokenizer:
         from tokenizers import Tokenizer
 
-        path = Path(path)
-        cfg = read_config(path)
-        expect_type(cfg, cls.name, path)
-        require_files(path, (BPE_NAME, NORMALIZER_NAME))
+        path, cfg, norm = cls._open_folder(path, (BPE_NAME,))
         tok = cls(cfg["horizon"], cfg["action_dim"], cfg["scale"], cfg["vocab_size"], cfg["min_frequency"])
-        tok.normalizer = QuantileNormalizer.load(path / NORMALIZER_NAME)
+        tok.normalizer = norm
         tok.min_token, tok.max_token = int(cfg["min_token"]), int(cfg["max_token"])
         try:
             tok._bpe = Tokenizer.from_str((path / BPE_NAME).read_text())
         except Exception as e:  # tokenizers raises its own Exception type on malformed JSON
             raise ValueError(f"{path / BPE_NAME} is not a valid tokenizers file: {e}") from e
         return tok
+
+
+def check_variable_tokens(tokens: Any, vocab_size: int) -> tuple[list[np.ndarray], bool]:
+    """Variable-length ids -> (list of int64 1-D arrays, was_batched).
+
+    A batch is a list/tuple of sequences or a 2-D integer array; one sequence is a 1-D integer
+    array or a list of ints. Each id must lie in [0, vocab_size).
+    """
+    if isinstance(tokens, torch.Tensor):
+        tokens = tokens.detach().cpu().numpy()
+    if isinstance(tokens, np.ndarray):
+        if tokens.ndim == 1:
+            seqs, batched = [tokens], False
+        elif tokens.ndim == 2:
+            seqs, batched = list(tokens), True
+        else:
+            raise ValueError(f"tokens must be one sequence or a batch of sequences, got shape {tokens.shape}")
+    elif isinstance(tokens, list | tuple):
+        if len(tokens) and all(isinstance(t, int | np.integer) and not isinstance(t, bool) for t in tokens):
+            seqs, batched = [np.asarray(tokens)], False
+        else:
+            seqs, batched = list(tokens), True
+    else:
+        raise TypeError(f"tokens must be a list of id sequences or an int array, got {type(tokens).__name__}")
+    if not seqs:
+        raise ValueError("tokens is an empty batch (B = 0); expected at least one sequence")
+    out = []
+    for b, seq in enumerate(seqs):
+        if isinstance(seq, torch.Tensor):
+            seq = seq.detach().cpu().numpy()
+        arr = np.asarray(seq)
+        if arr.size == 0:
+            out.append(np.zeros(0, np.int64))
+            continue
+        if arr.ndim != 1:
+            raise ValueError(f"token sequence {b} must be 1-D, got shape {arr.shape}")
+        if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+            raise TypeError(f"token sequence {b} must hold integer ids, got dtype {arr.dtype}")
+        arr = arr.astype(np.int64)
+        bad = np.flatnonzero((arr < 0) | (arr >= vocab_size))
+        if bad.size:
+            raise ValueError(
+                f"token id {int(arr[bad[0]])} at sequence {b}, position {int(bad[0])} is outside "
+                f"[0, {vocab_size})"
+            )
+        out.append(arr)
+    return out, batched

@@ -36,9 +36,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .._io import atomic_write_dir, require_files
-from ..normalize import QuantileNormalizer
-from ..validation import ArrayLike
-from .protocol import (
+from ..interface import (
     CONFIG_NAME,
     NORMALIZER_NAME,
     ActionTokenizer,
@@ -49,6 +47,8 @@ from .protocol import (
     expect_type,
     read_config,
 )
+from ..normalize import QuantileNormalizer
+from ..validation import ArrayLike
 
 logger = logging.getLogger(__name__)
 WEIGHTS_NAME = "model.safetensors"

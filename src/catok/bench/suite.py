@@ -20,12 +20,12 @@ import numpy as np
 from .. import metrics
 from .._io import atomic_write_json
 from ..baselines import ActionTokenizer
-from ..baselines.catok_adapter import CATokAdapter
 from ..breakdown import error_breakdown
 from ..data import EpisodeData, load_data
 from ..normalize import QuantileNormalizer
 from ..presets import get_preset
 from ..search import check_search
+from ..tokenizer import CATokTokenizer
 from .corruption import CORRUPTIONS, decodability
 from .fit import FIT_INFO_NAME, TokenizerSpec, build_and_fit, describe, parse_tokenizers, training_record
 from .report import bench_figures, results_markdown
@@ -200,7 +200,7 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         if spec.num_tokens is not None:
             res["sweep_k"] = spec.num_tokens
         result["tokenizers"][spec.name] = res
-        searched = encode_search if isinstance(tok, CATokAdapter) else []
+        searched = encode_search if isinstance(tok, CATokTokenizer) else []
         for m in searched:  # the same trained weights; only the choice of ids changes
             tok.encode_search = m
             t0 = time.perf_counter()

@@ -16,7 +16,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..baselines.protocol import ActionTokenizer, load_tokenizer
+from ..baselines import load_tokenizer
+from ..interface import ActionTokenizer
 from .config import ACTION_TOKENIZER_DIR, CONFIG_NAME, TEXT_TOKENIZER_DIR, WEIGHTS_NAME, PolicyConfig
 from .ids import check_tokenizer_matches
 from .network import VLAModel

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..baselines.protocol import Tokens
+from ..interface import Tokens
 from .config import PolicyConfig
 
 

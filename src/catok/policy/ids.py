@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..baselines.protocol import ActionTokenizer, Tokens
+from ..interface import ActionTokenizer, Tokens
 from .config import PolicyConfig
 
 

@@ -65,8 +65,8 @@ import torch
 from torch import nn
 
 from .._io import atomic_write_dir
-from ..baselines.protocol import ActionTokenizer, Tokens
 from ..data.metaworld import DEFAULT_CAMERA
+from ..interface import ActionTokenizer, Tokens
 from .config import BACKBONES, CONFIG_NAME, PolicyConfig, clean_spec, config_from_spec, resolve_spec
 from .folder import read_policy_folder, write_policy_files
 from .generation import ActionOutput, ActionRangeProcessor, generate_lm_ids, generate_lm_ids_lean

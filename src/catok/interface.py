@@ -1,9 +1,10 @@
-"""One interface for every action tokenizer (CATok, its ablations and the baselines) and a registry.
+"""``ActionTokenizer``: the one interface of every action tokenizer (CATok, its ablations, the baselines).
 
 Every tokenizer maps raw action chunks (B, H, D) to discrete ids and back, through the same
 per-dim quantile normalization (q01/q99 -> [-1, 1], clipped; ``catok.normalize``) fitted on the
-training chunks. Numpy in, numpy out; an unbatched chunk (H, D) gives unbatched tokens and back,
-as ``CATokTokenizer`` does.
+training chunks. Numpy in, numpy out; an unbatched chunk (H, D) gives unbatched tokens and back.
+``catok.tokenizer.CATokTokenizer`` implements it; the baselines (``catok.baselines``: BIN, FAST,
+OAT) do too, and ``catok.baselines.make_tokenizer`` / ``load_tokenizer`` give any of them by name.
 
 Every tokenizer also takes the calls of a Hugging Face action processor (FAST's, and
 ``catok.processor.CATokProcessor``), so one loop compares any of them::
@@ -15,28 +16,31 @@ Every tokenizer also takes the calls of a Hugging Face action processor (FAST's,
 H x D coefficients long) raises ``UndecodableTokensError`` naming it; ``decode_with_validity``
 returns a validity mask instead, and ``mode="relaxed"`` pads/truncates as lerobot does.
 
-A tokenizer folder always holds ``config.json``; its ``"tokenizer_type"`` field names the class
-that reads it back (``load_tokenizer``). CATok folders are the plain ``CATokTokenizer`` format
-(``"model_type": "catok"``); their variant is read off the decoder config.
+A tokenizer folder always holds ``config.json`` and ``normalizer.json``; a baseline's config names
+its class in ``"tokenizer_type"``, a CATok folder is ``"model_type": "catok"`` (its variant is read
+off the decoder config).
 """
 
 from __future__ import annotations
 
 import abc
-import difflib
-import importlib
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 
-from ..normalize import QuantileNormalizer
-from ..validation import ArrayLike, as_tensor, check_actions, check_tokens
+from ._io import atomic_write_dir, require_files
+from .normalize import QuantileNormalizer
+from .validation import ArrayLike, as_tensor, check_actions, check_tokens
 
 CONFIG_NAME = "config.json"
 NORMALIZER_NAME = "normalizer.json"
+WEIGHTS_NAME = "model.safetensors"
 DECODE_MODES = ("strict", "relaxed")
 
 Tokens = np.ndarray | list[np.ndarray]
@@ -79,6 +83,8 @@ def format_ids(ids: np.ndarray | list[np.ndarray], return_tensors: str | None, n
     """
     if return_tensors not in RETURN_TENSORS:
         raise ValueError(f"return_tensors must be one of {RETURN_TENSORS}, got {return_tensors!r}")
+    if isinstance(ids, torch.Tensor):
+        ids = ids.numpy()
     if return_tensors is None:
         return [np.asarray(row).astype(np.int64).tolist() for row in ids]
     if isinstance(ids, list):
@@ -121,6 +127,11 @@ class ActionTokenizer(abc.ABC):
     horizon: int
     action_dim: int
     normalizer: QuantileNormalizer | None
+
+    @classmethod
+    def build(cls, horizon: int, action_dim: int, **kwargs: Any) -> ActionTokenizer:
+        """An unfitted tokenizer of H x D chunks (what ``make_tokenizer`` calls)."""
+        return cls(horizon, action_dim, **kwargs)
 
     @property
     @abc.abstractmethod
@@ -244,6 +255,36 @@ class ActionTokenizer(abc.ABC):
     def _base_config(self) -> dict[str, Any]:
         return {"tokenizer_type": self.name, "horizon": self.horizon, "action_dim": self.action_dim}
 
+    def _held_out_mse(self, val_chunks: np.ndarray) -> float:
+        """Normalized-space MSE of encode -> decode on raw chunks (N, H, D) (``fit_info["val_mse"]``)."""
+        pred = self._normalized_chunks(self.decode(self.encode(val_chunks)))[0]
+        return float(((pred - self._normalized_chunks(val_chunks)[0]) ** 2).mean())
+
+    def _save_folder(self, path: str | Path, config: dict[str, Any],
+                     write: Callable[[Path], None] | None = None) -> Path:
+        """Write ``config.json`` (``_base_config`` + ``config``), ``normalizer.json`` and what
+        ``write(tmp)`` adds, atomically."""
+        norm = self._require_fitted()
+
+        def write_all(tmp: Path) -> None:
+            (tmp / CONFIG_NAME).write_text(json.dumps({**self._base_config(), **config}, indent=2) + "\n")
+            if write is not None:
+                write(tmp)
+            norm.save(tmp / NORMALIZER_NAME)
+
+        return atomic_write_dir(path, write_all)
+
+    @classmethod
+    def _open_folder(cls, path: str | Path, files: tuple[str, ...] = ()
+                     ) -> tuple[Path, dict[str, Any], QuantileNormalizer]:
+        """A folder written by ``_save_folder`` -> (path, its config, its normalizer), checked to be
+        this class's (``tokenizer_type``) and to hold ``files``."""
+        path = Path(path)
+        cfg = read_config(path)
+        expect_type(cfg, cls.name, path)
+        require_files(path, (*files, NORMALIZER_NAME))
+        return path, cfg, QuantileNormalizer.load(path / NORMALIZER_NAME)
+
     def __repr__(self) -> str:
         kind = "fixed" if self.fixed_length else "variable, at most"
         fitted = "" if self.normalizer is not None else ", not fitted"
@@ -270,92 +311,7 @@ def check_prefix_length(k: int, num_tokens: int) -> int:
     return int(k)
 
 
-def check_variable_tokens(tokens: Any, vocab_size: int) -> tuple[list[np.ndarray], bool]:
-    """Variable-length ids -> (list of int64 1-D arrays, was_batched).
-
-    A batch is a list/tuple of sequences or a 2-D integer array; one sequence is a 1-D integer
-    array or a list of ints. Each id must lie in [0, vocab_size).
-    """
-    if isinstance(tokens, torch.Tensor):
-        tokens = tokens.detach().cpu().numpy()
-    if isinstance(tokens, np.ndarray):
-        if tokens.ndim == 1:
-            seqs, batched = [tokens], False
-        elif tokens.ndim == 2:
-            seqs, batched = list(tokens), True
-        else:
-            raise ValueError(f"tokens must be one sequence or a batch of sequences, got shape {tokens.shape}")
-    elif isinstance(tokens, list | tuple):
-        if len(tokens) and all(isinstance(t, int | np.integer) and not isinstance(t, bool) for t in tokens):
-            seqs, batched = [np.asarray(tokens)], False
-        else:
-            seqs, batched = list(tokens), True
-    else:
-        raise TypeError(f"tokens must be a list of id sequences or an int array, got {type(tokens).__name__}")
-    if not seqs:
-        raise ValueError("tokens is an empty batch (B = 0); expected at least one sequence")
-    out = []
-    for b, seq in enumerate(seqs):
-        if isinstance(seq, torch.Tensor):
-            seq = seq.detach().cpu().numpy()
-        arr = np.asarray(seq)
-        if arr.size == 0:
-            out.append(np.zeros(0, np.int64))
-            continue
-        if arr.ndim != 1:
-            raise ValueError(f"token sequence {b} must be 1-D, got shape {arr.shape}")
-        if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
-            raise TypeError(f"token sequence {b} must hold integer ids, got dtype {arr.dtype}")
-        arr = arr.astype(np.int64)
-        bad = np.flatnonzero((arr < 0) | (arr >= vocab_size))
-        if bad.size:
-            raise ValueError(
-                f"token id {int(arr[bad[0]])} at sequence {b}, position {int(bad[0])} is outside "
-                f"[0, {vocab_size})"
-            )
-        out.append(arr)
-    return out, batched
-
-
-# ---- registry ------------------------------------------------------------------------------------
-# name -> (module, class, constructor kwargs, description). Modules are imported on first use, so
-# the optional dependencies of one baseline (tokenizers, vector-quantize-pytorch) are needed only
-# when that baseline is used.
-_REGISTRY: dict[str, tuple[str, str, dict[str, Any], str]] = {
-    "bin": ("bin", "BinTokenizer", {}, "OpenVLA-style binning: 256 uniform bins per dim, H x D tokens"),
-    "fast": ("fast", "FASTTokenizer", {}, "FAST: DCT + scale + round + byte-level BPE (variable length)"),
-    "oat": ("oat", "OATTokenizer", {}, "OAT: register-token transformer + FSQ [8,5,5,5] + nested dropout"),
-    "catok": ("catok_adapter", "CATokAdapter", {"variant": "catok"}, "CATok (conditional annealing)"),
-    "catok-b": ("catok_adapter", "CATokAdapter", {"variant": "catok-b"},
-                "CATok ablation B: no conditional annealing"),
-    "catok-c": ("catok_adapter", "CATokAdapter", {"variant": "catok-c"},
-                "CATok ablation C: VQ-VAE + MMDiT decoder + random token masking"),
-    "catok-d": ("catok_adapter", "CATokAdapter", {"variant": "catok-d"},
-                "CATok ablation D: VQ-VAE + MMDiT decoder"),
-}
-
-TOKENIZERS: dict[str, str] = {name: entry[3] for name, entry in _REGISTRY.items()}
-
-
-def _unknown(name: str) -> ValueError:
-    close = difflib.get_close_matches(str(name), _REGISTRY, n=1, cutoff=0.0)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    return ValueError(f"unknown tokenizer {name!r}.{hint} Available: {', '.join(_REGISTRY)}")
-
-
-def tokenizer_class(name: str) -> type[ActionTokenizer]:
-    if name not in _REGISTRY:
-        raise _unknown(name)
-    module, cls_name, _, _ = _REGISTRY[name]
-    return getattr(importlib.import_module(f"{__package__}.{module}"), cls_name)
-
-
-def make_tokenizer(name: str, horizon: int, action_dim: int, **kwargs: Any) -> ActionTokenizer:
-    """An unfitted tokenizer by registry name, e.g. ``make_tokenizer("fast", 20, 4, scale=10)``."""
-    cls = tokenizer_class(name)
-    return cls(horizon, action_dim, **{**_REGISTRY[name][2], **kwargs})
-
-
+# ---- the folder format ---------------------------------------------------------------------------
 def read_config(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_dir():
@@ -374,18 +330,15 @@ def expect_type(config: dict[str, Any], name: str, path: str | Path) -> None:
                          f"expected {name!r}")
 
 
-def load_tokenizer(path: str | Path) -> ActionTokenizer:
-    """Load any tokenizer folder (or a shipped name, ``catok.pretrained``), dispatching on
-    ``tokenizer_type`` in its config.json."""
-    from ..pretrained import resolve
+def save_weights(module: torch.nn.Module, file: Path) -> None:
+    """A module's state dict -> one safetensors file."""
+    state = {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+    save_file(state, str(file), metadata={"format": "pt", "library": "catok"})
 
-    path = resolve(path)
-    config = read_config(path)
-    name = config.get("tokenizer_type")
-    if name is None and config.get("model_type") == "catok":
-        name = "catok"  # a CATokTokenizer folder; the adapter reads the variant off the config
-    if name is None:
-        raise ValueError(
-            f"{Path(path) / CONFIG_NAME} names no tokenizer_type (expected one of {list(_REGISTRY)})"
-        )
-    return tokenizer_class(name).from_pretrained(path)
+
+def load_weights(module: torch.nn.Module, file: Path, config_file: Path) -> None:
+    """Load ``file`` into ``module`` strictly; a corrupt or mismatched file raises ValueError naming both."""
+    try:
+        module.load_state_dict(load_file(str(file)), strict=True)
+    except (SafetensorError, OSError, RuntimeError) as e:
+        raise ValueError(f"{file} is corrupted or does not match {config_file}: {e}") from e
