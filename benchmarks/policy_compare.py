@@ -14,6 +14,11 @@ Same backbone (a random tiny Llama: hidden 128, 4 layers, 4 heads, intermediate 
 MT10 data, same steps, batch and seed for every tokenizer (``catok.policy.compare.run_compare``).
 CATok: the folder of the 2-hour core-curve run if it is finished (``runs/core_curve/run``), else a
 snapshot of that run's latest checkpoint, else a small-preset CATok fitted here for 5 minutes.
+
+The targets (``check_targets``, judged on the run's ``comparison`` figures and written into
+``results.json`` and ``results.md``): CATok has the highest mean success, reaches the best
+baseline's final success within half the training steps, and its end-to-end latency per chunk is
+at least 1.7x lower than FAST's.
 """
 
 from __future__ import annotations
@@ -31,10 +36,60 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from catok.data import load_data  # noqa: E402
-from catok.policy.compare import add_interleaved_latency, run_compare, write_results  # noqa: E402
+from catok.policy.compare import run_compare  # noqa: E402
+from catok.policy.latency import add_interleaved_latency  # noqa: E402
 from catok.policy.model import VLAPolicy  # noqa: E402
+from catok.policy.report import write_results  # noqa: E402
 from catok.policy.rollout import evaluate_policy  # noqa: E402
 from catok.policy.train import PolicyTrainConfig  # noqa: E402
+
+LATENCY_TARGET = 1.7  # FAST's end-to-end latency per chunk over CATok's
+STEPS_TARGET = 0.5  # fraction of the training steps within which CATok reaches the best baseline
+
+
+def check_targets(comparison: dict) -> list[dict]:
+    """The targets, judged on ``catok.policy.report.comparison`` figures: a list of
+    ``{"target", "measured", "met"}`` (``met`` None where the run has nothing to judge)."""
+    out = []
+    judged = comparison.get("catok_judged", "catok")
+    v = comparison.get("catok_vs_best_baseline")
+    if v is not None:
+        best = v["best_baseline"]
+        against = (f"best baseline {best} {v['best_baseline_success']:.3f}" if best
+                   else "no baseline (BIN, FAST, OAT) in this run")
+        out.append({
+            "target": "CATok highest mean success",
+            "measured": f"{judged} {v['catok']:.3f}; {against}",
+            "met": None if best is None else bool(v["catok"] > v["best_baseline_success"]),
+        })
+    t = comparison.get("catok_steps_to_best_baseline")
+    if t is not None:
+        frac = t["fraction_of_steps"]
+        out.append({
+            "target": f"CATok reaches the best baseline ({t['best_baseline']}, {t['level']:.3f}) within "
+                      f"{STEPS_TARGET:g} of the steps",
+            "measured": f"first reached at step {t['step']}" + ("" if frac is None else f" ({frac:.2f})")
+                        + f"; {t['note']}",
+            "met": bool(t["step"] is not None and t["level"] > 0 and frac <= STEPS_TARGET),
+        })
+    lat = comparison.get("latency_vs_fast")
+    if lat is not None:
+        out.append({
+            "target": f"End-to-end latency >= {LATENCY_TARGET:g}x lower than FAST",
+            "measured": f"FAST / CATok = {lat['fast_over_catok']:.2f}x total, {lat['generate_ratio']:.2f}x "
+                        f"generation; {lat['measured']}",
+            "met": bool(lat["fast_over_catok"] >= LATENCY_TARGET),
+        })
+    return out
+
+
+def judge(results: dict, out: Path) -> None:
+    """Add the targets to ``results`` and rewrite ``out/results.{json,md}`` and the plots."""
+    results["targets"] = check_targets(results.get("comparison", {}))
+    write_results(results, out)
+    for t in results["targets"]:
+        verdict = "no verdict" if t["met"] is None else ("met" if t["met"] else "NOT met")
+        print(f"[{verdict}] {t['target']}: {t['measured']}")
 
 
 def catok_tokenizer(out: Path) -> tuple[str, str]:
@@ -147,8 +202,8 @@ def main() -> int:
             )
             r.update(latency_key="fast", label="fast relaxed", anytime=False)  # relaxed decode costs FAST's
             results.setdefault("variants", {})["fast, relaxed decoding (same policy)"] = r
-        write_results(results, Path(args.out))
         print(json.dumps(results["latency_interleaved"], indent=2))
+        judge(results, Path(args.out))
         return 0
     notes = [
         "CPU scale: a randomly initialised 0.9-1.5 M-parameter Llama trained from scratch for a few "
@@ -210,7 +265,7 @@ def main() -> int:
                 shutil.rmtree(dst)
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(src), str(dst))
-    print(json.dumps(res.get("targets", {}), indent=2))
+    judge(res, Path(args.out))
     return 0
 
 

@@ -3,7 +3,9 @@
 For each kind (``catok.data.synthetic``: joint-space targets, bimanual, human-like teleoperation,
 few episodes) it runs ``catok bench --data synthetic-KIND --tokenizers fast,catok`` with the given
 wall-clock budget for CATok, then writes a summary of held-out VRR@0.02, MSE and tokens per chunk,
-and whether CATok reaches at least 0.95 of FAST's VRR@0.02 with fewer tokens per chunk.
+and judges the targets (``check_targets``): CATok reaches at least 0.95 of FAST's VRR@0.02 with
+fewer tokens per chunk, the highest VRR x CR, decodes every corrupted sequence, and decodes at
+batch 256 at least as fast as FAST.
 
     PYTHONPATH=src python benchmarks/suite.py --budget-minutes 3 --threads 2 --out benchmarks/results/suite
 
@@ -23,6 +25,42 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("joint", "bimanual", "teleop", "small")
+
+
+def check_targets(result: dict) -> list[dict]:
+    """The targets of this benchmark, for every CATok (variant ``catok``) entry of one ``catok bench``
+    result against FAST: VRR(0.02) >= 0.95 x FAST's with fewer tokens, the highest VRR x CR, 100%
+    decodability of corrupted sequences, 1-step decode at batch 256 at least as fast as FAST's."""
+    toks = result["tokenizers"]
+    fast = toks.get("fast")
+    out = []
+    for name, r in toks.items():
+        if r.get("variant") != "catok":
+            continue
+        if fast is not None:
+            ratio = r["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
+            out.append({"tokenizer": name,
+                        "target": "VRR(0.02) >= 0.95 x FAST's with fewer tokens than FAST's mean",
+                        "measured": f"VRR {r['vrr']['0.02']:.3f} vs FAST {fast['vrr']['0.02']:.3f} "
+                                    f"(ratio {ratio:.2f}); tokens {r['tokens_per_chunk_mean']:.1f} vs FAST "
+                                    f"{fast['tokens_per_chunk_mean']:.1f}",
+                        "met": bool(ratio >= 0.95
+                                    and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])})
+        best = max(toks, key=lambda n: toks[n]["vrr_x_cr"])
+        out.append({"tokenizer": name, "target": "VRR x CR (0.02) the highest of all tokenizers",
+                    "measured": f"{r['vrr_x_cr']:.2f}; highest: {best} {toks[best]['vrr_x_cr']:.2f}",
+                    "met": bool(r["vrr_x_cr"] >= toks[best]["vrr_x_cr"])})
+        worst = min(min(r["decodability"].values()), min(r["decodability_relaxed"].values()))
+        fast_txt = "" if fast is None else ("; FAST strict " + ", ".join(
+            f"{k} {v:.2f}" for k, v in fast["decodability"].items()))
+        out.append({"tokenizer": name, "target": "decodes 100% of corrupted sequences",
+                    "measured": f"lowest fraction {worst:.3f}{fast_txt}", "met": bool(worst == 1.0)})
+        if fast is not None and "batch256" in fast["decode_chunks_per_s"]:
+            mine, theirs = r["decode_chunks_per_s"]["batch256"], fast["decode_chunks_per_s"]["batch256"]
+            out.append({"tokenizer": name,
+                        "target": "1-step decode at batch 256 >= FAST's decode at batch 256",
+                        "measured": f"{mine:,.0f} vs {theirs:,.0f} chunks/s", "met": bool(mine >= theirs)})
+    return out
 
 
 def main() -> None:
@@ -65,12 +103,14 @@ def main() -> None:
         res = json.loads((dest / "results.json").read_text())
         fast, cat = res["tokenizers"]["fast"], res["tokenizers"][name]
         ratio = cat["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
+        targets = check_targets(res)
         rows.append({
             "kind": kind, "action_dim": res["data"]["action_dim"], "episodes": res["data"]["episodes"],
             "steps": res["data"]["steps"], "fast_vrr": fast["vrr"]["0.02"], "catok_vrr": cat["vrr"]["0.02"],
             "fast_mse": fast["mse"], "catok_mse": cat["mse"], "fast_tokens": fast["tokens_per_chunk_mean"],
             "catok_tokens": cat["tokens_per_chunk_mean"], "ratio": ratio,
-            "met": bool(ratio >= 0.95 and cat["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"]),
+            "met": next(t["met"] for t in targets if t["tokenizer"] == name and "0.95" in t["target"]),
+            "targets": targets,
             "catok_fit": cat["fit"], "seconds": time.perf_counter() - t0,
         })
         for searched_name, r in res["tokenizers"].items():  # encode-time search rows: the same weights
@@ -96,6 +136,9 @@ def main() -> None:
                      f"{r['fast_vrr']:.3f} | {r['catok_vrr']:.3f} | {r['ratio']:.2f} | {r['fast_mse']:.2e} | "
                      f"{r['catok_mse']:.2e} | {r['fast_tokens']:.1f} | {r['catok_tokens']:.0f} | "
                      f"{'met' if r['met'] else 'missed'} |")
+    lines += ["", "## Targets", "", "| data | tokenizer | target | measured | met |", "|---|---|---|---|---|"]
+    lines += [f"| synthetic-{r['kind']} | {t['tokenizer']} | {t['target']} | {t['measured']} | "
+              f"{'yes' if t['met'] else 'no'} |" for r in rows for t in r["targets"]]
     searched = [(r["kind"], name, v) for r in rows for name, v in r.get("search", {}).items()]
     if searched:
         lines += ["", "The same trained CATok with encode-time search (`catok.search`; decoding "

@@ -322,3 +322,25 @@ def test_catok_budget():
     tok = tiny_catok("catok")
     tok.fit(TRAIN[:128], budget_seconds=2.0)
     assert 5 <= tok.fit_info["steps"] < 10**9  # stopped by the time budget, not by a step cap
+
+
+def test_catok_is_an_action_tokenizer_itself(catok_tok, tmp_path):
+    from catok.interface import ActionTokenizer
+
+    fresh = tiny_catok("catok-b")
+    assert type(fresh) is CATokTokenizer and isinstance(fresh, ActionTokenizer) and fresh.name == "catok-b"
+    with pytest.raises(RuntimeError, match="catok-b tokenizer is not fitted"):
+        fresh.encode(VAL)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        fresh.save_pretrained(tmp_path / "unfitted")
+    ids = catok_tok.encode(VAL[:6])
+    with pytest.raises(ValueError, match=f"time_horizon=3 does not match .* time_horizon={H}"):
+        catok_tok.decode(ids, 3)  # FAST's positional (time_horizon, action_dim), not num_steps
+    np.testing.assert_array_equal(catok_tok.decode(ids, H, D), catok_tok.decode(ids))
+    assert catok_tok(VAL[:6]) == ids.tolist()  # the processor-style call
+    catok_tok.encode_search = 2
+    try:
+        np.testing.assert_array_equal(catok_tok.encode(VAL[:6]), catok_tok.encode(VAL[:6], search=2))
+        np.testing.assert_array_equal(catok_tok.encode(VAL[:6], search=0), ids)
+    finally:
+        catok_tok.encode_search = 0

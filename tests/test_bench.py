@@ -70,8 +70,9 @@ def test_bench_json_has_every_field(bench):
     on_disk = json.loads((out / "results.json").read_text())
     assert set(on_disk["tokenizers"]) == {"bin", "fast", "oat", "catok", "catok-k4", "catok-2",
                                           "catok+search2", "catok-k4+search2", "catok-2+search2"}
-    for key in ("data", "machine", "split", "versions", "targets", "sweep"):
+    for key in ("data", "machine", "split", "versions", "sweep"):
         assert key in on_disk
+    assert "targets" not in on_disk  # the benchmark scripts judge targets; the library reports figures
     assert on_disk["machine"]["torch_threads"] >= 1 and on_disk["data"]["episodes"] == 200
     assert len(on_disk["machine"]["load_average_at_start"]) == 3  # the machine's load, start and end
     assert len(on_disk["machine"]["load_average_at_end"]) == 3
@@ -143,7 +144,7 @@ def test_render_rewrites_report_from_json(bench):
     (out / "sweep.png").unlink()
     again = render(out)
     assert again["tokenizers"]["fast"]["mse"] == bench[0]["tokenizers"]["fast"]["mse"]
-    assert (out / "sweep.png").is_file() and "## Targets" in (out / "results.md").read_text()
+    assert (out / "sweep.png").is_file() and "## Token-budget sweep" in (out / "results.md").read_text()
 
 
 def test_cli_parser():
@@ -165,7 +166,23 @@ def test_encode_search_entry_scores_the_same_weights_and_never_worse(bench):
     assert "catok-2+search2" in toks and "fast+search2" not in toks  # every CATok entry, no baseline
     assert searched["mse"] <= plain["mse"] * (1 + 1e-6)
     assert searched["tokens_per_chunk_mean"] == plain["tokens_per_chunk_mean"]
-    assert any(t["tokenizer"] == "catok+search2" for t in result["targets"])
+
+
+
+def test_the_suite_script_judges_the_targets_of_a_bench_result(bench, benchmark_script):
+    result, _ = bench
+    targets = benchmark_script("suite").check_targets(result)
+    judged = {t["tokenizer"] for t in targets}
+    assert {"catok", "catok+search2", "catok-k4"} <= judged and "fast" not in judged
+    toks = result["tokenizers"]
+    for t in targets:
+        if t["target"].startswith("VRR(0.02) >= 0.95"):
+            r, fast = toks[t["tokenizer"]], toks["fast"]
+            expected = (r["vrr"]["0.02"] >= 0.95 * fast["vrr"]["0.02"]
+                        and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])
+            assert t["met"] == expected, t
+        if t["target"] == "decodes 100% of corrupted sequences":
+            assert t["met"]  # fixed-length CATok decodes every corrupted sequence
 
 
 def test_bench_holds_out_the_episodes_train_holds_out_on_a_mixture(tmp_path):

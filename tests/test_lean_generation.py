@@ -215,7 +215,8 @@ def test_other_backbones_same_ids_and_logits(tokenizers, backbone):
 
 
 def test_latency_breakdown_in_measurements_and_markdown(tokenizers):
-    from catok.policy.compare import format_results, interleaved_latency
+    from catok.policy.latency import interleaved_latency
+    from catok.policy.report import format_results
     from catok.policy.rollout import Sample, format_eval, measure_latency
 
     pol = _policy(tokenizers["fast"])

@@ -1,11 +1,12 @@
-"""The comparison's targets, markdown and figures, on a synthetic results dict (no training)."""
+"""The comparison's figures, markdown and plots, and the targets that benchmarks/policy_compare.py judges
+on them, on a synthetic results dict (no training)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from catok.policy.compare import check_targets, format_results, write_results
+from catok.policy.report import comparison, format_results, write_results
 
 TASKS = ["reach-v3", "push-v3"]
 
@@ -69,27 +70,34 @@ def results() -> dict:
     }
 
 
-def test_targets_met_and_missed():
+def _met(targets: list[dict]) -> list[bool | None]:
+    return [t["met"] for t in targets]
+
+
+def test_figures_and_targets_met_and_missed(benchmark_script):
+    check_targets = benchmark_script("policy_compare").check_targets
     r = results()
-    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
-    assert t["catok_highest_mean_success"]["met"] and t["catok_highest_mean_success"]["best_baseline"] == 0.6
-    assert t["catok_steps_to_best_baseline"]["step"] == 50 and t["catok_steps_to_best_baseline"]["met"]
-    lat = t["latency_vs_fast"]
-    assert (
-        lat["fast_over_catok"] == 2.0 and lat["met"] and lat["prefix_variants_fast_over"] == {"catok@4": 4.0}
-    )
+    c = comparison(r["tokenizers"], 100, r["latency_interleaved"])
+    assert c["catok_vs_best_baseline"] == {"catok": 0.8, "best_baseline": "oat", "best_baseline_success": 0.6}
+    assert c["catok_steps_to_best_baseline"]["step"] == 50
+    lat = c["latency_vs_fast"]
+    assert lat["fast_over_catok"] == 2.0 and lat["prefix_variants_fast_over"] == {"catok@4": 4.0}
+    assert not any("met" in v for v in c.values() if isinstance(v, dict))  # figures only, no verdicts
+    assert _met(check_targets(c)) == [True, True, True]
     r["tokenizers"]["oat"]["final"]["success"]["mean"] = 0.9  # a better baseline, never reached by CATok
-    r["latency_interleaved"]["catok"]["total"] = 15.0
-    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
-    assert not t["catok_highest_mean_success"]["met"] and t["catok_steps_to_best_baseline"]["step"] is None
-    assert not t["latency_vs_fast"]["met"]
+    r["latency_interleaved"]["catok"]["total"] = 15.0  # FAST / CATok = 1.33 < 1.7
+    c = comparison(r["tokenizers"], 100, r["latency_interleaved"])
+    assert c["catok_steps_to_best_baseline"]["step"] is None
+    assert _met(check_targets(c)) == [False, False, False]
 
 
-def test_markdown_and_figures(tmp_path):
+def test_markdown_and_figures(tmp_path, benchmark_script):
     r = results()
-    r["targets"] = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
+    r["comparison"] = comparison(r["tokenizers"], 100, r["latency_interleaved"])
+    r["targets"] = benchmark_script("policy_compare").check_targets(r["comparison"])
     md = format_results(r)
     assert "| catok@4 | 8.0 |" in md and "FAST / catok@4 = 4.00x total" in md and "a note" in md
+    assert "- End-to-end latency >= 1.7x lower than FAST: **met** (FAST / CATok = 2.00x total" in md
     assert "Machine:" not in md  # results written before machine info was recorded still render
     machine = {"platform": "p", "cpu_count": 2, "torch_threads": 1, "torch": "t", "python": "3"}
     r["setup"].update(machine=machine, loadavg_start=[0.5, 0, 0], loadavg_end=[1.25, 0, 0])
@@ -110,21 +118,25 @@ def test_markdown_and_figures(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
 
 
-def test_targets_with_two_catok_tokenizers():
+def test_targets_with_two_catok_tokenizers(benchmark_script):
     """K=16 and K=8 side by side: the more successful one is judged, against the baselines only."""
+    check_targets = benchmark_script("policy_compare").check_targets
     r = results()
     r["tokenizers"]["catok16"] = _tok("catok", [(50, 0.9), (100, 0.95)], 0.95, 30.0)
     r["latency_interleaved"]["catok16"] = {
         "generate": 29.0, "decode": 1.0, "total": 30.0, "tokens_per_chunk": 16.0
     }
-    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
-    assert t["catok_judged"] == "catok16"
-    assert t["catok_highest_mean_success"] == {"met": True, "catok": 0.95, "best_baseline": 0.6}
-    assert t["latency_vs_fast"]["fast_over_catok"] == 20.0 / 30.0 and not t["latency_vs_fast"]["met"]
+    c = comparison(r["tokenizers"], 100, r["latency_interleaved"])
+    assert c["catok_judged"] == "catok16"
+    best = {"catok": 0.95, "best_baseline": "oat", "best_baseline_success": 0.6}
+    assert c["catok_vs_best_baseline"] == best
+    assert c["latency_vs_fast"]["fast_over_catok"] == 20.0 / 30.0
+    assert _met(check_targets(c)) == [True, True, False]
     # a curve that reaches the best baseline only after half of the steps misses the efficiency target
     r["tokenizers"]["catok16"]["curve"] = [{"step": 50, "success": 0.5}, {"step": 100, "success": 0.95}]
-    t = check_targets(r["tokenizers"], 100, r["latency_interleaved"])
-    assert not t["catok_steps_to_best_baseline"]["met"]
+    c = comparison(r["tokenizers"], 100, r["latency_interleaved"])
+    assert c["catok_steps_to_best_baseline"]["step"] == 100
+    assert _met(check_targets(c)) == [True, False, False]
 
 
 def test_eval_fractions_outside_the_run_are_refused(tmp_path):
@@ -154,20 +166,24 @@ def test_a_catok_folder_with_encode_time_search(tmp_path):
         get_tokenizer(f"{tmp_path / 'tok'}@search1", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
 
 
-def test_ablations_are_not_baselines_and_no_baseline_gives_no_verdict():
+def test_ablations_are_not_baselines_and_no_baseline_gives_no_verdict(benchmark_script):
+    check_targets = benchmark_script("policy_compare").check_targets
     r = results()
     r["tokenizers"] = {
         "catok8": _tok("catok", [(50, 0.5), (100, 0.6)], 0.6, 10.0),
         "catok8c": _tok("catok-c", [(50, 0.5), (100, 0.64)], 0.64, 10.0),
     }
-    t = check_targets(r["tokenizers"], 100, {})
-    assert t["catok_highest_mean_success"] == {"met": None, "catok": 0.6, "best_baseline": None}
-    assert "catok_steps_to_best_baseline" not in t
-    r["targets"] = t
+    c = comparison(r["tokenizers"], 100, {})
+    assert c["catok_vs_best_baseline"] == {"catok": 0.6, "best_baseline": None, "best_baseline_success": None}
+    assert "catok_steps_to_best_baseline" not in c
+    assert _met(check_targets(c)) == [None]
+    r["comparison"] = c
     assert "no baseline (BIN, FAST, OAT) in this run (catok8 0.600)" in format_results(r)
     r["tokenizers"]["oat"] = _tok("oat", [(50, 0.5), (100, 0.62)], 0.62, 10.0)
-    t = check_targets(r["tokenizers"], 100, {})
-    assert t["catok_highest_mean_success"] == {"met": False, "catok": 0.6, "best_baseline": 0.62}
+    c = comparison(r["tokenizers"], 100, {})
+    best = {"catok": 0.6, "best_baseline": "oat", "best_baseline_success": 0.62}
+    assert c["catok_vs_best_baseline"] == best
+    assert _met(check_targets(c)) == [False, False]
 
 
 def test_a_learned_baseline_fitted_for_a_step_budget(tmp_path):

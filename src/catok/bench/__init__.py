@@ -29,7 +29,7 @@ from .fit import FIT_INFO_NAME, TokenizerSpec, build_and_fit, describe, parse_to
 from .report import bench_figures, results_markdown
 from .scoring import HEADLINE_SIGMA, Scorer, decode_all, encode_all, is_flow_decoder, prefix_curve
 from .split import split_chunks, subsample
-from .suite import check_targets, evaluate_one, render, run_bench, token_budget_sweep, versions
+from .suite import evaluate_one, render, run_bench, token_budget_sweep, versions
 from .throughput import measure_throughput
 
 __all__ = [
@@ -41,7 +41,6 @@ __all__ = [
     "add_bench_parser",
     "bench_figures",
     "build_and_fit",
-    "check_targets",
     "cmd_bench",
     "corrupt",
     "decodability",

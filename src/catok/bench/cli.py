@@ -36,8 +36,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"{r['vrr']['0.02']:8.3f} {r['vrr_x_cr']:7.2f} "
               f"{r['decode_chunks_per_s'].get('batch256', float('nan')):9,.0f}  "
               + ", ".join(f"{dec[k]:.2f}" for k in CORRUPTIONS))
-    for t in result["targets"]:
-        print(f"[{'met' if t['met'] else 'NOT met'}] {t['tokenizer']}: {t['target']}: {t['measured']}")
     from .report import fidelity_verdicts
 
     for verdict in fidelity_verdicts(result):

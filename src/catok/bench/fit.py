@@ -128,14 +128,11 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
 def describe(tok: ActionTokenizer) -> dict:
     out: dict = {"class": type(tok).__name__, "variant": tok.name, "fixed_length": tok.fixed_length,
                  "vocab_size": int(tok.vocab_size), "num_tokens_max": int(tok.num_tokens)}
-    for attr in ("model_config", "config"):
-        cfg = getattr(tok, attr, None)
-        if cfg is not None and hasattr(cfg, "width"):
-            out["width"] = cfg.width
-            params = getattr(getattr(tok, "tokenizer", None), "model", None) or getattr(tok, "model", None)
-            if params is not None:
-                out["parameters"] = int(sum(p.numel() for p in params.parameters()))
-            break
+    cfg, model = getattr(tok, "config", None), getattr(tok, "model", None)
+    if hasattr(cfg, "width"):  # the learned tokenizers: OAT and CATok
+        out["width"] = cfg.width
+        if model is not None:
+            out["parameters"] = int(sum(p.numel() for p in model.parameters()))
     if tok.name == "fast":
         out.update(scale=tok.scale, requested_vocab_size=tok.requested_vocab_size)
     return out

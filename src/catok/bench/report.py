@@ -271,11 +271,6 @@ def results_markdown(result: dict) -> str:
                   "| K | name | CR | MSE | VRR@0.02 | VRR x CR | steps |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['num_tokens']} | {r['name']} | {r['cr']:.2f} | {r['mse']:.2e} | {r['vrr']:.3f} | "
                   f"{r['vrr_x_cr']:.2f} | {r['fit_steps']} |" for r in result["sweep"]]
-    if result.get("targets"):
-        lines += ["", "## Targets", "", "| tokenizer | target | measured | met |",
-                  "|---|---|---|---|"]
-        lines += [f"| {t['tokenizer']} | {t['target']} | {t['measured']} | {'yes' if t['met'] else 'no'} |"
-                  for t in result["targets"]]
     lines += ["", f"Total run time {result['total_seconds'] / 60:.1f} min.", ""]
     for title, path in result.get("figures", {}).items():
         lines += [f"## {title}", "", f"![{title}]({path})", ""]

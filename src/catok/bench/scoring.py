@@ -17,6 +17,7 @@ import numpy as np
 from .. import metrics
 from ..baselines import ActionTokenizer
 from ..normalize import QuantileNormalizer
+from ..tokenizer import CATokTokenizer
 
 HEADLINE_SIGMA = 0.02
 _CHUNK = 1024  # chunks per encode/decode call in the fidelity passes
@@ -64,8 +65,7 @@ def decode_all(tok: ActionTokenizer, ids, mode: str = "strict",
 
 def is_flow_decoder(tok: ActionTokenizer) -> bool:
     """True for decoders whose output depends on the number of ODE steps (catok, catok-b)."""
-    cfg = getattr(tok, "model_config", None)
-    return cfg is not None and cfg.decoder.objective != "direct"
+    return isinstance(tok, CATokTokenizer) and tok.config.decoder.objective != "direct"
 
 
 def prefix_curve(tok: ActionTokenizer, ids: np.ndarray, gt_raw: np.ndarray, scorer: Scorer,

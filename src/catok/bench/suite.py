@@ -222,7 +222,6 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
                         r["decodability"])
         atomic_write_json(out / "results.json", _clean(result))  # partial results survive a crash
     result["sweep"] = token_budget_sweep(result, specs)
-    result["targets"] = check_targets(result)
     result["machine"] = {
         **metrics.machine_info(),
         "load_average_at_start": load_at_start,
@@ -265,38 +264,3 @@ def token_budget_sweep(result: dict, specs: Sequence[TokenizerSpec]) -> list[dic
         rows.append({"name": s.name, "num_tokens": r["num_tokens_max"], "cr": r["cr"], "mse": r["mse"],
                      "vrr": r["vrr"]["0.02"], "vrr_x_cr": r["vrr_x_cr"], "fit_steps": rec.get("steps")})
     return sorted(rows, key=lambda r: r["num_tokens"]) if len(rows) > 1 else []
-
-
-def check_targets(result: dict) -> list[dict]:
-    """The benchmark's targets, for every CATok (variant ``catok``) entry against FAST."""
-    toks = result["tokenizers"]
-    fast = toks.get("fast")
-    out = []
-    for name, r in toks.items():
-        if r.get("variant") != "catok":
-            continue
-        if fast is not None:
-            ratio = r["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else math.inf
-            out.append({"tokenizer": name,
-                        "target": "VRR(0.02) >= 0.95 x FAST's with fewer tokens than FAST's mean",
-                        "measured": f"VRR {r['vrr']['0.02']:.3f} vs FAST {fast['vrr']['0.02']:.3f} "
-                                    f"(ratio {ratio:.2f}); tokens {r['tokens_per_chunk_mean']:.1f} vs FAST "
-                                    f"{fast['tokens_per_chunk_mean']:.1f}",
-                        "met": bool(ratio >= 0.95
-                                    and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])})
-        best = max(toks, key=lambda n: toks[n]["vrr_x_cr"])
-        out.append({"tokenizer": name, "target": "VRR x CR (0.02) the highest of all tokenizers",
-                    "measured": f"{r['vrr_x_cr']:.2f}; highest: {best} {toks[best]['vrr_x_cr']:.2f}",
-                    "met": bool(r["vrr_x_cr"] >= toks[best]["vrr_x_cr"])})
-        worst = min(min(r["decodability"].values()), min(r["decodability_relaxed"].values()))
-        fast_txt = "" if fast is None else ("; FAST strict " + ", ".join(
-            f"{k} {v:.2f}" for k, v in fast["decodability"].items()))
-        out.append({"tokenizer": name, "target": "decodes 100% of corrupted sequences",
-                    "measured": f"lowest fraction {worst:.3f}{fast_txt}", "met": bool(worst == 1.0)})
-        if fast is not None and "batch256" in fast["decode_chunks_per_s"]:
-            mine, theirs = r["decode_chunks_per_s"]["batch256"], fast["decode_chunks_per_s"]["batch256"]
-            out.append({"tokenizer": name,
-                        "target": "1-step decode at batch 256 >= FAST's decode at batch 256",
-                        "measured": f"{mine:,.0f} vs {theirs:,.0f} chunks/s", "met": bool(mine >= theirs)})
-    return out
-

@@ -90,8 +90,8 @@ def cmd_policy_train(args: argparse.Namespace) -> int:
 
 def cmd_policy_eval(args: argparse.Namespace) -> int:
     from .._io import atomic_write_json
-    from .compare import plot_results
     from .model import VLAPolicy
+    from .report import plot_results
     from .rollout import evaluate_policy, format_eval
 
     _threads(args.threads)
@@ -158,7 +158,7 @@ def cmd_policy_compare(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.no_progress,
     )
-    print(json.dumps(res.get("targets", {}), indent=2))
+    print(json.dumps(res.get("comparison", {}), indent=2))
     print(f"wrote {args.out}/results.json, results.md and plots")
     return 0
 
