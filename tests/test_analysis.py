@@ -151,7 +151,7 @@ def test_pad_sequences_to_a_fixed_length():
 def test_split_keeps_saved_held_out_ids_when_training_ids_run_past_the_data(mt10):
     """A tokenizer trained on the data plus added episodes (training ids past its end) is still
     scored on its own held-out episodes; only a held-out id past the end falls back."""
-    from catok.analysis import _split_chunks
+    from catok.analysis.run import _split_chunks
 
     n = mt10.num_episodes
     val = [3, 7]
