@@ -231,3 +231,30 @@ def test_tasks_the_data_lack_are_warned_about(caplog):
     with caplog.at_level("WARNING", logger="catok.policy.compare"):
         assert evaluated_tasks(hard, "reach,stick-pull") == ["reach-v3", "stick-pull-v3"]
     assert "['reach-v3'] have no episodes in the training data" in caplog.text
+
+
+def test_the_cli_flags_bind_to_the_functions_they_call(monkeypatch, tmp_path):
+    """``catok policy eval|compare`` pass their flags on by name: each must be a keyword of the callee."""
+    import argparse
+    import inspect
+
+    from catok.policy import cli, compare, rollout
+
+    real, seen = inspect.signature(compare.run_compare), {}
+
+    def fake_run_compare(*args, **kwargs):
+        real.bind(*args, **kwargs)  # raises TypeError on a keyword run_compare does not take
+        seen.update(kwargs)
+        return {}
+
+    monkeypatch.setattr(compare, "run_compare", fake_run_compare)
+    p = argparse.ArgumentParser()
+    cli.add_policy_parser(p.add_subparsers())
+    argv = ["policy", "compare", "--out", str(tmp_path), "--episodes", "2", "--tokenizer-steps", "7"]
+    assert cli.cmd_policy_compare(p.parse_args(argv)) == 0
+    assert seen["episodes"] == 2 and seen["tokenizer_steps"] == 7 and seen["backbone"] == "llama-tiny"
+    args = p.parse_args(["policy", "eval", "--policy", "x", "--prefix-tokens", "3"])
+    names = ("seed", "max_steps", "n_execute", "num_steps", "decode_mode", "latency_chunks", "prefix_tokens")
+    options = cli._options(args, *names)
+    assert options["prefix_tokens"] == 3
+    inspect.signature(rollout.evaluate_policy).bind("policy", args.tasks, args.episodes, **options)

@@ -241,6 +241,14 @@ class ActionTokenizer(abc.ABC):
         ids, _, batched = check_tokens(tokens, self.num_tokens, self.vocab_size)
         return ids, batched
 
+    def _decode_input(self, tokens: ArrayLike, mode: str, num_steps: int) -> tuple[torch.Tensor, bool]:
+        """The checks of a fixed-length ``decode_with_validity``: mode, num_steps, fitted, ids in
+        range; -> (int64 ids (B, K), was_batched)."""
+        check_mode(mode)
+        check_num_steps(num_steps)
+        self._require_fitted()
+        return self._fixed_tokens(tokens)
+
     def _fit_normalizer(self, train_chunks: np.ndarray) -> np.ndarray:
         """Check the training chunks, fit the normalizer on all their rows; -> normalized (N, H, D)."""
         x, _, _ = check_actions(train_chunks, self.horizon, self.action_dim)

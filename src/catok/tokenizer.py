@@ -98,6 +98,7 @@ class CATokTokenizer(ActionTokenizer):
                 f"action_dim={config.action_dim}"
             )
         self.config = config
+        self.horizon, self.action_dim = config.horizon, config.action_dim  # fit never changes them
         self.normalizer = normalizer
         if model is None and normalizer is not None:
             model = CATokModel(config)
@@ -142,14 +143,6 @@ class CATokTokenizer(ActionTokenizer):
     @property
     def num_tokens(self) -> int:
         return self.config.num_tokens
-
-    @property
-    def horizon(self) -> int:
-        return self.config.horizon
-
-    @property
-    def action_dim(self) -> int:
-        return self.config.action_dim
 
     @property
     def device(self) -> torch.device:
@@ -324,10 +317,7 @@ class CATokTokenizer(ActionTokenizer):
 
     def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
                              num_steps: int = 1) -> DecodeOutput:
-        check_mode(mode)
-        check_num_steps(num_steps)
-        self._require_fitted()
-        ids, batched = self._fixed_tokens(tokens)
+        ids, batched = self._decode_input(tokens, mode, num_steps)
         x = self._raw(self.decode_normalized(ids, num_steps))
         return self._finish(x, np.ones(x.shape[0], bool), batched)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..interface import ActionTokenizer, DecodeOutput, check_mode, check_num_steps
+from ..interface import ActionTokenizer, DecodeOutput
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
 
@@ -65,10 +65,7 @@ class BinTokenizer(ActionTokenizer):
 
     def decode_with_validity(self, tokens: ArrayLike, *, mode: str = "strict",
                              num_steps: int = 1) -> DecodeOutput:
-        check_mode(mode)
-        check_num_steps(num_steps)
-        self._require_fitted()
-        ids, batched = self._fixed_tokens(tokens)
+        ids, batched = self._decode_input(tokens, mode, num_steps)
         centres = -1.0 + (ids.numpy().astype(np.float64) + 0.5) * self.bin_width
         x = self._raw(centres.reshape(-1, self.horizon, self.action_dim))  # (B, H, D)
         return self._finish(x, np.ones(x.shape[0], bool), batched)

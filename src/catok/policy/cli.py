@@ -7,6 +7,11 @@ import json
 from pathlib import Path
 
 
+def _options(args: argparse.Namespace, *names: str) -> dict:
+    """The flags ``names`` as keyword arguments (each flag is named for the keyword it sets)."""
+    return {name: getattr(args, name) for name in names}
+
+
 def _threads(n: int | None) -> None:
     import torch
 
@@ -99,18 +104,9 @@ def cmd_policy_eval(args: argparse.Namespace) -> int:
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     policy = VLAPolicy.from_pretrained(args.policy, tokenizer=args.tokenizer, device=device)
-    result = evaluate_policy(
-        policy,
-        args.tasks,
-        args.episodes,
-        seed=args.seed,
-        max_steps=args.max_steps,
-        n_execute=args.n_execute,
-        num_steps=args.num_steps,
-        decode_mode=args.decode_mode,
-        latency_chunks=args.latency_chunks,
-        prefix_tokens=args.prefix_tokens,
-    )
+    options = _options(args, "seed", "max_steps", "n_execute", "num_steps", "decode_mode", "latency_chunks",
+                       "prefix_tokens")
+    result = evaluate_policy(policy, args.tasks, args.episodes, **options)
     result["policy"] = str(args.policy)
     report = format_eval(result)
     print(report)
@@ -140,24 +136,10 @@ def cmd_policy_compare(args: argparse.Namespace) -> int:
         specs[label] = spec or label
     cfg = _train_config(args, 10**9)  # one checkpoint, at the end
     fractions = [float(f) for f in args.eval_at.split(",")]
-    res = run_compare(
-        specs,
-        args.data,
-        args.out,
-        backbone=args.backbone,
-        vision=args.vision,
-        train_config=cfg,
-        eval_fractions=fractions,
-        episodes=args.episodes,
-        final_episodes=args.final_episodes,
-        tasks=args.tasks,
-        horizon=args.horizon,
-        n_execute=args.n_execute,
-        tokenizer_budget_s=args.tokenizer_budget_s,
-        tokenizer_steps=args.tokenizer_steps,
-        seed=args.seed,
-        progress=not args.no_progress,
-    )
+    options = _options(args, "backbone", "vision", "episodes", "final_episodes", "tasks", "horizon",
+                       "n_execute", "tokenizer_budget_s", "tokenizer_steps", "seed")
+    res = run_compare(specs, args.data, args.out, train_config=cfg, eval_fractions=fractions,
+                      progress=not args.no_progress, **options)
     print(json.dumps(res.get("comparison", {}), indent=2))
     print(f"wrote {args.out}/results.json, results.md and plots")
     return 0
