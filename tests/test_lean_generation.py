@@ -9,7 +9,6 @@ from torch import nn
 
 from catok import CATokTokenizer
 from catok.baselines import make_tokenizer
-from catok.baselines.catok_adapter import CATokAdapter
 from catok.normalize import QuantileNormalizer
 from catok.policy.config import BACKBONES
 from catok.policy.generation import action_head
@@ -36,7 +35,7 @@ def tokenizers(chunks):
     catok = CATokTokenizer(get_preset("tiny").model, QuantileNormalizer.fit(chunks))  # untrained, K=8
     return {
         "bin": make_tokenizer("bin", H, D).fit(chunks),
-        "catok": CATokAdapter.from_tokenizer(catok),
+        "catok": catok,
         "fast": make_tokenizer("fast", H, D, vocab_size=256).fit(chunks),
     }
 
@@ -216,7 +215,8 @@ def test_other_backbones_same_ids_and_logits(tokenizers, backbone):
 
 
 def test_latency_breakdown_in_measurements_and_markdown(tokenizers):
-    from catok.policy.compare import format_results, interleaved_latency
+    from catok.policy.latency import interleaved_latency
+    from catok.policy.report import format_results
     from catok.policy.rollout import Sample, format_eval, measure_latency
 
     pol = _policy(tokenizers["fast"])
