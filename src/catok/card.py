@@ -199,6 +199,9 @@ def model_card(
             + "; ".join(f"dim {dim}: {', '.join(f'{v:g}' for v in values)}" for dim, values in levels) + ".",
             "",
         ]
+    from .sizing import card_lines
+
+    out += card_lines(getattr(tokenizer, "sizing", None))
     out += ["## Held-out metrics", "", *_metrics_section(metrics), ""]
     out += [
         "## How to load",

@@ -86,10 +86,20 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from .evaluate import evaluate_tokenizer, format_report
     from .presets import get_preset
+    from .sizing import DEFAULT_PRESET, parse_num_tokens
     from .train import train
 
     _set_threads(args.threads)
-    preset = get_preset(args.preset)
+    num_tokens = parse_num_tokens(args.num_tokens)  # a bad K is refused before any data is read
+    if args.target_vrr is not None and num_tokens not in (None, "auto"):
+        raise ValueError(f"--target-vrr sizes K, so it cannot go with --num-tokens {num_tokens}")
+    if args.preset is None and num_tokens is None:  # the default: K chosen from the data
+        num_tokens = "auto"
+    preset = get_preset(args.preset or DEFAULT_PRESET)
+    if num_tokens == "auto":
+        print(f"preset {preset.name}, K chosen from the data (--num-tokens auto)"
+              + (f", target VRR {args.target_vrr}" if args.target_vrr is not None else ", target: FAST's "
+                 "VRR@0.02 and VRR@0.05 on the validation episodes"))
     data = _load_data(args)
     seed = preset.train.seed if args.seed is None else args.seed
     split, extra_info = None, None
@@ -106,8 +116,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     model_cfg = preset.model.replace(action_dim=data.action_dim)
     if args.horizon:
         model_cfg = model_cfg.replace(horizon=args.horizon)
-    if args.num_tokens:
-        model_cfg = model_cfg.with_num_tokens(args.num_tokens)
+    if isinstance(num_tokens, int):
+        model_cfg = model_cfg.with_num_tokens(num_tokens)
     if args.codebook_size:
         from .data.episodes import split_data
         from .train import suggested_codebook_size
@@ -136,7 +146,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_cfg = model_cfg.replace(loss=replace(model_cfg.loss, zero_start_fraction=args.zero_start))
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress,
-                   split=split)
+                   split=split, num_tokens="auto" if num_tokens == "auto" else None,
+                   target_vrr=args.target_vrr)
+    if result.sizing is not None:
+        from .sizing import describe
+
+        model_cfg = result.tokenizer.config
+        print(f"--num-tokens auto: {describe(result.sizing)}")
     if result.split["val"] and args.eval and _is_main():
         from .data.episodes import ChunkDataset
 
@@ -269,14 +285,19 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a tokenizer")
     t.add_argument("--data", required=True, help=DATA_HELP)
     _data_options(t)
-    t.add_argument("--preset", default="small")
+    t.add_argument("--preset", help="a named preset (catok presets); default: small-lin with K chosen "
+                   "from the data (--num-tokens auto)")
     t.add_argument("--out", required=True)
     t.add_argument("--steps", type=int)
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
     t.add_argument("--horizon", type=int, help="override the preset's H")
-    t.add_argument("--num-tokens", type=int, help="override the preset's K")
+    t.add_argument("--num-tokens", help="K tokens per chunk (a positive integer), or 'auto': the smallest K "
+                   "whose linear start reaches --target-vrr on the validation episodes (the default "
+                   "without --preset; with a preset its own K)")
+    t.add_argument("--target-vrr", type=float, metavar="V", help="with --num-tokens auto: the VRR@0.02 and "
+                   "VRR@0.05 K must reach (default: FAST's on the same validation chunks)")
     t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "
                    "rule: at most (training steps / H) x K codes, a power of two)")
     t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")

@@ -23,6 +23,7 @@ from .validation import ArrayLike, check_actions, check_tokens
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 NORMALIZER_NAME = "normalizer.json"
+SIZING_NAME = "sizing.json"  # catok.sizing.SIZING_NAME
 
 
 class CATokTokenizer:
@@ -52,6 +53,7 @@ class CATokTokenizer:
         self.normalizer = normalizer
         self.model = (model or CATokModel(config)).eval()
         self.batch_size = 4096  # chunks per forward pass inside encode/decode
+        self.sizing: dict | None = None  # how K was chosen (catok.sizing, ``sizing.json``), if it was
 
     # ---- properties other code relies on -------------------------------------------------------
     @property
@@ -163,6 +165,8 @@ class CATokTokenizer:
             state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "library": "catok"})
             self.normalizer.save(tmp / NORMALIZER_NAME)
+            if self.sizing is not None:
+                (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
 
         return atomic_write_dir(path, write)
 
@@ -194,7 +198,13 @@ class CATokTokenizer:
             model.load_state_dict(state, strict=True)
         except RuntimeError as e:
             raise ValueError(f"{path / WEIGHTS_NAME} does not match {path / CONFIG_NAME}: {e}") from e
-        return cls(config, normalizer, model.to(device))
+        tok = cls(config, normalizer, model.to(device))
+        if (path / SIZING_NAME).is_file():
+            try:
+                tok.sizing = json.loads((path / SIZING_NAME).read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path / SIZING_NAME} is not valid JSON: {e}") from e
+        return tok
 
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.model.parameters())

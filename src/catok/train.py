@@ -21,13 +21,14 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from . import metrics
+from . import metrics, sizing
 from ._io import atomic_write_bytes, atomic_write_json
 from .allocation import allocated_quantizer
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
 from .model import CATokModel
 from .normalize import QuantileNormalizer
+from .sizing import SIZING_NAME
 from .tokenizer import CATokTokenizer
 from .training import LoopConfig, WeightEMA, open_checkpoint, run_loop
 
@@ -50,6 +51,7 @@ class TrainResult:
     history: list[dict]
     split: dict
     best_step: int | None = None
+    sizing: dict | None = None  # how K was chosen, with num_tokens="auto" (catok.sizing)
 
 
 class ArrayChunks:
@@ -207,6 +209,7 @@ def _run(
     max_seconds: float | None,
     callback: Callable[[int, CATokModel, QuantileNormalizer], bool | None] | None,
     num_rows: int,
+    choice: dict | None = None,
 ) -> TrainResult:
     """The CATok-specific parts around ``run_loop``: batches, loss, validation, best weights, publish."""
     from accelerate import Accelerator
@@ -306,6 +309,8 @@ def _run(
         (folder / "config.json").write_text(json.dumps(model_config.to_dict(), indent=2))
         (folder / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
         normalizer.save(folder / "normalizer.json")
+        if choice is not None:  # how K was chosen (catok.sizing), beside the config it sized
+            (folder / SIZING_NAME).write_text(json.dumps(choice, indent=2))
         if best["state"] is not None:
             save_file(best["state"], str(folder / BEST_NAME))
 
@@ -327,7 +332,9 @@ def _run(
         pub.load_state_dict(final)
         published["model"] = pub.eval()
         if out is not None:
-            _save_tokenizer_files(out, CATokTokenizer(model_config, normalizer, pub))
+            published_tok = CATokTokenizer(model_config, normalizer, pub)
+            published_tok.sizing = choice
+            _save_tokenizer_files(out, published_tok)
             atomic_write_json(out / "split.json", split)
 
     loop_cfg = LoopConfig(
@@ -345,7 +352,8 @@ def _run(
     )
     final_model = published.get("model", model.eval())
     tok = CATokTokenizer(model_config, normalizer, final_model)
-    return TrainResult(tok, out, result.steps, result.history, split, published.get("best_step"))
+    tok.sizing = choice
+    return TrainResult(tok, out, result.steps, result.history, split, published.get("best_step"), choice)
 
 
 def _check_split(split: EpisodeSplit, data: EpisodeData) -> EpisodeSplit:
@@ -379,6 +387,8 @@ def train(
     max_seconds: float | None = None,
     callback: Callable[[int, CATokModel, QuantileNormalizer], bool | None] | None = None,
     split: EpisodeSplit | None = None,
+    num_tokens: int | str | None = None,
+    target_vrr: float | None = None,
 ) -> TrainResult:
     """Train on ``data`` and write the tokenizer folder to ``out_dir``.
 
@@ -399,6 +409,10 @@ def train(
         split: train on ``split.train`` and hold out ``split.val`` instead of the seeded split
             ``split_data(data, val_fraction, seed)`` (e.g. to add training episodes while keeping a
             fixed held-out set). On resume the stored split is used and must equal this one.
+        num_tokens: K instead of ``model_config.num_tokens``; ``"auto"`` chooses it on the
+            validation episodes (``catok.sizing``: the smallest K whose linear start reaches
+            ``target_vrr``, by default FAST's VRR@0.02 and VRR@0.05 on the same chunks). On resume
+            the checkpoint's K is kept.
     """
     cfg = train_config
     if model_config.action_dim != data.action_dim:
@@ -435,6 +449,8 @@ def train(
     if data.source_names:
         per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
         logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
+    model_config, choice = _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds,
+                                               val_ds, normalizer)
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
@@ -443,8 +459,26 @@ def train(
     return _run(
         train_ds, x_val, normalizer, model_config, cfg, out, split, resume=resume, progress=progress,
         accelerator=accelerator, stop_after=stop_after, max_seconds=max_seconds, callback=callback,
-        num_rows=num_rows,
+        num_rows=num_rows, choice=choice,
     )
+
+
+def _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer):
+    """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; see ``train``)."""
+    num_tokens = sizing.parse_num_tokens(num_tokens)
+    if num_tokens is None:
+        return model_config, None
+    if num_tokens != "auto":
+        return model_config.with_num_tokens(num_tokens), None
+    if resume:  # the checkpoint's K and choice
+        folder, _ = open_checkpoint(out)
+        saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
+        choice_file = folder / sizing.SIZING_NAME
+        choice = json.loads(choice_file.read_text()) if choice_file.is_file() else None
+        return model_config.with_num_tokens(saved.num_tokens), choice
+    config, choice = sizing.size_config(model_config, train_ds, val_ds, normalizer, target_vrr=target_vrr)
+    logger.info("num_tokens auto: %s", sizing.describe(choice))
+    return config, choice
 
 
 def train_on_chunks(

@@ -1,0 +1,237 @@
+"""The default tokenizer sizes itself from the data: the number of tokens K, chosen on validation.
+
+``catok train`` with no preset and no K (``--num-tokens auto``) calls :func:`choose_num_tokens`
+before step 1. On the training episodes it fits FAST (the baseline a user would otherwise run first)
+and, for each candidate K, the linear code the default starts from (principal components on an
+allocated grid, ``small-lin``; nothing is trained by gradient, so a candidate costs seconds). Both
+are scored on the validation episodes, in the units every benchmark scores in (the q01/q99
+normalizer of the training rows, target clipped to [-1, 1]). The smallest K whose VRR@0.02 and
+VRR@0.05 reach the target is kept; the target is FAST's own figures on the same chunks unless
+``target_vrr`` is given. Where no K up to the cap reaches it (held-out chunks beyond the training
+range, for instance), the smallest K within ``PLATEAU`` of the best figure is kept, and the choice
+says so.
+
+Training moves these figures only slightly (the linear start is what the default's ids are), so the
+start's figures are a conservative estimate of the trained tokenizer's. The choice, with its
+candidates and reasons, is returned as a dict that ``catok train`` prints, saves as ``sizing.json``
+beside the weights and puts on the model card.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from . import metrics
+from .tokenizer import SIZING_NAME
+
+logger = logging.getLogger(__name__)
+
+SIGMAS = (0.02, 0.05)
+# A candidate within this of the best VRR seen counts as reaching the plateau (one chunk in 500).
+PLATEAU = 0.002
+# ... and within this fraction of its 99th-percentile chunk error.
+PLATEAU_P99 = 0.05
+MIN_TOKENS = 2
+MAX_TOKENS = 128
+# Cap on the candidates, as a multiple of FAST's mean tokens per chunk.
+CAP_OVER_FAST = 2.0
+# At most this many validation chunks are scored per candidate (evenly spaced).
+MAX_VAL_CHUNKS = 4096
+
+
+def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
+    out = metrics.reconstruction_metrics(pred, gt, SIGMAS)
+    errors = metrics.chunk_errors(pred, gt)
+    return {"vrr@0.02": float(out["vrr"]["0.02"]), "vrr@0.05": float(out["vrr"]["0.05"]),
+            "mse": float(out["mse"]), "p99_chunk_error": float(np.quantile(errors, 0.99))}
+
+
+def fast_reference(train_raw: np.ndarray, val_raw: np.ndarray, normalize: Callable[[np.ndarray], np.ndarray],
+                   ) -> dict:
+    """FAST (default scale and vocabulary) fitted on the training chunks, scored on the validation
+    chunks: VRR@0.02, VRR@0.05, MSE and its mean tokens per chunk (relaxed decode, as lerobot)."""
+    from .baselines.fast import FASTTokenizer
+
+    horizon, dim = train_raw.shape[1:]
+    fast = FASTTokenizer(horizon, dim).fit(train_raw)
+    ids = fast.encode(val_raw)
+    pred = fast.decode_with_validity(ids, mode="relaxed").actions
+    gt = np.clip(normalize(val_raw), -1.0, 1.0)
+    return {**_score(normalize(np.asarray(pred, np.float32)), gt),
+            "tokens_per_chunk": float(np.mean([len(s) for s in ids]))}
+
+
+def linear_start_score(model_config, num_tokens: int, x_train: torch.Tensor, x_val: torch.Tensor,
+                       discrete_dims) -> dict:
+    """The linear start of ``model_config`` (a ``linear_code`` config) with ``num_tokens`` tokens,
+    fitted on ``x_train`` and scored on ``x_val`` (normalized chunks), with 1 flow step."""
+    from .allocation import allocated_quantizer
+    from .model import CATokModel
+
+    cfg = model_config.with_num_tokens(num_tokens)
+    cfg = cfg.replace(quantizer=allocated_quantizer(cfg.quantizer, num_tokens, x_train, discrete_dims))
+    torch.manual_seed(0)
+    model = CATokModel(cfg)
+    model.init_linear_code(x_train)
+    model.eval()
+    with torch.no_grad():
+        pred = model.decode(model.encode(x_val), 1)
+    return _score(pred.numpy(), x_val.clamp(-1, 1).numpy())
+
+
+def _meets(score: dict, target: dict) -> bool:
+    """Every VRR at least the target's and, where the target names one, the 99th-percentile chunk
+    error at most the target's."""
+    ok = all(score[f"vrr@{s}"] >= target[f"vrr@{s}"] for s in SIGMAS)
+    return ok and score["p99_chunk_error"] <= target.get("p99_chunk_error", math.inf)
+
+
+def search_smallest(evaluate: Callable[[int], dict], target: dict, low: int, high: int
+                    ) -> tuple[int, dict, str]:
+    """The smallest K in [low, high] whose score meets ``target``, by bisection over K (the linear
+    start's precision grows with K); where ``high`` does not meet it, the smallest K within
+    ``PLATEAU`` of ``high``'s figures. Returns (K, {K: score} of every candidate tried, reason)."""
+    tried: dict[int, dict] = {}
+
+    def at(k: int) -> dict:
+        if k not in tried:
+            tried[k] = evaluate(k)
+        return tried[k]
+
+    goal, reason = target, "the smallest K that reaches the target"
+    if not _meets(at(high), target):
+        best = at(high)
+        goal = {f"vrr@{s}": best[f"vrr@{s}"] - PLATEAU for s in SIGMAS}
+        if "p99_chunk_error" in target:
+            goal["p99_chunk_error"] = best["p99_chunk_error"] * (1 + PLATEAU_P99)
+        reason = (f"no K up to {high} reaches the target (at K={high}: VRR@0.02 {best['vrr@0.02']:.3f}, "
+                  f"VRR@0.05 {best['vrr@0.05']:.3f}); the smallest K within {PLATEAU} of that plateau")
+    lo, hi = low, high
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _meets(at(mid), goal):
+            hi = mid
+        else:
+            lo = mid + 1
+    return hi, dict(sorted(tried.items())), reason
+
+
+def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, normalizer, *,
+                      discrete_dims=(), target_vrr: float | None = None, max_tokens: int | None = None,
+                      train_chunks: int = 20_000) -> dict:
+    """Choose K for ``model_config`` (a linear-code config) from raw training and validation chunks
+    (N, H, D); see the module docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets;
+    ``max_tokens`` caps the candidates. Returns the choice as a JSON-ready dict."""
+    if len(val_raw) == 0:
+        raise ValueError("choosing K needs validation chunks: the split holds out no episode "
+                         "(val_fraction 0 or too few episodes); give --num-tokens K instead")
+    if target_vrr is not None and not (isinstance(target_vrr, int | float) and 0.0 < target_vrr <= 1.0):
+        raise ValueError(f"target_vrr must be in (0, 1], got {target_vrr!r}")
+    t0 = time.perf_counter()
+    pick = np.linspace(0, len(val_raw) - 1, min(MAX_VAL_CHUNKS, len(val_raw))).astype(np.int64)
+    val_raw = np.asarray(val_raw, np.float32)[pick]
+    tpick = np.linspace(0, len(train_raw) - 1, min(train_chunks, len(train_raw))).astype(np.int64)
+    train_raw = np.asarray(train_raw, np.float32)[tpick]
+
+    def normalize(a: np.ndarray) -> np.ndarray:
+        return normalizer.normalize(torch.from_numpy(np.asarray(a, np.float32))).numpy()
+
+    fast = fast_reference(train_raw, val_raw, normalize)
+    if target_vrr is None:
+        target, source = {f"vrr@{s}": fast[f"vrr@{s}"] for s in SIGMAS}, "FAST on the validation chunks"
+    else:
+        target, source = {f"vrr@{s}": float(target_vrr) for s in SIGMAS}, "--target-vrr"
+    cap = MAX_TOKENS if max_tokens is None else int(max_tokens)
+    if cap < MIN_TOKENS:
+        raise ValueError(f"max_tokens must be >= {MIN_TOKENS}, got {max_tokens!r}")
+    high = min(cap, max(MIN_TOKENS + 1, math.ceil(CAP_OVER_FAST * fast["tokens_per_chunk"])))
+    low = MIN_TOKENS + (1 if discrete_dims else 0)  # the pattern token takes one of them
+    high = max(high, low)
+    x_train = torch.from_numpy(normalize(train_raw))
+    x_val = torch.from_numpy(normalize(val_raw))
+    k, tried, reason = search_smallest(
+        lambda n: linear_start_score(model_config, n, x_train, x_val, discrete_dims), target, low, high
+    )
+    chosen = tried[k]
+    below_fast = k < fast["tokens_per_chunk"]
+    choice = {
+        "num_tokens": k,
+        "reason": reason,
+        "target": {**target, "source": source},
+        "fast": fast,
+        "linear_start": chosen,
+        "fewer_tokens_than_fast": bool(below_fast),
+        "candidates": [{"num_tokens": n, **s} for n, s in tried.items()],
+        "search_range": [low, high],
+        "val_chunks": len(val_raw),
+        "train_chunks": len(train_raw),
+        "seconds": time.perf_counter() - t0,
+    }
+    logger.info("sizing: K=%d (%s) in %.1f s", k, reason, choice["seconds"])
+    return choice
+
+
+def describe(choice: dict) -> str:
+    """One paragraph for the console and the model card."""
+    f, s, t = choice["fast"], choice["linear_start"], choice["target"]
+    return (
+        f"K={choice['num_tokens']} tokens per chunk, chosen on {choice['val_chunks']} validation chunks in "
+        f"{choice['seconds']:.1f} s: {choice['reason']}. Target VRR@0.02 {t['vrr@0.02']:.3f} and VRR@0.05 "
+        f"{t['vrr@0.05']:.3f} ({t['source']}); the linear start reaches {s['vrr@0.02']:.3f} / "
+        f"{s['vrr@0.05']:.3f} (99th-percentile chunk error {s['p99_chunk_error']:.4f}), FAST "
+        f"{f['vrr@0.02']:.3f} / {f['vrr@0.05']:.3f} ({f['p99_chunk_error']:.4f}) with "
+        f"{f['tokens_per_chunk']:.1f} tokens per chunk. Candidates tried: "
+        + ", ".join(f"K={c['num_tokens']} {c['vrr@0.02']:.3f}" for c in choice["candidates"]) + "."
+    )
+
+
+DEFAULT_PRESET = "small-lin"
+
+
+def parse_num_tokens(value) -> int | str | None:
+    """``--num-tokens``: None (not given), ``"auto"``, or a positive int; anything else is refused."""
+    if value is None or value == "auto":
+        return value
+    if isinstance(value, str):
+        if not value.strip().lstrip("+").isdigit():
+            raise ValueError(f"--num-tokens must be a positive integer or 'auto', got {value!r}")
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"num_tokens must be a positive integer or 'auto', got {value!r}")
+    return value
+
+
+def size_config(model_config, train_chunks, val_chunks, normalizer, *, target_vrr: float | None = None,
+                max_tokens: int | None = None, sample: int = 20_000):
+    """``model_config`` with K chosen by :func:`choose_num_tokens` on ``train_chunks`` and
+    ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice."""
+    if not model_config.quantizer.linear_code:
+        raise ValueError("--num-tokens auto sizes the linear code path (the default, "
+                         f"{DEFAULT_PRESET!r}); this config has quantizer.linear_code=False: give "
+                         "--num-tokens K, or leave the preset out")
+
+    def rows(ds, n):
+        if isinstance(ds, np.ndarray):
+            return ds
+        return ds.chunks(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(np.int64))
+
+    if val_chunks is None or len(val_chunks) == 0:
+        raise ValueError("--num-tokens auto chooses K on validation episodes, and this split holds none "
+                         "out (val_fraction 0, or too few episodes); give --num-tokens K")
+    choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
+                               normalizer, discrete_dims=normalizer.discrete_dims, target_vrr=target_vrr,
+                               max_tokens=max_tokens)
+    return model_config.with_num_tokens(choice["num_tokens"]), choice
+
+
+def card_lines(choice: dict | None) -> list[str]:
+    """The model card's section on how K was chosen (empty when it was given)."""
+    if not choice:
+        return []
+    return ["## How K was chosen", "", describe(choice) + f" The whole choice is in `{SIZING_NAME}`.", ""]
