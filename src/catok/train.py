@@ -492,11 +492,16 @@ def train_on_chunks(
     progress: bool = False,
     accelerator=None,
     max_seconds: float | None = None,
+    num_tokens: int | str | None = None,
+    target_vrr: float | None = None,
 ) -> TrainResult:
     """Train on in-memory raw chunks (N, H, D) with a normalizer already fitted on them.
 
     No episode split is made: ``val_chunks`` (raw units), if given, are the held-out chunks used for
-    validation and ``keep_best``. Without ``out_dir`` nothing is written to disk.
+    validation and ``keep_best``. Without ``out_dir`` nothing is written to disk. ``num_tokens``:
+    K instead of the config's; ``"auto"`` chooses it (``catok.sizing``) on the last
+    ``train_config.val_fraction`` of ``train_chunks`` (consecutive chunks, most of them from other
+    episodes than the rest), never on ``val_chunks``; training then uses every chunk.
     """
     chunks = np.asarray(train_chunks, np.float32)
     if chunks.ndim != 3 or chunks.shape[1:] != (model_config.horizon, model_config.action_dim):
@@ -511,6 +516,16 @@ def train_on_chunks(
         v = np.asarray(val_chunks, np.float32)
         pick = np.linspace(0, len(v) - 1, min(train_config.eval_max_chunks, len(v))).astype(np.int64)
         x_val = normalizer.normalize(torch.from_numpy(v[pick]))
+    choice = None
+    if sizing.parse_num_tokens(num_tokens) == "auto":
+        cut = len(chunks) - max(1, int(round(train_config.val_fraction * len(chunks))))
+        if cut < 2:
+            raise ValueError(f"--num-tokens auto needs more than {len(chunks)} training chunks")
+        model_config, choice = sizing.size_config(model_config, chunks[:cut], chunks[cut:], normalizer,
+                                                  target_vrr=target_vrr)
+        logger.info("num_tokens auto: %s", sizing.describe(choice))
+    elif num_tokens is not None:
+        model_config = model_config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
     split = {"train": "<in-memory chunks>", "num_train_chunks": len(chunks),
              "num_val_chunks": 0 if val_chunks is None else len(val_chunks)}
     # The capacity rule counts rows: N chunks a step apart span about N rows.
@@ -518,5 +533,5 @@ def train_on_chunks(
         ArrayChunks(chunks), x_val, normalizer, model_config, train_config,
         Path(out_dir) if out_dir is not None else None, split, resume=False, progress=progress,
         accelerator=accelerator, stop_after=None, max_seconds=max_seconds, callback=None,
-        num_rows=len(chunks),
+        num_rows=len(chunks), choice=choice,
     )
