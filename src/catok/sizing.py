@@ -198,13 +198,10 @@ def parse_num_tokens(value) -> int | str | None:
     """``--num-tokens``: None (not given), ``"auto"``, or a positive int; anything else is refused."""
     if value is None or value == "auto":
         return value
-    if isinstance(value, str):
-        if not value.strip().lstrip("+").isdigit():
-            raise ValueError(f"--num-tokens must be a positive integer or 'auto', got {value!r}")
-        value = int(value)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    k = int(value) if isinstance(value, str) and value.strip().isdigit() else value
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"num_tokens must be a positive integer or 'auto', got {value!r}")
-    return value
+    return k
 
 
 def size_config(model_config, train_chunks, val_chunks, normalizer, *, target_vrr: float | None = None,

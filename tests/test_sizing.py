@@ -1,0 +1,128 @@
+"""K chosen from the data (catok.sizing): the search, the refusals, and `catok train`'s default."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from catok import get_preset, sizing
+from catok.data.synthetic import generate
+
+
+def _score(vrr02, vrr05=1.0):
+    return {"vrr@0.02": vrr02, "vrr@0.05": vrr05, "mse": 0.0, "p99_chunk_error": 0.0}
+
+
+def test_search_finds_the_smallest_k_that_meets_the_target():
+    calls = []
+
+    def evaluate(k):  # precision grows with K and reaches 1 at K = 13
+        calls.append(k)
+        return _score(min(1.0, 0.5 + 0.04 * k))
+
+    k, tried, reason = sizing.search_smallest(evaluate, _score(1.0), 2, 40)
+    assert k == 13 and reason.startswith("the smallest K")
+    assert tried[13]["vrr@0.02"] >= 1.0 and tried[12]["vrr@0.02"] < 1.0
+    assert len(calls) == len(set(calls)) <= 8  # bisection, each K scored once
+
+
+def test_search_keeps_the_plateau_when_no_k_reaches_the_target():
+    def evaluate(k):  # held-out chunks beyond the training range: a plateau at 0.95 from K = 20 on
+        return _score(min(0.95, 0.5 + 0.0225 * k))
+
+    k, tried, reason = sizing.search_smallest(evaluate, _score(1.0), 2, 40)
+    assert k == 20 and "no K up to 40 reaches the target" in reason
+    assert tried[40]["vrr@0.02"] == pytest.approx(0.95)
+
+
+@pytest.mark.parametrize("bad", [0, -3, "0", "x", "1.5", True, 2.0])
+def test_a_bad_num_tokens_is_refused_naming_it(bad):
+    with pytest.raises(ValueError, match="positive integer or 'auto'") as e:
+        sizing.parse_num_tokens(bad)
+    assert repr(bad) in str(e.value)
+
+
+def test_parse_num_tokens_accepts_auto_ints_and_none():
+    assert sizing.parse_num_tokens("auto") == "auto"
+    assert sizing.parse_num_tokens("12") == 12 and sizing.parse_num_tokens(7) == 7
+    assert sizing.parse_num_tokens(None) is None
+
+
+def test_cli_refuses_num_tokens_zero(tmp_path):
+    """`--num-tokens 0` used to be replaced silently by the preset's 16."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "catok.cli", "train", "--data", "synthetic-joint", "--out", str(tmp_path / "o"),
+         "--num-tokens", "0"], capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "'0'" in proc.stderr and "positive integer or 'auto'" in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def _tiny_default(action_dim, steps=3):
+    """The default preset (small-lin) at width 32, 1 + 1 layers, for a few steps."""
+    preset = get_preset(sizing.DEFAULT_PRESET)
+    cfg = preset.model.replace(action_dim=action_dim, width=32)
+    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, depth=1),
+                      decoder=dataclasses.replace(cfg.decoder, depth=1))
+    tcfg = preset.train.replace(steps=steps, eval_every=steps, save_every=steps, log_every=1, warmup_steps=1)
+    return cfg, tcfg
+
+
+def test_choose_num_tokens_meets_fasts_precision_and_a_lower_target_needs_fewer_tokens():
+    from catok.data.episodes import ChunkDataset, split_data
+    from catok.train import fit_normalizer
+
+    data = generate("joint", num_episodes=30, seed=1)
+    split = split_data(data, 0.2, 0)
+    norm = fit_normalizer(data, split.train, 0, max_levels=8)
+    cfg, _ = _tiny_default(data.action_dim)
+    tr, va = ChunkDataset(data, split.train, 20).chunks(), ChunkDataset(data, split.val, 20).chunks()
+    choice = sizing.choose_num_tokens(cfg, tr, va, norm, discrete_dims=norm.discrete_dims)
+    k = choice["num_tokens"]
+    assert choice["target"]["source"].startswith("FAST")
+    cand = {c["num_tokens"]: c for c in choice["candidates"]}
+    if choice["reason"].startswith("the smallest K"):
+        assert cand[k]["vrr@0.02"] >= choice["fast"]["vrr@0.02"]
+        assert cand[k]["vrr@0.05"] >= choice["fast"]["vrr@0.05"]
+        below = [n for n in cand if n < k]
+        assert all(cand[n]["vrr@0.02"] < choice["target"]["vrr@0.02"]
+                   or cand[n]["vrr@0.05"] < choice["target"]["vrr@0.05"] for n in below)
+    loose = sizing.choose_num_tokens(cfg, tr, va, norm, discrete_dims=norm.discrete_dims, target_vrr=0.5)
+    assert loose["num_tokens"] < k
+    assert loose["target"] == {"vrr@0.02": 0.5, "vrr@0.05": 0.5, "source": "--target-vrr"}
+    with pytest.raises(ValueError, match=r"target_vrr must be in \(0, 1\], got 1.5"):
+        sizing.choose_num_tokens(cfg, tr, va, norm, target_vrr=1.5)
+
+
+def test_auto_needs_the_linear_code_path():
+    cfg = get_preset("small").model
+    with pytest.raises(ValueError, match="linear_code=False"):
+        sizing.size_config(cfg, np.zeros((4, 20, 4), np.float32), np.zeros((4, 20, 4), np.float32), None)
+
+
+def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):
+    from catok import CATokTokenizer
+    from catok.card import model_card
+    from catok.train import train
+
+    data = generate("joint", num_episodes=20, seed=2)
+    cfg, tcfg = _tiny_default(data.action_dim)
+    tcfg = tcfg.replace(val_fraction=0.2)
+    result = train(data, cfg, tcfg, tmp_path / "tok", progress=False, num_tokens="auto", target_vrr=0.8)
+    saved = json.loads((tmp_path / "tok" / "sizing.json").read_text())
+    assert saved["num_tokens"] == result.tokenizer.num_tokens == result.sizing["num_tokens"]
+    tok = CATokTokenizer.from_pretrained(tmp_path / "tok")
+    assert tok.num_tokens == saved["num_tokens"] and tok.sizing == saved
+    card = model_card(tok)
+    assert "## How K was chosen" in card and f"K={saved['num_tokens']} tokens per chunk" in card
+    again = tmp_path / "copy"
+    tok.save_pretrained(again)
+    assert json.loads((again / "sizing.json").read_text()) == saved
+    # A K given explicitly overrides the preset's and writes no choice.
+    fixed = train(data, cfg, tcfg, tmp_path / "k6", progress=False, num_tokens=6)
+    assert fixed.tokenizer.num_tokens == 6 and fixed.sizing is None
+    assert not (tmp_path / "k6" / "sizing.json").exists()
