@@ -42,6 +42,7 @@ from .interface import (
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .presets import ablation_config, get_preset
+from .sizing import SIZING_NAME
 from .validation import ArrayLike, check_actions, check_tokens
 
 logger = logging.getLogger(__name__)
@@ -107,6 +108,7 @@ class CATokTokenizer(ActionTokenizer):
         self.batch_size = 4096  # chunks per forward pass inside encode/decode
         self.encode_search, self.encode_sweeps = 0, 1
         self.fit_info: dict[str, Any] = {}
+        self.sizing: dict | None = None  # how K was chosen (catok.sizing, ``sizing.json``), if it was
 
     @classmethod
     def build(cls, horizon: int, action_dim: int, variant: str = "catok",
@@ -160,7 +162,8 @@ class CATokTokenizer(ActionTokenizer):
     # ---- fit -----------------------------------------------------------------------------------
     def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
             budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
-            progress: bool = False) -> CATokTokenizer:
+            progress: bool = False, num_tokens: int | str | None = None,
+            target_vrr: float | None = None) -> CATokTokenizer:
         """Train on raw chunks (N, H, D) in memory for ``steps`` or as many as fit in ``budget_seconds``.
 
         The package's training loop (``catok.train.train_on_chunks``) runs with ``train_config``;
@@ -171,12 +174,27 @@ class CATokTokenizer(ActionTokenizer):
         With a budget, the warm-up + cosine schedule is laid over wall-clock seconds
         (``TrainConfig.schedule_seconds``) and training stops when the time is up (or at ``steps``,
         whichever comes first), so the schedule ends with the budget whatever the machine's load.
+
+        ``num_tokens``: K instead of the config's, or ``"auto"``: chosen before training
+        (``catok.sizing.size_on_chunks``, on the last tenth of ``train_chunks``, never on
+        ``val_chunks``); the choice is ``self.sizing`` and its seconds count against the budget.
         """
+        from . import sizing
         from .train import train_on_chunks  # the trainer builds tokenizers: imported when fitting
 
         start = time.perf_counter()
         self._fit_normalizer(train_chunks)  # checks the chunks too
-        cfg = (self.train_config or get_preset("small").train).replace(val_fraction=0.0, seed=seed)
+        base = self.train_config or get_preset("small").train
+        if sizing.parse_num_tokens(num_tokens) == "auto":
+            chunks = np.asarray(train_chunks, np.float32)
+            if base.discrete_levels and not self.normalizer.levels:  # the dims the pattern token codes
+                self.normalizer = self.normalizer.with_levels(chunks.reshape(-1, chunks.shape[-1]),
+                                                              base.discrete_levels)
+            self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,
+                                                             target_vrr=target_vrr)
+        elif num_tokens is not None:
+            self.config = self.config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
+        cfg = base.replace(val_fraction=0.0, seed=seed)
         total = int(steps) if steps is not None else cfg.steps
         if steps is not None and total <= 0:
             raise ValueError(f"steps must be positive, got {steps!r}")
@@ -198,6 +216,8 @@ class CATokTokenizer(ActionTokenizer):
         last = result.history[-1] if result.history else {}
         self.fit_info = {"steps": result.steps, "seconds": time.perf_counter() - start,
                          "train_loss": last.get("loss", float("nan"))}
+        if self.sizing is not None:
+            self.fit_info["sizing_seconds"] = self.sizing["seconds"]
         if val_chunks is not None:
             self.fit_info["val_mse"] = self._held_out_mse(val_chunks)
         logger.info("%s: %s", self.name, self.fit_info)
@@ -340,6 +360,8 @@ class CATokTokenizer(ActionTokenizer):
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
             save_weights(model, tmp / WEIGHTS_NAME)
             norm.save(tmp / NORMALIZER_NAME)
+            if self.sizing is not None:
+                (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
 
         return atomic_write_dir(path, write)
 
@@ -371,7 +393,13 @@ class CATokTokenizer(ActionTokenizer):
             raise ValueError(f"{path / NORMALIZER_NAME} is not a valid normalizer file: {e}") from e
         model = CATokModel(config)
         load_weights(model, path / WEIGHTS_NAME, path / CONFIG_NAME)
-        return cls(config, normalizer, model.to(device))
+        tok = cls(config, normalizer, model.to(device))
+        if (path / SIZING_NAME).is_file():
+            try:
+                tok.sizing = json.loads((path / SIZING_NAME).read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path / SIZING_NAME} is not valid JSON: {e}") from e
+        return tok
 
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.model.parameters()) if self.model is not None else 0

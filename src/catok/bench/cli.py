@@ -59,7 +59,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     b.add_argument("--steps", type=int, help="optional step cap of the learned tokenizers")
     b.add_argument("--sweep-k", default="",
                    help="token-budget sweep: extra CATok runs with these K, e.g. 8,32")
-    b.add_argument("--preset", default="small", help="CATok preset of the CATok variants")
+    b.add_argument("--preset", help="CATok preset of the CATok variants (default: small-lin with K chosen "
+                   "from the training chunks for every CATok entry that names no K)")
     b.add_argument("--horizon", type=int, help="H (default: the preset's)")
     b.add_argument("--val-fraction", type=float, default=0.1)
     b.add_argument("--seed", type=int, default=0, help="split, training and corruption seed")

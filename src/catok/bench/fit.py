@@ -14,6 +14,7 @@ import numpy as np
 
 from ..baselines import ActionTokenizer, load_tokenizer, make_tokenizer, tokenizer_class
 from ..presets import get_preset
+from ..sizing import DEFAULT_PRESET
 
 logger = logging.getLogger(__name__)
 
@@ -90,10 +91,13 @@ def _json_file(path: Path) -> dict | None:
 
 
 def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chunks: np.ndarray, *,
-                  budget_seconds: float | None, steps: int | None, seed: int, preset: str,
+                  budget_seconds: float | None, steps: int | None, seed: int, preset: str | None,
                   tokenizer_kwargs: dict[str, dict] | None = None, progress: bool = False
                   ) -> tuple[ActionTokenizer, dict]:
-    """Load (``name=FOLDER``) or build and fit one tokenizer; -> (tokenizer, fit record)."""
+    """Load (``name=FOLDER``) or build and fit one tokenizer; -> (tokenizer, fit record).
+
+    ``preset`` None: CATok entries use the default preset, and those that name no K (``catok``,
+    ``catok-b`` ...) have it chosen from the training chunks (``catok.sizing``)."""
     if spec.folder is not None:
         tok = load_tokenizer(spec.folder)
         if (tok.horizon, tok.action_dim) != (horizon, action_dim):
@@ -103,8 +107,11 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
                      "fit": _json_file(Path(spec.folder) / FIT_INFO_NAME)}
     assert spec.kind is not None
     kwargs = dict((tokenizer_kwargs or {}).get(spec.name, (tokenizer_kwargs or {}).get(spec.kind, {})))
+    fit_kwargs = {}
     if spec.kind.startswith("catok"):
-        p = get_preset(preset)
+        p = get_preset(preset or DEFAULT_PRESET)
+        if preset is None and spec.num_tokens is None:
+            fit_kwargs["num_tokens"] = "auto"
         model = kwargs.pop("model_config", p.model)
         if spec.num_tokens is not None:
             model = model.with_num_tokens(spec.num_tokens)
@@ -114,14 +121,16 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
                 f" (budget {budget_seconds:.0f} s)" if spec.learned and budget_seconds else "")
     start = time.perf_counter()
     tok.fit(train_chunks, budget_seconds=budget_seconds if spec.learned else None,
-            steps=steps if spec.learned else None, seed=seed, progress=progress)
+            steps=steps if spec.learned else None, seed=seed, progress=progress, **fit_kwargs)
     info = getattr(tok, "fit_info", {}) if spec.learned else {}
     record = {"fitted_here": True, "seconds": time.perf_counter() - start,
               "steps": info.get("steps"), "train_loss": info.get("train_loss"),
               "budget_seconds": budget_seconds if spec.learned else None,
               "step_cap": steps if spec.learned else None}
     if spec.kind.startswith("catok"):
-        record["preset"] = preset
+        record["preset"] = preset or f"{DEFAULT_PRESET}, K auto"
+        if getattr(tok, "sizing", None) is not None:
+            record["sizing"] = tok.sizing
     return tok, record
 
 

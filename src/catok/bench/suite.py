@@ -25,6 +25,7 @@ from ..data import EpisodeData, load_data
 from ..normalize import QuantileNormalizer
 from ..presets import get_preset
 from ..search import check_search
+from ..sizing import DEFAULT_PRESET
 from ..tokenizer import CATokTokenizer
 from .corruption import CORRUPTIONS, decodability
 from .fit import FIT_INFO_NAME, TokenizerSpec, build_and_fit, describe, parse_tokenizers, training_record
@@ -126,7 +127,7 @@ def _clean(obj: Any) -> Any:
 
 def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir: str | Path, *,
               budget_minutes: float = 4.0, steps: int | None = None, sweep_k: Sequence[int] = (),
-              preset: str = "small", horizon: int | None = None, val_fraction: float = 0.1, seed: int = 0,
+              preset: str | None = None, horizon: int | None = None, val_fraction: float = 0.1, seed: int = 0,
               sigmas: Sequence[float] = metrics.SIGMAS, decode_steps: Sequence[int] = (1, 10),
               max_eval_chunks: int = 0, max_corrupt_chunks: int = 1024, max_prefix_chunks: int = 1024,
               throughput_batches: Sequence[int] = (1, 256), min_seconds: float = 0.5,
@@ -140,7 +141,9 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         budget_minutes: wall-clock training budget of each learned tokenizer (OAT, CATok variants).
         steps: optional step cap of the learned tokenizers (the budget still bounds them).
         sweep_k: extra CATok runs with these K (token-budget sweep).
-        preset: CATok preset the CATok variants are built from (architecture and optimizer).
+        preset: CATok preset the CATok variants are built from (architecture and optimizer); None:
+            the default, ``small-lin`` with K chosen from the training chunks (``catok.sizing``) for
+            every CATok entry that names no K.
         horizon: H (default: the preset's).
         decode_steps: flow steps; the first is the headline decode, the others are reported too.
         max_eval_chunks: held-out chunks scored (0: all, evenly subsampled otherwise).
@@ -165,9 +168,9 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         raise ValueError(f"decode_steps must be positive ints, got {decode_steps!r}")
     spec_str = data if isinstance(data, str) else str(getattr(data, "source", "<memory>"))
     episodes = load_data(data) if isinstance(data, str | Path) else data
-    p = get_preset(preset)
+    p = get_preset(preset or DEFAULT_PRESET)
     h = int(horizon or p.model.horizon)
-    specs = parse_tokenizers(tokenizers, sweep_k, base_k=p.model.num_tokens)
+    specs = parse_tokenizers(tokenizers, sweep_k, base_k=p.model.num_tokens if preset else None)
     train_chunks, val_all, split = split_chunks(episodes, h, val_fraction, seed)
     val_chunks = val_all[subsample(len(val_all), max_eval_chunks)]
     split["val_chunks_scored"] = len(val_chunks)
@@ -177,7 +180,8 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
     result: dict = {
         "data": _data_info(episodes, spec_str), "split": split, "horizon": h,
         "action_dim": episodes.action_dim,
-        "budget_minutes": budget_minutes, "step_cap": steps, "preset": preset, "seed": seed,
+        "budget_minutes": budget_minutes, "step_cap": steps, "preset": preset or f"{DEFAULT_PRESET}, K auto",
+        "seed": seed,
         "sigmas": [metrics.sigma_key(s) for s in sigmas], "headline_sigma": metrics.sigma_key(HEADLINE_SIGMA),
         "decode_steps": decode_steps, "throughput_batches": list(throughput_batches),
         "normalizer": scorer.normalizer.to_dict(), "versions": versions(), "tokenizers": {},
