@@ -204,7 +204,7 @@ def test_hdf5_robomimic_roundtrip_lazy(tmp_path, episodes, monkeypatch):
     assert_matches(data, episodes)
     np.testing.assert_array_equal(np.asarray(data.observations[:]), np.concatenate(obs))
     assert data.instructions[0] == "put the bowl on the plate"
-    monkeypatch.setattr(formats, "H5_WHOLE_READ_ROWS", 0)  # partial reads path
+    monkeypatch.setattr(formats.hdf5, "H5_WHOLE_READ_ROWS", 0)  # partial reads path
     assert_matches(data, episodes)
 
 

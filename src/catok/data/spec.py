@@ -34,16 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .episodes import ConcatRows, EpisodeData, is_lazy
-from .formats import read_dataset, select_dims
+from .episodes import EpisodeData
+from .formats import read_dataset
+from .lazy import ColumnSelect, ConcatRows, is_lazy
+from .names import BUNDLED, display_source  # noqa: F401 - display_source: re-exported
 from .npz import read_npz
 
 logger = logging.getLogger(__name__)
 
-BUNDLED_DIR = Path(__file__).parent / "bundled"
-# metaworld-mt10-extra: 1000 more MT10 episodes (seed 1, actions only), for --extra-train.
-BUNDLED = {"metaworld-mt10": BUNDLED_DIR / "metaworld-mt10.npz",
-           "metaworld-mt10-extra": BUNDLED_DIR / "metaworld-mt10-extra.npz"}
 # Generated on the fly from a seeded process (``catok.data.synthetic``): kinds unlike Meta-World.
 GENERATED = ("synthetic-joint", "synthetic-bimanual", "synthetic-teleop", "synthetic-small")
 _GENERATED_N_RE = re.compile(r"(synthetic-[a-z]+)-(\d+)")
@@ -57,13 +55,6 @@ def _generated(path: str) -> tuple[str, int | None] | None:
     if m and m.group(1) in GENERATED:
         return m.group(1).removeprefix("synthetic-"), int(m.group(2))
     return None
-
-def display_source(source: str) -> str:
-    """A bundled dataset's name instead of its install path (for reports); other sources unchanged."""
-    for name, path in BUNDLED.items():
-        if str(source) == str(path):
-            return name
-    return str(source)
 
 
 _DIMS_RE = re.compile(r"\d+(-\d+)?(,\d+(-\d+)?)*")
@@ -251,3 +242,21 @@ def concat_sources(datas: list[EpisodeData], weights: list[float], names: list[s
                        extra={"format": "mixture", "sources": datas},
                        episode_source=episode_source, source_weights=np.asarray(weights, np.float64),
                        source_names=list(names))
+
+
+def select_dims(data: EpisodeData, dims: list[int] | tuple[int, ...]) -> EpisodeData:
+    """``data`` with only the action dims ``dims`` (in that order); lazy for on-disk data."""
+    dims = [int(d) for d in dims]
+    bad = [d for d in dims if not 0 <= d < data.action_dim]
+    if bad:
+        raise ValueError(f"{data.source}: dim(s) {bad} selected but the actions have {data.action_dim} dims "
+                         f"(0..{data.action_dim - 1})")
+    a = data.actions
+    if isinstance(a, np.ndarray) and not isinstance(a, np.memmap):
+        actions = np.ascontiguousarray(a[:, dims])
+    else:
+        actions = ColumnSelect(a, dims, name=f"{data.source}@{','.join(map(str, dims))}")
+    return EpisodeData(actions=actions, episode_ends=data.episode_ends, observations=data.observations,
+                       images=data.images, task_names=data.task_names, instructions=data.instructions,
+                       source=data.source,
+                       extra={**data.extra, "dims": dims})
