@@ -7,8 +7,19 @@ from .tokenizer import CATokTokenizer
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    """``catok.CATokProcessor`` on first use: importing it imports transformers, which takes seconds."""
+    if name == "CATokProcessor":
+        from .processor import CATokProcessor
+
+        return CATokProcessor
+    raise AttributeError(f"module 'catok' has no attribute {name!r}")
+
+
 __all__ = [
     "CATokConfig",
+    "CATokProcessor",
     "CATokTokenizer",
     "DecoderConfig",
     "EncoderConfig",

@@ -136,6 +136,12 @@ class CATokProcessor(ProcessorMixin):
     """
 
     normalizes_actions = True  # raw units in and out; the statistics live in the folder
+    # No Hugging Face sub-processors: transformers 4.x reads these class attributes in
+    # ``ProcessorMixin.__init__`` (its defaults ask for a feature extractor and a tokenizer);
+    # 5.x infers them from ``__init__``'s argument names, where ``catok`` names none.
+    attributes: list[str] = []
+    feature_extractor_class = None
+    tokenizer_class = None
 
     def __init__(
         self,
