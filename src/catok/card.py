@@ -120,6 +120,8 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             f"A `{name}` action tokenizer from the catok package: a chunk of H={h} actions with D={d} dims "
             f"becomes {tokens} tokens from a vocabulary of {c} ids."
         )
+    if getattr(tokenizer, "action_transform", None) is not None:  # catok.action_transform
+        rows.append(("actions encoded", tokenizer.action_transform.describe()))
     return what, rows
 
 

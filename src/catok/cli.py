@@ -91,6 +91,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     preset = get_preset(args.preset)
     data = _load_data(args)
+    from .action_transform import ActionTransform  # --encoded-dims, --relative-dims, --normalization-mode
+
+    transform = ActionTransform.from_options(data.action_dim, args.encoded_dims, args.relative_dims,
+                                             args.state_key, args.normalization_mode)
+    data = transform.apply(data) if transform is not None else data
     seed = preset.train.seed if args.seed is None else args.seed
     split, extra_info = None, None
     if args.extra_train:
@@ -137,6 +142,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress,
                    split=split)
+    if transform is not None:  # beside normalizer.json, read back by CATokTokenizer.from_pretrained
+        transform.save(args.out)
+        result.tokenizer.action_transform = transform
     if result.split["val"] and args.eval and _is_main():
         from .data.episodes import ChunkDataset
 
@@ -294,6 +302,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record the action dims with at most N distinct training values (a gripper's "
                    "open/closed commands) and snap their decoded values to the nearest one; 0: off "
                    "(default: the preset's, 8 in small-rvq and 0 elsewhere)")
+    t.add_argument("--encoded-dims", metavar="RANGES", help="the action dims to encode, as LeRobot writes "
+                   "them: half-open ranges '0:6,7:23' (default: every dim)")
+    t.add_argument("--relative-dims", metavar="DIMS", help="dims encoded relative to the state at each "
+                   "chunk's first step ('0:6' or '0,1,2'; needs --state-key); decoding with state= adds it")
+    t.add_argument("--normalization-mode", type=str.upper, help="QUANTILES (q01/q99, default), QUANTILE10, "
+                   "MIN_MAX or IDENTITY (actions already in [-1, 1])")
     t.add_argument("--extra-train", metavar="DATA", help="more episodes, all trained on: the held-out "
                    "episodes stay those of --data, so the run is scored on the same chunks as without them")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")

@@ -200,6 +200,7 @@ class CATokProcessor(ProcessorMixin):
         return_tensors: str | None = None,
         out_of_range: str | None = None,
         search: int = 0,
+        state: ArrayLike | None = None,
         **kwargs: Any,
     ) -> list[list[int]] | np.ndarray | torch.Tensor:
         """Raw action chunks [B, H, D] (or one [H, D], a batch of one) -> token ids.
@@ -211,11 +212,16 @@ class CATokProcessor(ProcessorMixin):
             search: 0 for the VQ's nearest codes; M >= 2 for encode-time search over M candidate
                 codes per token (``catok.search``): more precise ids for a dataset a policy will
                 train on, at about K * M decodes per chunk. CATok tokenizers only.
+            state: for a tokenizer trained on relative actions (``catok.action_transform``): the
+                state (B, S) at the chunks' first step; the actions given are then absolute.
         """
         if kwargs:
             raise TypeError(
                 f"unexpected keyword arguments {sorted(kwargs)}; CATokProcessor takes actions only"
             )
+        transform = getattr(self.tokenizer, "action_transform", None)
+        if transform is not None:  # dataset dims -> the encoded ones; absolute -> relative to the state
+            actions = transform.prepare(batch_of_actions(actions), state)
         x, _, _ = check_actions(batch_of_actions(actions), self.time_horizon, self.action_dim)  # (B, H, D)
         policy, _ = _check_options(out_of_range or self.out_of_range, self.range_tolerance)
         if policy != "ignore":
@@ -269,6 +275,7 @@ class CATokProcessor(ProcessorMixin):
         *,
         num_steps: int = 1,
         seed: int | None = None,
+        state: ArrayLike | None = None,
     ) -> np.ndarray:
         """Token ids -> float32 raw-unit chunks (B, H, D), always batched.
 
@@ -278,12 +285,14 @@ class CATokProcessor(ProcessorMixin):
                 tokenizer's own H and D, else ValueError naming both.
             num_steps: flow ODE steps (CATok; 1 is the single-step decoding used in a VLA).
             seed: CATok only: None for the deterministic x_0 = 0, an int draws x_0 from that seed.
+            state: for a tokenizer trained on relative actions: the state (B, S) at the chunks' first
+                step, added back so that absolute actions come out.
         """
         check_layout(time_horizon, action_dim, self.time_horizon, self.action_dim)
         tok = self.tokenizer
         if isinstance(tok, CATokTokenizer):
             ids = self._fixed_ids(tokens)
-            return tok.decode(ids, num_steps=num_steps, seed=seed).numpy().astype(np.float32)
+            return tok.decode(ids, num_steps=num_steps, seed=seed, state=state).numpy().astype(np.float32)
         if seed is not None:
             raise ValueError(f"seed is for CATok flow decoders; the {self.name} decoder is deterministic")
         if tok.fixed_length:
@@ -309,6 +318,15 @@ class CATokProcessor(ProcessorMixin):
             tokens = np.asarray([np.asarray(seq) for seq in tokens]) if tokens else np.zeros((0, k), np.int64)
         ids, _, _ = check_tokens(tokens, k, self.vocab_size)
         return ids  # (B, K)
+
+    @classmethod
+    def fit(cls, action_data: Any, *, time_horizon: int, action_dim: int, **kwargs: Any) -> CATokProcessor:
+        """Train a processor from chunks (a list of (H, D) or an (N, H, D) array, raw units), as FAST's
+        ``fit``; ``catok.processor_fit``: ``preset``, ``num_tokens`` / ``vocab_size`` (None: the
+        preset's), ``steps``, ``budget_minutes`` (a wall-time budget), ``seed``, ``out_dir``, ``progress``."""
+        from .processor_fit import fit_processor
+
+        return fit_processor(cls, action_data, time_horizon=time_horizon, action_dim=action_dim, **kwargs)
 
     # ---- persistence ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

@@ -52,6 +52,7 @@ class CATokTokenizer:
         self.normalizer = normalizer
         self.model = (model or CATokModel(config)).eval()
         self.batch_size = 4096  # chunks per forward pass inside encode/decode
+        self.action_transform = None  # catok.action_transform: dims, relative actions, normalization mode
 
     # ---- properties other code relies on -------------------------------------------------------
     @property
@@ -117,7 +118,8 @@ class CATokTokenizer:
         out = [search_ids(self.model, part.to(self.device), candidates, sweeps) for part in x.split(step)]
         return torch.cat(out).cpu()
 
-    def encode(self, actions: ArrayLike, *, search: int = 0, sweeps: int = 1) -> ArrayLike:
+    def encode(self, actions: ArrayLike, *, search: int = 0, sweeps: int = 1, state: ArrayLike | None = None
+               ) -> ArrayLike:
         """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K].
 
         Args:
@@ -125,10 +127,14 @@ class CATokTokenizer:
                 (``catok.search``): each token position tries its M nearest codes and keeps the one
                 whose 1-step decoding is closest to the chunk (about K * M * sweeps decodes per chunk).
             sweeps: passes of that search over the K positions.
+            state: with an ``action_transform`` that has relative dims: the state (B, S) or (S,) at the
+                chunks' first step; the actions are absolute and made relative to it here.
         """
         from .search import check_search
 
         check_search(search)
+        if self.action_transform is not None:
+            actions = self.action_transform.prepare(actions, state)
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
         x = self.normalizer.normalize(x)
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
@@ -136,7 +142,8 @@ class CATokTokenizer:
         return ids.numpy() if was_numpy else ids
 
     def decode(
-        self, tokens: ArrayLike, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None
+        self, tokens: ArrayLike, num_steps: int = 1, seed: int | None = None, *, lean: bool | None = None,
+        state: ArrayLike | None = None,
     ) -> ArrayLike:
         """Tokens [B, K] or [K] -> raw action chunks [B, H, D] or [H, D], same array type as given.
 
@@ -146,11 +153,15 @@ class CATokTokenizer:
             seed: None for the deterministic x_0 = 0; an int draws x_0 ~ N(0, I) from that seed.
             lean: the lean decode path (True) or the plain one (False); None: the model's
                 ``lean_decode`` (True unless changed). Both give the same actions up to float rounding.
+            state: with an ``action_transform`` that has relative dims: the state at the chunks' first
+                step, added back so that absolute actions come out (without it they stay relative).
         """
         if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
         ids, was_numpy, batched = check_tokens(tokens, self.num_tokens, self.vocab_size)
         x = self.normalizer.unnormalize(self.decode_normalized(ids, num_steps, seed, lean=lean))
+        if state is not None and self.action_transform is not None:
+            x = self.action_transform.to_absolute(x, state)
         x = x if batched else x[0]
         return x.numpy() if was_numpy else x
 
@@ -163,6 +174,8 @@ class CATokTokenizer:
             state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "library": "catok"})
             self.normalizer.save(tmp / NORMALIZER_NAME)
+            if self.action_transform is not None:
+                self.action_transform.save(tmp)
 
         return atomic_write_dir(path, write)
 
@@ -194,7 +207,11 @@ class CATokTokenizer:
             model.load_state_dict(state, strict=True)
         except RuntimeError as e:
             raise ValueError(f"{path / WEIGHTS_NAME} does not match {path / CONFIG_NAME}: {e}") from e
-        return cls(config, normalizer, model.to(device))
+        from .action_transform import load_transform
+
+        tok = cls(config, normalizer, model.to(device))
+        tok.action_transform = load_transform(path)
+        return tok
 
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.model.parameters())

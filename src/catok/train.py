@@ -423,7 +423,13 @@ def train(
         episode_split = split_data(data, cfg.val_fraction, cfg.seed) if given_split is None else given_split
         train_eps, val_eps = episode_split.train, episode_split.val
         split = episode_split.to_dict()
-        normalizer = fit_normalizer(data, train_eps, cfg.seed, cfg.discrete_levels)
+        transform = data.extra.get("action_transform")  # catok.action_transform: dims, relative, mode
+        if transform is None:
+            normalizer = fit_normalizer(data, train_eps, cfg.seed, cfg.discrete_levels)
+        else:
+            normalizer = transform.fit_normalizer(
+                data, train_eps, cfg.seed, cfg.discrete_levels, model_config.horizon
+            )
     train_ds = ChunkDataset(data, train_eps, model_config.horizon, cfg.stride)
     val_ds = ChunkDataset(data, val_eps, model_config.horizon, cfg.stride) if len(val_eps) else None
     if len(train_ds) == 0:

@@ -379,8 +379,15 @@ class ChunkDataset:
         return np.minimum(rows, (self._ep_end[ep] - 1)[:, None])
 
     def chunks(self, idx: np.ndarray | None = None) -> np.ndarray:
-        """(n,) chunk ids (all if None) -> (n, H, D) float32 raw actions."""
+        """(n,) chunk ids (all if None) -> (n, H, D) float32 raw actions (``catok.action_transform``'s
+        relative dims of ``extra["action_transform"]``: minus the state at the chunk's first step)."""
         idx = np.arange(len(self)) if idx is None else np.asarray(idx, dtype=np.int64).reshape(-1)
+        out, t = self._read(idx), self.data.extra.get("action_transform")
+        if t is not None and t.relative_dims and len(idx):
+            out = t.to_relative(out, np.asarray(self.data.observations[self.row_indices(idx)[:, 0]]))
+        return out.astype(np.float32, copy=False)
+
+    def _read(self, idx: np.ndarray) -> np.ndarray:
         rows = self.row_indices(idx)
         actions = self.data.actions
         if self._in_memory:
