@@ -416,3 +416,49 @@ def test_model_card_names_the_quantizer_and_the_linear_read():
     assert "conditional annealing on, linear read of the tokens |" in card
     plain = model_card(CATokTokenizer(get_preset("small").model, QuantileNormalizer.fit(rows)))
     assert "residual across" not in plain and "linear read" not in plain
+
+
+def test_catok_processor_is_exported_from_the_package_top():
+    import catok
+    import catok.processor
+
+    assert catok.CATokProcessor is catok.processor.CATokProcessor and "CATokProcessor" in catok.__all__
+    with pytest.raises(AttributeError, match="no attribute 'CATokProcesor'"):
+        catok.CATokProcesor  # noqa: B018
+
+
+def test_shipped_ids_match_the_golden_file():
+    """The same folders give bit-identical ids under transformers 4.57 / torch 2.10 (LeRobot's
+    environment) and transformers 5 / torch 2.13: both run this test against one file."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parent / "golden" / "make_shipped_ids.py"
+    spec = importlib.util.spec_from_file_location("make_shipped_ids", path)
+    golden = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(golden)
+    want = json.loads(golden.GOLDEN_PATH.read_text())["ids"]
+    got = golden.shipped_ids()
+    assert set(got) == set(want) and len(want) == 4
+    for name in want:
+        assert got[name] == want[name], f"{name}: ids differ from tests/golden/shipped_ids.json"
+
+
+def test_fit_trains_a_processor_from_chunks_like_fast(chunks, tmp_path, mt10):
+    train_chunks = ChunkDataset(mt10, None, H, 7).chunks()[:400]
+    proc = CATokProcessor.fit(list(train_chunks), time_horizon=H, action_dim=D, preset="tiny", steps=4,
+                              progress=False, out_dir=tmp_path / "run", scale=10.0)  # FAST's scale: ignored
+    assert (proc.time_horizon, proc.action_dim, proc.num_tokens, proc.vocab_size) == (H, D, K, V)
+    assert proc.metrics["data"] == "40 held-out chunks of the 400 given to fit"
+    assert "steps=4" in proc.training_command and "preset='tiny'" in proc.training_command
+    ids = proc(chunks[:5], return_tensors="np")
+    assert ids.shape == (5, K) and proc.decode(ids).shape == (5, H, D)
+    again = CATokProcessor.from_pretrained(proc.save_pretrained(tmp_path / "fitted"))
+    np.testing.assert_array_equal(again(chunks[:5], return_tensors="np"), ids)
+    assert again.metrics["mse"] == pytest.approx(proc.metrics["mse"])
+    wider = CATokProcessor.fit(train_chunks, time_horizon=H, action_dim=D, preset="tiny", steps=400,
+                               budget_minutes=1e-4, num_tokens=4, vocab_size=64, progress=False)
+    assert (wider.num_tokens, wider.vocab_size) == (4, 64)
+    assert "steps=400" not in wider.training_command  # the time budget stopped it first
+    with pytest.raises(ValueError, match=r"action_dim=4\), got an array of shape \(400, 20, 3\)"):
+        CATokProcessor.fit(train_chunks[..., :3], time_horizon=H, action_dim=D)
