@@ -334,3 +334,37 @@ def test_display_source_names_bundled_data(mt10):
 
     assert display_source(mt10.source) == "metaworld-mt10"
     assert display_source("runs/x.npz") == "runs/x.npz"
+
+
+def test_data_package_has_no_import_cycle_and_small_modules():
+    """Every import between catok.data's modules (function-level ones too) forms no cycle, and no
+    module passes 450 lines (one module per format reader)."""
+    import ast
+    from pathlib import Path
+
+    import catok.data
+
+    root = Path(catok.data.__file__).parent
+    files = {p: ".".join(("catok", "data", *p.relative_to(root).with_suffix("").parts))
+             for p in root.rglob("*.py")}
+    files = {p: name.removesuffix(".__init__") for p, name in files.items()}
+    graph = {}
+    for path, name in files.items():
+        assert len(path.read_text().splitlines()) <= 450, f"{path} has more than 450 lines"
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                target = f"{base}.{node.module}" if node.module else base
+                deps.update({target} | {f"{target}.{a.name}" for a in node.names})
+        graph[name] = {d for d in deps if d in files.values() and d != name}
+    assert "catok.data.formats.lerobot" in graph and "catok.data.names" in graph["catok.data.episodes"]
+
+    def visit(node, stack):
+        assert node not in stack, f"import cycle: {' -> '.join([*stack, node])}"
+        for dep in graph[node]:
+            visit(dep, [*stack, node])
+
+    for name in graph:
+        visit(name, [])
