@@ -444,10 +444,14 @@ def test_shipped_ids_match_the_golden_file():
         assert got[name] == want[name], f"{name}: ids differ from tests/golden/shipped_ids.json"
 
 
-def test_fit_trains_a_processor_from_chunks_like_fast(chunks, tmp_path, mt10):
+def test_fit_trains_a_processor_from_chunks_like_fast(chunks, tmp_path, mt10, folder, hf_modules):
+    from transformers import AutoProcessor
+
     train_chunks = ChunkDataset(mt10, None, H, 7).chunks()[:400]
-    proc = CATokProcessor.fit(list(train_chunks), time_horizon=H, action_dim=D, preset="tiny", steps=4,
-                              progress=False, out_dir=tmp_path / "run", scale=10.0)  # FAST's scale: ignored
+    base = AutoProcessor.from_pretrained(str(folder), trust_remote_code=True)  # a FAST script's call
+    proc = base.fit(list(train_chunks), time_horizon=H, action_dim=D, preset="tiny", steps=4,
+                    progress=False, out_dir=tmp_path / "run", scale=10.0)  # FAST's scale: ignored
+    assert type(proc) is CATokProcessor and proc.tokenizer is not base.tokenizer
     assert (proc.time_horizon, proc.action_dim, proc.num_tokens, proc.vocab_size) == (H, D, K, V)
     assert proc.metrics["data"] == "40 held-out chunks of the 400 given to fit"
     assert "steps=4" in proc.training_command and "preset='tiny'" in proc.training_command
