@@ -109,6 +109,7 @@ class CATokTokenizer(ActionTokenizer):
         self.encode_search, self.encode_sweeps = 0, 1
         self.fit_info: dict[str, Any] = {}
         self.sizing: dict | None = None  # how K was chosen (catok.sizing, ``sizing.json``), if it was
+        self.action_transform = None  # catok.action_transform: dims, relative actions, normalization mode
 
     @classmethod
     def build(cls, horizon: int, action_dim: int, variant: str = "catok",
@@ -280,7 +281,7 @@ class CATokTokenizer(ActionTokenizer):
 
     # ---- encode / decode in raw units ----------------------------------------------------------
     def encode(self, actions: ArrayLike, *, search: int | None = None,
-               sweeps: int | None = None) -> ArrayLike:
+               sweeps: int | None = None, state: ArrayLike | None = None) -> ArrayLike:
         """Raw action chunks [B, H, D] or [H, D] (numpy or torch) -> int64 tokens [B, K] or [K].
 
         Args:
@@ -289,11 +290,15 @@ class CATokTokenizer(ActionTokenizer):
                 decoding is closest to the chunk (about K * M * sweeps decodes per chunk). None:
                 ``encode_search`` (0 unless set).
             sweeps: passes of that search over the K positions (None: ``encode_sweeps``).
+            state: with an ``action_transform`` that has relative dims: the state (B, S) or (S,) at the
+                chunks' first step; the actions are absolute and made relative to it here.
         """
         from .search import check_search
 
         search = check_search(self.encode_search if search is None else search)
         sweeps = self.encode_sweeps if sweeps is None else sweeps
+        if self.action_transform is not None:
+            actions = self.action_transform.prepare(actions, state)
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
         x = self._require_fitted().normalize(x)
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
@@ -302,7 +307,7 @@ class CATokTokenizer(ActionTokenizer):
 
     def decode(self, tokens: ArrayLike, time_horizon: int | None = None, action_dim: int | None = None, *,
                mode: str = "strict", num_steps: int = 1, seed: int | None = None,
-               lean: bool | None = None) -> ArrayLike:
+               lean: bool | None = None, state: ArrayLike | None = None) -> ArrayLike:
         """Tokens [B, K] or [K] -> raw action chunks [B, H, D] or [H, D], same array type as given.
 
         Args:
@@ -314,6 +319,8 @@ class CATokTokenizer(ActionTokenizer):
             seed: None for the deterministic x_0 = 0; an int draws x_0 ~ N(0, I) from that seed.
             lean: the lean decode path (True) or the plain one (False); None: the model's
                 ``lean_decode`` (True unless changed). Both give the same actions up to float rounding.
+            state: with an ``action_transform`` that has relative dims: the state at the chunks' first
+                step, added back so that absolute actions come out (without it they stay relative).
 
         Raises:
             UndecodableTokensError: a sequence decodes to non-finite values.
@@ -332,6 +339,8 @@ class CATokTokenizer(ActionTokenizer):
                 f"{', '.join(map(str, bad[:8]))}); decode_with_validity() returns a validity mask instead",
                 bad,
             )
+        if state is not None and self.action_transform is not None:
+            x = self.action_transform.to_absolute(x, state)
         x = x if batched else x[0]
         return x.numpy() if was_numpy else x
 
@@ -362,6 +371,8 @@ class CATokTokenizer(ActionTokenizer):
             norm.save(tmp / NORMALIZER_NAME)
             if self.sizing is not None:
                 (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
+            if self.action_transform is not None:
+                self.action_transform.save(tmp)
 
         return atomic_write_dir(path, write)
 
@@ -393,7 +404,10 @@ class CATokTokenizer(ActionTokenizer):
             raise ValueError(f"{path / NORMALIZER_NAME} is not a valid normalizer file: {e}") from e
         model = CATokModel(config)
         load_weights(model, path / WEIGHTS_NAME, path / CONFIG_NAME)
+        from .action_transform import load_transform
+
         tok = cls(config, normalizer, model.to(device))
+        tok.action_transform = load_transform(path)
         if (path / SIZING_NAME).is_file():
             try:
                 tok.sizing = json.loads((path / SIZING_NAME).read_text())
