@@ -272,3 +272,18 @@ def test_train_extra_train_adds_training_episodes_and_keeps_the_held_out_ones(mt
     assert main(base + ["--out", str(tmp_path / "bad"), "--extra-train", str(tmp_path / "leak.npz")]) == 2
     assert "repeat held-out episodes" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "2.5", "many"])
+def test_train_refuses_a_bad_num_tokens_naming_it(tmp_path, capsys, value):
+    """A K that is not a positive int is refused before anything trains (0 was once read as "no
+    override" and silently trained the preset's K)."""
+    argv = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(tmp_path / "t"),
+            "--steps", "2", "--no-progress", "--no-eval", "--num-tokens", value]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    shown = value if value.lstrip("-").isdigit() else repr(value)
+    assert f"--num-tokens must be a positive integer, got {shown}" in err
+    assert not (tmp_path / "t").exists()

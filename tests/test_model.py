@@ -201,3 +201,11 @@ def test_loss_norm_l2_is_the_squared_error_and_bad_norms_are_refused():
     assert not torch.isclose(losses["l1"]["l_smooth"], losses["l1"]["l_fm"])
     with pytest.raises(ValueError, match="loss.norm must be 'l1' or 'l2', got 'huber'"):
         dataclasses.replace(cfg.loss, norm="huber")
+
+
+@pytest.mark.parametrize("name", ["libero", "bridge", "robotwin"])
+def test_paper_presets_follow_the_authors_where_the_paper_is_silent(name):
+    """The paper gives no depth or heads: the presets take the authors' release (8 + 8 blocks, 4 decoder
+    heads, width 256)."""
+    cfg = get_preset(name).model
+    assert (cfg.width, cfg.encoder.depth, cfg.decoder.depth, cfg.decoder.num_heads) == (256, 8, 8, 4)

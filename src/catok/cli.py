@@ -49,6 +49,21 @@ def _load_data(args: argparse.Namespace, check: bool = True):
     )
 
 
+def _positive_int(flag: str):
+    """An argparse ``type`` that refuses anything but an int >= 1, naming the value."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive integer, got {value}")
+        return value
+
+    return parse
+
+
 def _set_threads(n: int | None) -> None:
     if n:
         import torch
@@ -104,9 +119,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"--extra-train: {extra_info['episodes']} episodes of {args.extra_train} added to the "
               f"{len(base_split.train)} training episodes of {args.data}")
     model_cfg = preset.model.replace(action_dim=data.action_dim)
-    if args.horizon:
+    if args.horizon is not None:
         model_cfg = model_cfg.replace(horizon=args.horizon)
-    if args.num_tokens:
+    if args.num_tokens is not None:  # 0 is refused by the parser, never read as "the preset's K"
         model_cfg = model_cfg.with_num_tokens(args.num_tokens)
     if args.codebook_size:
         from .data.episodes import split_data
@@ -275,8 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
-    t.add_argument("--horizon", type=int, help="override the preset's H")
-    t.add_argument("--num-tokens", type=int, help="override the preset's K")
+    t.add_argument("--horizon", type=_positive_int("--horizon"), help="override the preset's H")
+    t.add_argument("--num-tokens", type=_positive_int("--num-tokens"), help="override the preset's K")
     t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "
                    "rule: at most (training steps / H) x K codes, a power of two)")
     t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")

@@ -1,8 +1,8 @@
 """Named presets: the paper's three settings (Appendix A) and CPU-sized ones.
 
 The paper gives H, K, |C|, D', the optimizer and the batch size but not the width or depth of its
-networks; the paper presets use width 256 with 4 + 4 MMDiT layers over the full H x D grid, our
-choice. ``action_dim`` of a preset is a default: ``catok train`` takes it from the data.
+networks; the paper presets follow the authors' released configuration there: width 256, 8 encoder and
+8 decoder MMDiT blocks, 4 decoder heads, over the full H x D grid. ``action_dim`` of a preset is a default: ``catok train`` takes it from the data.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ def _paper(name: str, horizon: int, action_dim: int, num_tokens: int, steps: int
         action_dim=action_dim,
         num_tokens=num_tokens,
         width=256,
-        encoder=EncoderConfig(depth=4, num_heads=8, cnn_channels=64, patch_time=1, patch_dims=1),
+        encoder=EncoderConfig(depth=8, num_heads=8, cnn_channels=64, patch_time=1, patch_dims=1),
         quantizer=QuantizerConfig(codebook_size=4096, code_dim=16),
-        decoder=DecoderConfig(depth=4, num_heads=8),
+        decoder=DecoderConfig(depth=8, num_heads=4),
     )
     train = TrainConfig(
         steps=steps,
