@@ -10,7 +10,7 @@ such as a larger batch, is marked in the table); ``--minutes M`` gives every run
 clock with the schedule laid over it (the fair budget for variants of different cost; run alone).
 
     python benchmarks/recipe.py --steps 1500 --seeds 0,1 --data metaworld-mt10,synthetic-joint \
-        --variants base,ema,lr2x,tpow2 --out benchmarks/results/recipe_screen
+        --variants base,ema,lr2x,zs50 --out benchmarks/results/recipe_screen
 
 Writes OUT.json (every run, with machine, threads, load average at start and end, steps, seeds and
 versions) and OUT.md (mean +- std over seeds per variant and data, and the difference to ``base``
@@ -46,19 +46,9 @@ def _dec(cfg, **kw):
     return cfg.replace(decoder=dataclasses.replace(cfg.decoder, **kw))
 
 
-def _rfsq(cfg, groups, levels, center=False):
+def _rfsq(cfg, groups, levels):
     q = dataclasses.replace(cfg.quantizer, kind="rfsq", l2_normalize=False, fsq_levels=tuple(levels),
-                            codebook_size=int(np.prod(levels)), code_dim=len(levels), rvq_groups=groups,
-                            center=center)
-    return cfg.replace(quantizer=q)
-
-
-def _lincode(cfg, levels=None):
-    """``small-rvq`` with the linear code path (quantizer.linear_code), its latents kept; ``levels``
-    replaces the levels of each latent's numbers."""
-    levels = tuple(levels or cfg.quantizer.fsq_levels)
-    q = dataclasses.replace(cfg.quantizer, linear_code=True, fsq_levels=levels,
-                            codebook_size=int(np.prod(levels)), code_dim=len(levels))
+                            codebook_size=int(np.prod(levels)), code_dim=len(levels), rvq_groups=groups)
     return cfg.replace(quantizer=q)
 
 
@@ -85,21 +75,10 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
     "lr2x": ("peak lr 2e-3", lambda m, t: (m, t.replace(lr=2e-3)), 1.0),
     "lr4x": ("peak lr 4e-3", lambda m, t: (m, t.replace(lr=4e-3)), 1.0),
     "lr8x": ("peak lr 8e-3", lambda m, t: (m, t.replace(lr=8e-3)), 1.0),
-    "lr16x": ("peak lr 1.6e-2", lambda m, t: (m, t.replace(lr=1.6e-2)), 1.0),
     "lr_half": ("peak lr 5e-4", lambda m, t: (m, t.replace(lr=5e-4)), 1.0),
     "floor": ("cosine to a floor of 0.1 x peak", lambda m, t: (m, t.replace(min_lr_ratio=0.1)), 1.0),
     "bs128": ("batch 128", lambda m, t: (m, t.replace(batch_size=128)), 2.0),
     "bs32": ("batch 32", lambda m, t: (m, t.replace(batch_size=32)), 0.5),
-    "restart_stop": (
-        "dead-code restarts stop at 50% of the schedule",
-        lambda m, t: (m, t.replace(restart_until=0.5)),
-        1.0,
-    ),
-    "no_reassign": (
-        "no second assignment after the EMA update",
-        lambda m, t: (_q(m, reassign_after_update=False), t),
-        1.0,
-    ),
     "thresh_low": (
         "dead-code threshold 0.003 (10x lower)",
         lambda m, t: (_q(m, dead_code_threshold=0.003, dead_code_reset_count=0.0035), t),
@@ -108,23 +87,9 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
     "cb1024": ("codebook 1024", lambda m, t: (_q(m, codebook_size=1024), t), 1.0),
     "cb16k": ("codebook 16384", lambda m, t: (_q(m, codebook_size=16384), t), 1.1),
     "cd8": ("code dim 8", lambda m, t: (_q(m, code_dim=8), t), 1.0),
-    "cd12": ("code dim 12", lambda m, t: (_q(m, code_dim=12), t), 1.0),
     "cd32": ("code dim 32", lambda m, t: (_q(m, code_dim=32), t), 1.0),
     "no_l2": ("codes not l2-normalized", lambda m, t: (_q(m, l2_normalize=False), t), 1.0),
-    "tpow2": (
-        "flow time t = u^2 (bias toward small t)",
-        lambda m, t: (_loss(m, t_sampling="power", t_scale=2.0), t),
-        1.0,
-    ),
-    "tpow3": ("flow time t = u^3", lambda m, t: (_loss(m, t_sampling="power", t_scale=3.0), t), 1.0),
-    "tlogit": (
-        "flow time logit-normal(-1, 1)",
-        lambda m, t: (_loss(m, t_sampling="logit_normal", t_loc=-1.0, t_scale=1.0), t),
-        1.0,
-    ),
     "alpha0": ("no smoothness term (alpha 0)", lambda m, t: (_loss(m, alpha=0.0), t), 1.0),
-    "l2": ("squared-error flow loss (loss.norm l2; the paper's is l1)",
-           lambda m, t: (_loss(m, norm="l2"), t), 1.0),
     "beta1": ("commitment weight beta 1.0", lambda m, t: (_loss(m, beta=1.0), t), 1.0),
     "wide96": ("width 96", lambda m, t: (_widen(m, 96), t), 1.6),
     "deep3": ("3 + 3 layers", lambda m, t: (_deepen(m, 3), t), 1.45),
@@ -152,66 +117,14 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
         lambda m, t: (m.replace(encoder=dataclasses.replace(m.encoder, linear_queries=False)), t),
         1.0,
     ),
-    "center": ("psi(q) standardized per dim over the batch before the l2-norm (quantizer.center)",
-               lambda m, t: (_q(m, center=True), t), 1.0),
-    "fsq": ("finite scalar quantization, levels 8 x 8 x 8 x 8 (4096 codes; quantizer.kind fsq)",
-            lambda m, t: (_q(m, kind="fsq", fsq_levels=(8, 8, 8, 8), codebook_size=4096), t), 1.0),
-    "rvq": ("residual VQ across the K positions, one 16-number latent per chunk (quantizer.kind rvq)",
-            lambda m, t: (_q(m, kind="rvq", l2_normalize=False), t), 1.0),
-    "rvq32": ("residual VQ across the K positions, one 32-number latent per chunk",
-              lambda m, t: (_q(m, kind="rvq", l2_normalize=False, code_dim=32), t), 1.0),
-    "rvq_g2": ("residual VQ, 2 latents of 16 numbers, 8 stages each",
-               lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=2), t), 1.0),
-    "rvq_g4": ("residual VQ, 4 latents of 16 numbers, 4 stages each",
-               lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=4), t), 1.0),
-    "rvq_g8": ("residual VQ, 8 latents of 16 numbers, 2 stages each",
-               lambda m, t: (_q(m, kind="rvq", l2_normalize=False, rvq_groups=8), t), 1.0),
-    "rfsq_g4": ("residual scalar quantization (quantizer.kind rfsq), 4 latents of 4 numbers x 4 stages "
-                "of levels 8 (12 bits per number)",
-                lambda m, t: (_rfsq(m, 4, (8, 8, 8, 8)), t), 1.0),
     "rfsq_g8": ("residual scalar quantization, 8 latents of 4 numbers x 2 stages of levels 8 (6 bits "
                 "per number)", lambda m, t: (_rfsq(m, 8, (8, 8, 8, 8)), t), 1.0),
-    "rfsq_g8l16": ("residual scalar quantization, 8 latents of 3 numbers x 2 stages of levels 16 (8 bits "
-                   "per number)", lambda m, t: (_rfsq(m, 8, (16, 16, 16)), t), 1.0),
-    "rfsq_mix": ("residual scalar quantization, 8 latents of 4 numbers of levels (16, 8, 8, 4) x 2 stages "
-                 "(8, 6, 6 and 4 bits: the same 12 bits per token spread unevenly over the numbers)",
-                 lambda m, t: (_rfsq(m, 8, (16, 8, 8, 4)), t), 1.0),
-    "rfsq_mix2": ("residual scalar quantization, 8 latents of 4 numbers of levels (32, 8, 4, 4) x 2 stages "
-                  "(10, 6, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (32, 8, 4, 4)), t), 1.0),
-    "rfsq_mix64": ("residual scalar quantization, 8 latents of 4 numbers of levels (64, 4, 4, 4) x 2 "
-                   "stages (12, 4, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (64, 4, 4, 4)), t), 1.0),
-    "rfsq_mix16": ("residual scalar quantization, 8 latents of 4 numbers of levels (16, 16, 4, 4) x 2 "
-                   "stages (8, 8, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (16, 16, 4, 4)), t), 1.0),
     "rfsq_mix5": ("residual scalar quantization, 8 latents of 5 numbers of levels (8, 8, 4, 4, 4) x 2 "
                   "stages (6, 6, 4, 4 and 4 bits)", lambda m, t: (_rfsq(m, 8, (8, 8, 4, 4, 4)), t), 1.0),
-    "rfsq_g12": ("residual scalar quantization, 12 latents of 4 numbers x K / 12 stages of levels 8 (with "
-                 "--num-tokens 24: 48 numbers of 6 bits)", lambda m, t: (_rfsq(m, 12, (8, 8, 8, 8)), t), 1.0),
-    "rfsq_g16": ("scalar quantization across the tokens, 16 latents of 4 numbers x 1 stage of levels 8 "
-                 "(3 bits per number)", lambda m, t: (_rfsq(m, 16, (8, 8, 8, 8)), t), 1.0),
-    "lincode": ("the linear code path (quantizer.linear_code; with --preset small-rvq): a linear map of the "
-                "chunk into the latents, started from the principal components on the grid",
-                lambda m, t: (_lincode(m), t), 1.0),
-    "lincode_mix": ("the linear code path with levels (16, 8, 8, 4) per latent (8, 6, 6 and 4 bits over 2 "
-                    "stages): the components of most variance on the finest numbers",
-                    lambda m, t: (_lincode(m, (16, 8, 8, 4)), t), 1.0),
-    "lincode_mix2": ("the linear code path with levels (32, 8, 4, 4) per latent (10, 6, 4 and 4 bits)",
-                     lambda m, t: (_lincode(m, (32, 8, 4, 4)), t), 1.0),
-    "lincode_mix5": ("the linear code path with 5 numbers of levels (8, 8, 4, 4, 4) per latent (6, 6, 4, 4 "
-                     "and 4 bits)", lambda m, t: (_lincode(m, (8, 8, 4, 4, 4)), t), 1.0),
-    "lc_slow10": ("the layers the linear code sets at 1/10 of the learning rate (linear_code_lr_scale)",
-                  lambda m, t: (m, t.replace(linear_code_lr_scale=0.1)), 1.0),
-    "lc_slow30": ("the layers the linear code sets at 1/30 of the learning rate (linear_code_lr_scale)",
-                  lambda m, t: (m, t.replace(linear_code_lr_scale=1 / 30)), 1.0),
-    "lc_train": ("the layers the linear code sets train at the full learning rate (linear_code_lr_scale 1)",
-                 lambda m, t: (m, t.replace(linear_code_lr_scale=1.0)), 1.0),
-    "lc_keep": ("the layers the linear code sets stay as they start (linear_code_lr_scale 0)",
-                lambda m, t: (m, t.replace(linear_code_lr_scale=0.0)), 1.0),
     "read": ("the decoder's linear read of the masked tokens (decoder.linear_read)",
              lambda m, t: (_dec(m, linear_read=True), t), 1.0),
     "no_read": ("without the decoder's linear read (decoder.linear_read off)",
                 lambda m, t: (_dec(m, linear_read=False), t), 1.0),
-    "fsq6": ("finite scalar quantization, levels 4 x 4 x 4 x 4 x 4 x 4 (4096 codes)",
-             lambda m, t: (_q(m, kind="fsq", fsq_levels=(4,) * 6, codebook_size=4096), t), 1.0),
     "zs25": ("a quarter of each batch at t = 0 from x_0 = 0 (loss.zero_start_fraction 0.25)",
              lambda m, t: (_loss(m, zero_start_fraction=0.25), t), 1.0),
     "zs50": ("half of each batch at t = 0 from x_0 = 0 (loss.zero_start_fraction 0.5)",
@@ -230,7 +143,7 @@ VARIANTS: dict[str, tuple[str, object, float]] = {
 
 
 def combo(names: str):
-    """A variant that applies several others in order: ``ema+tpow2``."""
+    """A variant that applies several others in order: ``ema+zs50``."""
     parts = names.split("+")
     for p in parts:
         if p not in VARIANTS:
@@ -405,7 +318,7 @@ def aggregate(runs: list[dict], variants: list[str], datas: list[str]) -> tuple[
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--variants", default="base,ema,lr2x,restart_stop,tpow2,cb1024,no_anneal")
+    ap.add_argument("--variants", default="base,ema,lr2x,zs50,cb1024,no_anneal")
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--steps", type=int, default=1500)

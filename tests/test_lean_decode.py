@@ -60,10 +60,6 @@ VARIANTS = {
     "catok-d": lambda c: ablation_config(c, "d"),
     "x-prediction": lambda c: c.replace(decoder=dataclasses.replace(c.decoder, prediction="data")),
     "linear-read": lambda c: c.replace(decoder=dataclasses.replace(c.decoder, linear_read=True)),
-    "small-rvq-like": lambda c: c.replace(  # the read, x-prediction and centred residual codes
-        decoder=dataclasses.replace(c.decoder, linear_read=True, prediction="data"),
-        quantizer=dataclasses.replace(c.quantizer, kind="rvq", l2_normalize=False, center=True, rvq_groups=2),
-    ),
     "residual-scalar": lambda c: c.replace(  # the read, x-prediction and residual scalar digits
         decoder=dataclasses.replace(c.decoder, linear_read=True, prediction="data"),
         quantizer=dataclasses.replace(c.quantizer, kind="rfsq", l2_normalize=False, fsq_levels=(8, 8, 8, 8),

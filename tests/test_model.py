@@ -1,4 +1,6 @@
 import dataclasses
+import json
+import re
 
 import pytest
 import torch
@@ -185,22 +187,36 @@ def test_config_saved_before_decode_clamp_loads_without_it():
         cfg.replace(decode_clamp="yes")
 
 
-def test_loss_norm_l2_is_the_squared_error_and_bad_norms_are_refused():
-    cfg = get_preset("tiny").model
-    x = torch.rand(8, cfg.horizon, cfg.action_dim) * 2 - 1
-    losses = {}
-    for norm in ("l1", "l2"):
-        torch.manual_seed(0)
-        model = CATokModel(cfg.replace(loss=dataclasses.replace(cfg.loss, norm=norm)))
-        torch.manual_seed(1)
-        losses[norm] = model.loss(x).metrics
-    # the same draws of t and x_0: l2's L_FM is the mean square of the errors whose mean |.| is l1's
-    assert losses["l2"]["l_fm"] >= losses["l1"]["l_fm"] ** 2 - 1e-6
-    # the DCT is orthonormal, so under l2 the spectral term equals the time-domain one
-    torch.testing.assert_close(losses["l2"]["l_smooth"], losses["l2"]["l_fm"], rtol=1e-5, atol=0)
-    assert not torch.isclose(losses["l1"]["l_smooth"], losses["l1"]["l_fm"])
-    with pytest.raises(ValueError, match="loss.norm must be 'l1' or 'l2', got 'huber'"):
-        dataclasses.replace(cfg.loss, norm="huber")
+def test_retired_options_load_at_their_kept_value_and_are_refused_otherwise():
+    """A config.json written while the retired options existed names them at their defaults (every
+    shipped tokenizer does): it loads as today's config. One that set a retired option to anything
+    else describes a model this code cannot build: refused, naming the option and what to do."""
+    from catok.config import RETIRED
+
+    cfg = get_preset("small").model
+    old = cfg.to_dict()
+    for (section, name), kept in RETIRED.items():
+        (old[section] if section else old)[name] = kept
+    assert CATokConfig.from_dict(old) == cfg
+    changed = {"decode_x0": "noise", "center": True, "reassign_after_update": False, "t_zero_fraction": 0.1,
+               "t_sampling": "power", "t_loc": -1.0, "t_scale": 2.0, "norm": "l2"}
+    for (section, name), bad in ((key, changed[key[1]]) for key in RETIRED):
+        data = json.loads(json.dumps(old))
+        (data[section] if section else data)[name] = bad
+        if name in ("t_loc", "t_scale"):
+            data["loss"]["t_sampling"] = "logit_normal"
+        full = f"{section}.{name}" if section else name
+        with pytest.raises(ValueError, match=rf"sets {re.escape(full)}=.*retired option.*retrain"):
+            CATokConfig.from_dict(data)
+    # t_loc / t_scale were read only by the non-uniform draws: with the uniform one any value loads
+    data = json.loads(json.dumps(old))
+    data["loss"]["t_scale"] = 3.0
+    assert CATokConfig.from_dict(data) == cfg
+    for kind in ("fsq", "rvq"):
+        data = json.loads(json.dumps(old))
+        data["quantizer"]["kind"] = kind
+        with pytest.raises(ValueError, match=rf"sets quantizer.kind='{kind}', a retired option"):
+            CATokConfig.from_dict(data)
 
 
 @pytest.mark.parametrize("name", ["libero", "bridge", "robotwin"])

@@ -231,12 +231,12 @@ def test_loss_of_the_direct_ablation_by_hand(monkeypatch):
     assert first == pytest.approx(expected, rel=1e-5)
 
 
-def test_sample_t_zero_fraction():
-    cfg = get_preset("tiny").model
-    model = CATokModel(cfg.replace(loss=dataclasses.replace(cfg.loss, t_zero_fraction=0.25)))
+def test_sample_t_is_uniform_on_the_unit_interval():
+    model = CATokModel(get_preset("tiny").model)
     torch.manual_seed(0)
-    t = model.sample_t(8, torch.device("cpu"))
-    assert t[:2].tolist() == [0.0, 0.0] and bool((t[2:] > 0).all())  # round(0.25 * 8) rows at t = 0
+    t = model.sample_t(4000, torch.device("cpu"))
+    assert t.shape == (4000,) and float(t.min()) >= 0.0 and float(t.max()) < 1.0
+    assert abs(float(t.mean()) - 0.5) < 0.02 and abs(float((t < 0.25).float().mean()) - 0.25) < 0.03
 
 
 def test_zero_start_rows_train_one_step_decoding(monkeypatch):
@@ -274,8 +274,6 @@ def test_zero_start_fraction_is_validated(bad):
     cfg = get_preset("tiny").model
     with pytest.raises(ValueError, match="zero_start_fraction"):
         dataclasses.replace(cfg.loss, zero_start_fraction=bad)
-    with pytest.raises(ValueError, match="must be below 1"):
-        dataclasses.replace(cfg.loss, zero_start_fraction=0.5, t_zero_fraction=0.5)
 
 
 def test_joint_attention_matches_pytorch_sdpa():

@@ -117,213 +117,9 @@ def test_l2_ema_update_renormalizes():
     torch.testing.assert_close(vq.codebook[1], s1 / s1.norm())
 
 
-def test_center_standardizes_per_dim_and_uses_running_stats_in_eval():
-    cfg = QuantizerConfig(codebook_size=16, code_dim=4, center=True)
-    vq = FactorizedVQ(width=8, config=cfg)
-    torch.manual_seed(0)
-    # Latents that all share one direction plus a small spread: psi(q) piles up around one point.
-    latent = torch.randn(1, 1, 8) * 5 + 0.05 * torch.randn(64, 3, 8)
-    raw = torch.nn.functional.normalize(vq.proj_in(latent), dim=-1)
-    vq.train()
-    centered = vq.project(latent)
-    assert torch.allclose(centered.norm(dim=-1), torch.ones(64, 3), atol=1e-5)
-    # Centred, the directions spread over the sphere; uncentred they sit near their common mean.
-    spread = lambda p: (p - p.mean((0, 1))).norm(dim=-1).mean()  # noqa: E731
-    assert spread(centered) > 5 * spread(raw)
-    for _ in range(200):  # the running statistics converge to the batch's
-        vq.project(latent)
-    vq.eval()
-    assert torch.allclose(vq.project(latent), centered, atol=1e-2)
-    assert "center.running_mean" in vq.state_dict()
-    assert FactorizedVQ(8, QuantizerConfig(codebook_size=16, code_dim=4)).center is None
-
-
-# ---- finite scalar quantization (QuantizerConfig.kind = "fsq") -----------------------------------
-def test_fsq_indices_and_lookup_agree_and_gradients_pass():
-    from catok.quantizer import FSQBottleneck
-
-    torch.manual_seed(0)
-    fsq = FSQBottleneck(width=8, config=QuantizerConfig(kind="fsq", fsq_levels=(3, 5, 4), codebook_size=60))
-    assert fsq.codebook.shape == (60, 3) and torch.unique(fsq.codebook, dim=0).shape[0] == 60
-    latent = torch.randn(5, 4, 8, requires_grad=True)
-    out = fsq.train()(latent)
-    assert out.indices.dtype == torch.int64 and out.indices.shape == (5, 4)
-    assert int(out.indices.min()) >= 0 and int(out.indices.max()) < 60
-    torch.testing.assert_close(fsq.lookup(out.indices), out.quantized, atol=1e-6, rtol=0)  # same grid point
-    assert float(out.commit_loss) == 0.0
-    out.quantized.sum().backward()  # straight-through: the encoder gets a gradient
-    assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
-    assert float(fsq.ema_count.sum()) == pytest.approx((1 - 0.99) * 20)  # usage only, in training
-    fsq.eval()(latent)
-    assert float(fsq.ema_count.sum()) == pytest.approx((1 - 0.99) * 20)
-
-
-def test_fsq_config_is_checked_and_round_trips():
-    from catok.config import CATokConfig
-
-    with pytest.raises(ValueError, match=r"fsq_levels \(8, 8\) give 64 codes but codebook_size is 4096"):
-        QuantizerConfig(kind="fsq", fsq_levels=(8, 8))
-    with pytest.raises(ValueError, match="fsq_levels must be ints >= 3"):
-        QuantizerConfig(kind="fsq", fsq_levels=(2, 8), codebook_size=16)
-    with pytest.raises(ValueError, match="kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got 'pq'"):
+def test_kind_is_checked():
+    with pytest.raises(ValueError, match="kind must be 'vq' or 'rfsq', got 'pq'"):
         QuantizerConfig(kind="pq")
-    cfg = CATokConfig(quantizer=QuantizerConfig(kind="fsq", fsq_levels=(4, 4, 4, 4, 4, 4)))
-    back = CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
-    assert back == cfg and back.quantizer.fsq_levels == (4,) * 6
-
-
-def test_fsq_tokenizer_trains_saves_loads_and_decodes_lean(mt10, tmp_path):
-    import dataclasses
-
-    import numpy as np
-
-    from catok import CATokTokenizer, get_preset
-    from catok.data.episodes import ChunkDataset
-    from catok.train import train
-
-    preset = get_preset("tiny")
-    q = dataclasses.replace(preset.model.quantizer, kind="fsq", fsq_levels=(4, 4, 4, 4), codebook_size=256)
-    result = train(mt10, preset.model.replace(quantizer=q), preset.train.replace(steps=20, eval_every=20,
-                   save_every=20), tmp_path / "run", progress=False)
-    tok = CATokTokenizer.from_pretrained(result.out_dir)
-    assert tok.config.quantizer.kind == "fsq" and tok.vocab_size == 256
-    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
-    ids = tok.encode(chunks)
-    assert np.array_equal(ids, result.tokenizer.encode(chunks))  # the saved weights give the same ids
-    model = tok.model.eval()
-    with torch.no_grad():
-        plain = model.decode(torch.as_tensor(ids), 1, lean=False)
-        lean = model.decode(torch.as_tensor(ids), 1, lean=True)
-    assert float((plain - lean).abs().max()) < 1e-5
-    assert np.isfinite(tok.decode(ids)).all()
-
-
-def make_rvq(num_tokens=3):
-    from catok.quantizer import ResidualVQ
-
-    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=4, code_dim=2, ema_decay=0.9,
-                          dead_code_threshold=0.05, dead_code_reset_count=0.5)
-    rvq = ResidualVQ(width=3, config=cfg, num_tokens=num_tokens)
-    with torch.no_grad():
-        rvq.codebook.copy_(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.2, 0.0]]))
-        rvq.ema_count.fill_(1.0)
-        rvq.ema_sum.copy_(rvq.codebook)
-    return rvq
-
-
-def test_rvq_encodes_residuals_by_hand():
-    rvq = make_rvq()
-    z = torch.tensor([[1.2, 0.9], [0.05, 0.0]])[:, None]  # (B, G=1, D')
-    ids, inputs = rvq.stages(z)
-    # [1.2, 0.9] -> e1 = [1, 0] leaves [0.2, 0.9] -> e2 = [0, 1] leaves [0.2, -0.1] -> e3 = [0.2, 0]
-    # [0.05, 0] is nearest the zero entry at every position: it stays as it is
-    assert ids.tolist() == [[1, 2, 3], [0, 0, 0]]
-    expected = torch.tensor([[1.2, 0.9], [0.2, 0.9], [0.2, -0.1]])
-    torch.testing.assert_close(inputs[0], expected, atol=1e-6, rtol=0)
-    # the decoder reads phi of the partial sums s_k
-    partial = torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.2, 1.0]])
-    torch.testing.assert_close(rvq.lookup(ids)[0], rvq.proj_out(partial), atol=1e-6, rtol=0)
-    table = rvq.proj_out(rvq.codebook)
-    with torch.no_grad():
-        torch.testing.assert_close(rvq.table_lookup(ids, table), rvq.lookup(ids), atol=1e-6, rtol=0)
-
-
-def test_rvq_residual_never_grows_and_the_zero_entry_survives_updates():
-    from catok.quantizer import ResidualVQ
-
-    torch.manual_seed(0)
-    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=32, code_dim=4)
-    rvq = ResidualVQ(width=8, config=cfg, num_tokens=6).train()
-    for _ in range(5):  # EMA updates and dead-code restarts from the residuals
-        out = rvq(torch.randn(16, 6, 8))
-    assert float(rvq.codebook[0].abs().max()) == 0.0 and int(rvq.last_num_restarts) >= 0
-    assert out.indices.shape == (16, 6) and out.projected.shape == (16, 6, 4)
-    z = torch.randn(64, 1, 4) * 3
-    ids, inputs = rvq.stages(z)
-    norms = torch.cat([inputs, (inputs[:, -1] - rvq.codebook[ids[:, -1]])[:, None]], dim=1).norm(dim=-1)
-    assert bool((norms[:, 1:] <= norms[:, :-1] + 1e-6).all())  # each token leaves at most what it got
-    assert float(norms[:, -1].mean()) < float(norms[:, 0].mean())
-
-
-def test_rvq_straight_through_and_commitment():
-    rvq = make_rvq()
-    latent = torch.randn(2, 3, 3, requires_grad=True)
-    out = rvq.eval()(latent)
-    z = rvq.latent(latent)
-    s_last = rvq.codebook[out.indices].sum(dim=1, keepdim=True)
-    torch.testing.assert_close(out.commit_loss, ((z - s_last) ** 2).mean(), atol=1e-6, rtol=0)
-    torch.testing.assert_close(out.quantized, rvq.lookup(out.indices), atol=1e-6, rtol=0)
-    out.quantized.sum().backward()
-    assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
-
-
-def test_rvq_config_is_checked_and_round_trips():
-    from catok.config import CATokConfig
-
-    with pytest.raises(ValueError, match="set l2_normalize=False"):
-        QuantizerConfig(kind="rvq")
-    with pytest.raises(ValueError, match="needs codebook_size >= 2, got 1"):
-        QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=1)
-    with pytest.raises(ValueError, match="rvq_groups=2 needs kind='rvq'"):
-        QuantizerConfig(rvq_groups=2)
-    with pytest.raises(ValueError, match="num_tokens 16 is not divisible by quantizer.rvq_groups=3"):
-        CATokConfig(quantizer=QuantizerConfig(kind="rvq", l2_normalize=False, rvq_groups=3))
-    cfg = CATokConfig(quantizer=QuantizerConfig(kind="rvq", l2_normalize=False, code_dim=32, rvq_groups=4))
-    assert CATokConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-
-
-def test_rvq_groups_interleave_stages():
-    from catok.quantizer import ResidualVQ
-
-    torch.manual_seed(0)
-    cfg = QuantizerConfig(kind="rvq", l2_normalize=False, codebook_size=16, code_dim=2, rvq_groups=2)
-    rvq = ResidualVQ(width=3, config=cfg, num_tokens=6)
-    with torch.no_grad():
-        rvq.codebook.copy_(torch.randn(16, 2))
-        rvq.codebook[0].zero_()
-    z = torch.randn(5, 2, 2)
-    ids, inputs = rvq.stages(z)
-    assert ids.shape == (5, 6)
-    for g in range(2):  # tokens g, g + 2, g + 4 are the three stages of latent g
-        one, _ = rvq.stages(z[:, g:g + 1])
-        assert torch.equal(ids[:, g::2], one)
-    s = rvq.codebook[ids].view(5, 3, 2, 2).cumsum(dim=1).view(5, 6, 2)
-    torch.testing.assert_close(rvq.lookup(ids), rvq.proj_out(s), atol=1e-6, rtol=0)
-    with torch.no_grad():
-        torch.testing.assert_close(rvq.table_lookup(ids, rvq.proj_out(rvq.codebook)), rvq.lookup(ids),
-                                   atol=1e-6, rtol=0)
-
-
-def test_rvq_tokenizer_trains_saves_loads_decodes_lean_and_searches(mt10, tmp_path):
-    import dataclasses
-
-    import numpy as np
-
-    from catok import CATokTokenizer, get_preset
-    from catok.data.episodes import ChunkDataset
-    from catok.train import train
-
-    preset = get_preset("tiny")
-    q = dataclasses.replace(preset.model.quantizer, kind="rvq", l2_normalize=False)
-    result = train(mt10, preset.model.replace(quantizer=q), preset.train.replace(steps=20, eval_every=20,
-                   save_every=20), tmp_path / "run", progress=False)
-    tok = CATokTokenizer.from_pretrained(result.out_dir)
-    assert tok.config.quantizer.kind == "rvq"
-    chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
-    ids = tok.encode(chunks)
-    assert np.array_equal(ids, result.tokenizer.encode(chunks))
-    assert float(tok.model.quantizer.codebook[0].abs().max()) == 0.0
-    model = tok.model.eval()
-    with torch.no_grad():
-        plain = model.decode(torch.as_tensor(ids), 1, lean=False)
-        lean = model.decode(torch.as_tensor(ids), 1, lean=True)
-    assert float((plain - lean).abs().max()) < 1e-5
-    x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
-    searched = tok.search_normalized(x, 4, 1)
-    with torch.no_grad():
-        err_plain = (model.decode(torch.as_tensor(ids), 1) - x).pow(2).sum(dim=(1, 2))
-        err_search = (model.decode(searched, 1) - x).pow(2).sum(dim=(1, 2))
-    assert bool((err_search <= err_plain + 1e-6).all())
 
 
 @pytest.mark.parametrize("name", ["small", "small-rvq", "small-lin", "k8"])
@@ -350,11 +146,11 @@ def test_cpu_presets_build_train_a_step_and_round_trip_ids(name):
         assert q.linear_code == q.allocate_levels == (name == "small-lin")
 
 
-def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3, center=False):
+def make_rfsq(levels=(3, 4), groups=1, num_tokens=2, width=3):
     from catok.quantizer import ResidualFSQ
 
     cfg = QuantizerConfig(kind="rfsq", l2_normalize=False, fsq_levels=levels, code_dim=len(levels),
-                          codebook_size=int(torch.tensor(levels).prod()), rvq_groups=groups, center=center)
+                          codebook_size=int(torch.tensor(levels).prod()), rvq_groups=groups)
     return ResidualFSQ(width=width, config=cfg, num_tokens=num_tokens)
 
 
@@ -391,14 +187,14 @@ def test_rfsq_error_shrinks_by_the_levels_each_stage_and_every_id_decodes():
 
 def test_rfsq_straight_through_and_no_commitment():
     torch.manual_seed(0)
-    q = make_rfsq(levels=(4, 4), groups=2, num_tokens=4, center=True).train()
+    q = make_rfsq(levels=(4, 4), groups=2, num_tokens=4).train()
     latent = torch.randn(8, 4, 3, requires_grad=True)
     out = q(latent)
     assert float(out.commit_loss) == 0.0 and float(q.ema_count.sum()) > 0
     torch.testing.assert_close(out.quantized, q.lookup(out.indices), atol=1e-6, rtol=0)
     out.quantized.sum().backward()
     assert latent.grad is not None and float(latent.grad.abs().sum()) > 0
-    assert q.restarts_enabled is False and int(q.last_num_restarts) == 0
+    assert int(q.last_num_restarts) == 0
 
 
 def test_rfsq_config_is_checked_and_round_trips():

@@ -75,9 +75,10 @@ def test_bad_search_settings_are_refused_with_the_value():
         search_ids(model, x, candidates=0)
     with pytest.raises(ValueError, match="sweeps must be a positive int, got 0"):
         search_ids(model, x, candidates=2, sweeps=0)
-    fsq = random_model(kind="fsq", fsq_levels=(4, 4, 4, 4), codebook_size=256)
-    with pytest.raises(ValueError, match="needs the VQ codebook; this tokenizer's quantizer is 'fsq'"):
-        search_ids(fsq, x, candidates=2)
+    grid = random_model(kind="rfsq", l2_normalize=False, fsq_levels=(4, 4, 4, 4), code_dim=4,
+                        codebook_size=256)
+    with pytest.raises(ValueError, match="needs the VQ codebook; this tokenizer's quantizer is 'rfsq'"):
+        search_ids(grid, x, candidates=2)
     norm = QuantileNormalizer(np.full(4, -1.0, np.float32), np.ones(4, np.float32))
     tok = CATokTokenizer(model.config, norm, model)
     with pytest.raises(ValueError, match="search must be 0 .* got 1"):

@@ -221,27 +221,24 @@ def test_failed_save_leaves_old_folder_intact(tok, tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["t"]  # no temp folder left behind
 
 
-def test_save_load_with_linear_queries_and_centered_codes(chunks, tmp_path):
+def test_save_load_with_linear_queries(chunks, tmp_path):
     import dataclasses
 
     from catok import get_preset
     from catok.model import CATokModel
 
     base = get_preset("tiny").model
-    cfg = base.replace(
-        encoder=dataclasses.replace(base.encoder, linear_queries=True),
-        quantizer=dataclasses.replace(base.quantizer, center=True),
-    )
+    cfg = base.replace(encoder=dataclasses.replace(base.encoder, linear_queries=True))
     torch.manual_seed(0)
     model = CATokModel(cfg)
     norm = QuantileNormalizer.fit(chunks.reshape(-1, 4))
     model.train()
-    for _ in range(3):  # move the running statistics off their initial values
+    for _ in range(3):  # move the EMA codebook off its initial values
         model.loss(norm.normalize(torch.from_numpy(chunks)))
     tok = CATokTokenizer(cfg, norm, model.eval())
     again = CATokTokenizer.from_pretrained(tok.save_pretrained(tmp_path / "t"))
     assert again.model.config == cfg
-    assert torch.equal(again.model.quantizer.center.running_mean, model.quantizer.center.running_mean)
+    assert torch.equal(again.model.quantizer.codebook, model.quantizer.codebook)
     ids = tok.encode(chunks)
     assert np.array_equal(again.encode(chunks), ids)
     assert np.array_equal(again.decode(ids, num_steps=2), tok.decode(ids, num_steps=2))

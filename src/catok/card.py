@@ -100,7 +100,7 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
             ),
             *(
                 [("quantizer", _quantizer_row(config))]
-                if config.quantizer.kind in ("rvq", "rfsq")
+                if config.quantizer.kind == "rfsq"
                 else []
             ),
             (

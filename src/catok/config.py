@@ -57,31 +57,15 @@ class QuantizerConfig:
     eps: float = 1e-5
     dead_code_threshold: float = 0.03
     dead_code_reset_count: float = 0.035
-    # Assign again against the codebook just updated by the EMA step (the assignment the decoder
-    # and the commitment loss see); False keeps the assignment made before the update.
-    reassign_after_update: bool = True
-    # Standardize psi(q) per code dim over the batch (a batch norm without affine parameters, its
-    # running statistics in eval mode) before the l2-normalization: latents that all share one
-    # direction (level-dominated chunks) are spread over the sphere instead of piling into a few
-    # codes. A deviation (docs/deviations.md).
-    center: bool = False
-    # "vq": the paper's factorized VQ with an EMA codebook. "fsq": finite scalar quantization
-    # (Mentzer et al. 2023, as OAT uses): psi maps to len(fsq_levels) dims, each bounded and rounded
-    # to its levels; the codebook is the fixed grid of prod(fsq_levels) points, so no code can die
-    # and there is no commitment loss or EMA. A deviation (docs/deviations.md), off in every preset.
-    # "rvq": residual quantization across the K token positions with the one shared codebook
-    # (RQ-VAE style, beyond the paper; ``catok.quantizer.ResidualVQ``): ``rvq_groups`` latents of
-    # code_dim numbers per chunk, each token the nearest code to what the earlier stages of its
-    # latent left. Entry 0 is reserved as the zero vector. Codes are not l2-normalized there (the
-    # residuals shrink), so it needs ``l2_normalize=False``.
+    # "vq": the paper's factorized VQ with an EMA codebook.
     # "rfsq": residual finite scalar quantization across the K positions (beyond the paper;
     # ``catok.quantizer.ResidualFSQ``): ``rvq_groups`` latents of len(fsq_levels) numbers per
     # chunk, each number bounded to (-1, 1); stage s of a latent is one base-L digit of every number,
     # so K / G stages give each number L^(K/G) levels on a fixed grid (no codebook to learn or die,
     # every id sequence decodes). Needs code_dim == len(fsq_levels) and l2_normalize=False.
-    kind: Literal["vq", "fsq", "rvq", "rfsq"] = "vq"
+    kind: Literal["vq", "rfsq"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
-    # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
+    # "rfsq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
     # "rfsq" only (beyond the paper; docs/recipe.md, "The linear code path"): a linear map of the
@@ -125,37 +109,22 @@ class QuantizerConfig:
             raise ValueError(
                 f"QuantizerConfig.linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}"
             )
-        if self.linear_code and self.center:
-            raise ValueError("QuantizerConfig.linear_code and center cannot be combined: set center=False")
-        if self.kind not in ("vq", "fsq", "rvq", "rfsq"):
-            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got {self.kind!r}")
+        if self.kind not in ("vq", "rfsq"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq' or 'rfsq', got {self.kind!r}")
         if self.kind == "rfsq" and self.l2_normalize:
             raise ValueError(
                 "QuantizerConfig.kind='rfsq' quantizes each number on a fixed grid in (-1, 1), not on "
                 "the unit sphere: set l2_normalize=False"
             )
-        if self.kind == "rvq" and self.l2_normalize:
-            raise ValueError(
-                "QuantizerConfig.kind='rvq' quantizes residuals, whose norms shrink from token to "
-                "token, so its codes cannot lie on the unit sphere: set l2_normalize=False"
-            )
-        if self.kind == "rvq" and self.codebook_size < 2:
-            raise ValueError(
-                f"QuantizerConfig.kind='rvq' reserves entry 0 as the zero vector, so it needs "
-                f"codebook_size >= 2, got {self.codebook_size!r}"
-            )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
-        if self.rvq_groups > 1 and self.kind not in ("rvq", "rfsq"):
-            raise ValueError(
-                f"rvq_groups={self.rvq_groups} needs kind='rvq' or 'rfsq', got kind={self.kind!r}"
-            )
+        if self.rvq_groups > 1 and self.kind != "rfsq":
+            raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rfsq', got kind={self.kind!r}")
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
         if self.grid:
-            low = 3 if self.kind == "fsq" else 2  # a residual digit may be binary
-            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < low for n in levels):
-                raise ValueError(f"fsq_levels must be ints >= {low} for kind={self.kind!r}, got {levels!r}")
+            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in levels):
+                raise ValueError(f"fsq_levels must be ints >= 2 for kind={self.kind!r}, got {levels!r}")
             if math.prod(levels) != self.codebook_size:
                 raise ValueError(
                     f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
@@ -235,8 +204,8 @@ class QuantizerConfig:
 
     @property
     def grid(self) -> bool:
-        """A fixed grid of codes ("fsq", "rfsq"): nothing to fit, no entry can die."""
-        return self.kind in ("fsq", "rfsq")
+        """A fixed grid of codes ("rfsq"): nothing to fit, no entry can die."""
+        return self.kind == "rfsq"
 
 
 @dataclass(frozen=True)
@@ -292,55 +261,27 @@ class DecoderConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """L = L_FM + alpha * L_smooth + beta * L_VQ (paper Eq. 5), with the flow-time distribution.
+    """L = L_FM + alpha * L_smooth + beta * L_VQ (paper Eq. 5), with L1 errors (Eq. 4 and 6).
 
     ``L_VQ`` is the commitment term averaged over tokens and code dims (the paper's sum over K
-    tokens divided by the constant K*D', which ``beta`` absorbs).
-    ``t_zero_fraction``: fraction of each batch trained at exactly t=0 (all tokens active), the
-    point used by single-step decoding; 0 gives pure U[0, 1] flow times as in rectified flow.
+    tokens divided by the constant K*D', which ``beta`` absorbs). Flow times are drawn from U[0, 1]
+    (rectified flow).
     ``zero_start_fraction``: fraction of each batch trained at t=0 from x_0 = 0 (not a noise
     draw), exactly the point one-step decoding evaluates (it starts the ODE at x_0 = 0); the
     velocity target there is x_1 itself, which is also what the flow's own field E[x_1 - x_0 | x_t]
     is at (x_t = 0, t = 0), so it concentrates training where one-step decoding reads the field
     without changing the field. Nothing is masked at t=0, so conditional annealing is unchanged.
     Beyond the paper (docs/recipe.md, "Zero-start rows").
-    ``norm``: the error norm of L_FM and L_smooth. ``"l1"`` is the paper's (Eq. 4 and 6);
-    ``"l2"`` is the squared error of standard flow matching (the velocity then regresses the
-    conditional mean, and a large error, such as a misplaced step, weighs more than many small
-    ones; with the orthonormal DCT, L_smooth then equals L_FM, so the total weight is 1 + alpha).
     """
 
     alpha: float = 0.5
     beta: float = 0.25
-    t_zero_fraction: float = 0.0
     zero_start_fraction: float = 0.0
-    # Flow-time distribution of training: "uniform" (rectified flow, the paper's default),
-    # "logit_normal" (t = sigmoid(N(t_loc, t_scale)), SD3's choice) or "power" (t = u ** t_scale
-    # with u ~ U[0, 1]: t_scale > 1 biases toward small t, where one-step decoding evaluates).
-    t_sampling: Literal["uniform", "logit_normal", "power"] = "uniform"
-    t_loc: float = 0.0
-    t_scale: float = 1.0
-    norm: Literal["l1", "l2"] = "l1"
 
     def __post_init__(self) -> None:
-        if self.norm not in ("l1", "l2"):
-            raise ValueError(f"loss.norm must be 'l1' or 'l2', got {self.norm!r}")
-        if self.t_sampling not in ("uniform", "logit_normal", "power"):
-            raise ValueError(
-                f"loss.t_sampling must be 'uniform', 'logit_normal' or 'power', got {self.t_sampling!r}"
-            )
-        if not self.t_scale > 0:
-            raise ValueError(f"loss.t_scale must be positive, got {self.t_scale!r}")
-        if not 0.0 <= self.t_zero_fraction < 1.0:
-            raise ValueError(f"loss.t_zero_fraction must be in [0, 1), got {self.t_zero_fraction!r}")
         if not 0.0 <= self.zero_start_fraction < 1.0:
             raise ValueError(
                 f"loss.zero_start_fraction must be in [0, 1), got {self.zero_start_fraction!r}"
-            )
-        if self.t_zero_fraction + self.zero_start_fraction >= 1.0:
-            raise ValueError(
-                "loss.t_zero_fraction + loss.zero_start_fraction must be below 1 (some rows must "
-                f"train the flow), got {self.t_zero_fraction!r} + {self.zero_start_fraction!r}"
             )
 
 
@@ -356,8 +297,6 @@ class CATokConfig:
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    # Decoding: x_0 used by the deterministic ODE solve. "zeros" (the mean of the training noise).
-    decode_x0: Literal["zeros"] = "zeros"
     # Clamp decoded normalized chunks to [-1, 1], the normalizer's range (beyond the paper). A
     # config.json written before this field existed loads with False, so a saved tokenizer keeps
     # the actions it decoded.
@@ -480,6 +419,7 @@ class CATokConfig:
             "decoder": DecoderConfig,
             "loss": LossConfig,
         }
+        data = _drop_retired(data)
         kwargs: dict[str, Any] = {"decode_clamp": False}  # absent from configs saved before it
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known
@@ -496,6 +436,52 @@ class CATokConfig:
             else:
                 kwargs[key] = value
         return cls(**kwargs)
+
+
+# Options that lost their experiment and left the code (docs/recipe.md, "Retired options"), with
+# the value that is the behaviour kept: a config.json that names one at that value loads (it is
+# dropped); any other value is refused, since this code can no longer build what it describes.
+RETIRED_LAST_COMMIT = "e1e1ac9"
+RETIRED: dict[tuple[str, str], Any] = {
+    ("", "decode_x0"): "zeros",
+    ("quantizer", "center"): False,
+    ("quantizer", "reassign_after_update"): True,
+    ("loss", "t_zero_fraction"): 0.0,
+    ("loss", "t_loc"): 0.0,  # read only by the non-uniform draws of t_sampling
+    ("loss", "t_scale"): 1.0,
+    ("loss", "t_sampling"): "uniform",
+    ("loss", "norm"): "l1",
+}
+RETIRED_KINDS = ("fsq", "rvq")
+
+
+def _retired_error(name: str, value: Any) -> ValueError:
+    return ValueError(
+        f"config.json sets {name}={value!r}, a retired option this version of catok cannot build "
+        f"(it last existed in commit {RETIRED_LAST_COMMIT}; docs/recipe.md, \"Retired options\"): "
+        "retrain the tokenizer with a current preset, or load it with catok at that commit"
+    )
+
+
+def _drop_retired(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a config.json's fields) without the retired options at their kept values; a retired
+    option at any other value raises ValueError naming it."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    kind = data.get("quantizer", {}).get("kind") if isinstance(data.get("quantizer"), dict) else None
+    if kind in RETIRED_KINDS:
+        raise _retired_error("quantizer.kind", kind)
+    loss = data.get("loss")
+    uniform = not isinstance(loss, dict) or loss.get("t_sampling", "uniform") == "uniform"
+    for (section, name), kept in RETIRED.items():
+        holder = data if not section else data.get(section)
+        if not isinstance(holder, dict) or name not in holder:
+            continue
+        value = holder.pop(name)
+        if name in ("t_loc", "t_scale") and uniform:  # the uniform draw never read them
+            continue
+        if value != kept:
+            raise _retired_error(f"{section}.{name}" if section else name, value)
+    return data
 
 
 @dataclass(frozen=True)
@@ -523,9 +509,6 @@ class TrainConfig:
     # Exponential moving average of the weights, used for validation and the published tokenizer
     # (0 = off).
     ema_decay: float = 0.0
-    # Dead-code restarts stop once this fraction of the schedule is done (1.0 = never stop), so the
-    # decoder sees a fixed codebook while the learning rate anneals.
-    restart_until: float = 1.0
     # Publish the weights of the evaluation step with the lowest held-out MSE (1 flow step) rather
     # than the last ones: small data overfits. Needs a validation split.
     keep_best: bool = True
@@ -554,8 +537,6 @@ class TrainConfig:
             raise ValueError(f"stride must be positive, got {self.stride}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if not 0.0 <= self.restart_until <= 1.0:
-            raise ValueError(f"restart_until must be in [0, 1], got {self.restart_until}")
         if not isinstance(self.discrete_levels, int) or isinstance(self.discrete_levels, bool) \
                 or self.discrete_levels < 0:
             raise ValueError(f"discrete_levels must be an int >= 0, got {self.discrete_levels!r}")

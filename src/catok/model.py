@@ -313,18 +313,8 @@ class CATokModel(nn.Module):
         return self.decoder(zeros, tokens.new_zeros(b), tokens)  # (B, H, D)
 
     def sample_t(self, batch: int, device: torch.device) -> torch.Tensor:
-        """(B,) flow times from ``LossConfig.t_sampling`` (a ``t_zero_fraction`` of them set to 0)."""
-        cfg = self.config.loss
-        if cfg.t_sampling == "logit_normal":
-            t = torch.sigmoid(cfg.t_loc + cfg.t_scale * torch.randn(batch, device=device))
-        elif cfg.t_sampling == "power":
-            t = torch.rand(batch, device=device) ** cfg.t_scale
-        else:
-            t = torch.rand(batch, device=device)
-        n_zero = int(round(self.config.loss.t_zero_fraction * batch))
-        if n_zero:
-            t[:n_zero] = 0.0
-        return t
+        """(B,) training flow times, U[0, 1] (rectified flow)."""
+        return torch.rand(batch, device=device)
 
     def forward(self, x1: torch.Tensor) -> LossOutput:
         """The training loss (so that data-parallel wrappers see it as the forward pass)."""
@@ -352,10 +342,7 @@ class CATokModel(nn.Module):
                 v = self.decoder(x_t, t, vq.quantized)
         err = v - target
         spectral = torch.einsum("kh,bhd->bkd", self.dct, err)  # DCT along time: (H, H) @ (B, H, D)
-        if cfg.norm == "l2":
-            l_fm, l_smooth = err.square().mean(), spectral.square().mean()
-        else:
-            l_fm, l_smooth = err.abs().mean(), spectral.abs().mean()
+        l_fm, l_smooth = err.abs().mean(), spectral.abs().mean()  # L1, the paper's Eq. 4 and 6
         loss = l_fm + cfg.alpha * l_smooth + cfg.beta * vq.commit_loss
         with torch.no_grad():  # scatter_add, not bincount: no host sync on a GPU
             flat = vq.indices.flatten()

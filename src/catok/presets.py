@@ -1,8 +1,9 @@
 """Named presets: the paper's three settings (Appendix A) and CPU-sized ones.
 
 The paper gives H, K, |C|, D', the optimizer and the batch size but not the width or depth of its
-networks; the paper presets follow the authors' released configuration there: width 256, 8 encoder and
-8 decoder MMDiT blocks, 4 decoder heads, over the full H x D grid. ``action_dim`` of a preset is a default: ``catok train`` takes it from the data.
+networks; the paper presets follow the authors' released configuration there: width 256, 8 encoder
+and 8 decoder MMDiT blocks, 4 decoder heads, over the full H x D grid. ``action_dim`` of a preset is
+a default: ``catok train`` takes it from the data.
 """
 
 from __future__ import annotations

@@ -9,7 +9,10 @@ current batch (van den Oord et al. 2017; Lee et al. 2022).
 Written here rather than taken from vector-quantize-pytorch because the paper's dead-code rule (an
 absolute EMA-usage threshold, re-initialization from the current batch, synchronized across
 data-parallel ranks) is part of the method, and that library's dead-code semantics changed across
-versions (a ratio of the mean count since 1.2x); this module is ~100 lines and tested by hand.
+versions (a ratio of the mean count since 1.2x); ``FactorizedVQ`` is tested by hand.
+
+``ResidualFSQ`` is the other bottleneck (``QuantizerConfig.kind = "rfsq"``): residual scalar
+quantization on a fixed grid, beyond the paper.
 """
 
 from __future__ import annotations
@@ -65,15 +68,11 @@ class FactorizedVQ(nn.Module):
         self.config = config
         self.proj_in = nn.Linear(width, config.code_dim)  # psi
         self.proj_out = nn.Linear(config.code_dim, width)  # phi
-        # ``center``: batch statistics in training, running ones in eval mode.
-        self.center = nn.BatchNorm1d(config.code_dim, affine=False) if config.center else None
         self.register_buffer("codebook", torch.randn(config.codebook_size, config.code_dim) * 0.01)
         # All counts start at zero: every entry is "dead" before the first update, so the first
         # training batch initializes the codebook from data.
         self.register_buffer("ema_count", torch.zeros(config.codebook_size))
         self.register_buffer("ema_sum", torch.zeros(config.codebook_size, config.code_dim))
-        # Dead-code restarts can be switched off late in training (``TrainConfig.restart_until``).
-        self.restarts_enabled = True
         self.last_num_restarts = torch.zeros((), dtype=torch.long)
 
     @property
@@ -104,11 +103,8 @@ class FactorizedVQ(nn.Module):
         return F.embedding(indices, table)
 
     def project(self, latent: torch.Tensor) -> torch.Tensor:
-        """psi: (B, K, W) -> (B, K, D'), standardized per dim when ``center``, on the unit sphere
-        when ``l2_normalize``."""
+        """psi: (B, K, W) -> (B, K, D'), on the unit sphere when ``l2_normalize``."""
         projected = self.proj_in(latent)
-        if self.center is not None:
-            projected = self.center(projected.reshape(-1, projected.shape[-1])).view_as(projected)
         return F.normalize(projected, dim=-1) if self.config.l2_normalize else projected
 
     def forward(self, latent: torch.Tensor) -> VQOutput:
@@ -117,8 +113,7 @@ class FactorizedVQ(nn.Module):
         indices = self.nearest(flat.detach())
         if self.training:
             self.ema_update(flat.detach(), indices)
-            if self.config.reassign_after_update:
-                indices = self.nearest(flat.detach())  # re-assign against the updated codebook
+            indices = self.nearest(flat.detach())  # re-assign against the updated codebook
         codes = F.embedding(indices, self.codebook).view_as(projected)  # (B, K, D')
         commit = F.mse_loss(projected, codes.detach())
         straight = projected + (codes - projected).detach()
@@ -153,9 +148,6 @@ class FactorizedVQ(nn.Module):
         if cfg.l2_normalize:  # spherical k-means step: the mean of unit vectors, renormalized
             means = F.normalize(means, dim=-1)
         self.codebook.copy_(torch.where(dead[:, None], self.codebook, means))
-        if not self.restarts_enabled:
-            self.last_num_restarts = torch.zeros((), dtype=torch.long, device=flat.device)
-            return
         # Without a host sync: draw a candidate for every entry and keep those of the dead ones.
         self.last_num_restarts = dead.sum()
         choice = torch.randint(0, flat.shape[0], (cfg.codebook_size,), device=flat.device)
@@ -167,149 +159,6 @@ class FactorizedVQ(nn.Module):
         self.ema_count.copy_(torch.where(dead, torch.full_like(self.ema_count, cfg.dead_code_reset_count),
                                          self.ema_count))
         self.ema_sum.copy_(torch.where(dead_col, new_codes * cfg.dead_code_reset_count, self.ema_sum))
-
-
-class ResidualVQ(FactorizedVQ):
-    """(B, K, W) -> VQOutput by residual quantization across the K positions (``kind = "rvq"``).
-
-    Beyond the paper. On chunks dominated by a continuous level (absolute joint targets) the
-    paper's VQ gives every position a code of the same coarse information, so 16 tokens carry
-    little more than one. Here psi reads the K query outputs together into G latents z_g (D'
-    numbers each; ``rvq_groups``) per chunk, and each latent is quantized in S = K / G stages with
-    the one shared codebook (as in RQ-VAE, Lee et al. 2022), each stage taking the nearest entry to
-    what the stages before it left:
-
-        r_0 = z_g,   c_s = argmin_j ||r_{s-1} - e_j||,   r_s = r_{s-1} - e_{c_s}.
-
-    Token s * G + g (0-based) is stage s of latent g: the first G tokens are every latent's coarse
-    code, the last G its finest, so a prefix of the ids is a coarse-to-fine approximation, and no two
-    stages of a latent can repeat each other. The decoder reads a token as phi of its latent's
-    partial sum e_{c_1} + ... + e_{c_s}, the best approximation the ids so far give; the straight-
-    through gradient of every partial sum goes to its z_g. The commitment loss is the mean of
-    ||z_g - sg(full sum)||^2. The EMA codebook and the dead-code restarts are the VQ's, over every
-    stage's input r_{s-1}, except that entry 0 is held at the zero vector: a stage can always leave
-    the residual as it is, so ||r_s|| <= ||r_{s-1}||, and no token makes the approximation worse.
-    ``project`` returns each token's stage input (B, K, D'), so encode-time search tries, per
-    position, the entries nearest to what that position quantizes.
-    """
-
-    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int) -> None:
-        super().__init__(width, config)
-        if num_tokens % config.rvq_groups:
-            raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
-        self.num_tokens, self.groups = num_tokens, config.rvq_groups
-        self.num_stages = num_tokens // config.rvq_groups
-        self.proj_in = nn.Linear(width * num_tokens, config.code_dim * self.groups)  # psi over all K
-        with torch.no_grad():
-            self.codebook[0].zero_()
-
-    @torch.no_grad()
-    def ema_update(self, flat: torch.Tensor, indices: torch.Tensor) -> None:
-        """The VQ's EMA step and restarts, then entry 0 back to the zero vector."""
-        super().ema_update(flat, indices)
-        self.codebook[0].zero_()
-
-    def latent(self, latent: torch.Tensor) -> torch.Tensor:
-        """(B, K, W) query outputs -> (B, G, D') latents z_g."""
-        z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, self.config.code_dim)
-        if self.center is not None:
-            z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
-        return z
-
-    @torch.no_grad()
-    def stages(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Greedy residual encoding of z (B, G, D') -> ids (B, K) and each token's input (B, K, D')."""
-        r, ids, inputs = z.reshape(-1, z.shape[-1]), [], []
-        for _ in range(self.num_stages):
-            i = self.nearest(r)  # (B*G,)
-            inputs.append(r.view(z.shape))
-            ids.append(i.view(z.shape[:2]))
-            r = r - self.codebook[i]
-        return torch.cat(ids, dim=1), torch.cat(inputs, dim=1)  # stage-major: token s * G + g
-
-    def _partial(self, codes: torch.Tensor) -> torch.Tensor:
-        """(B, K, X) per-token values -> the running sum over each latent's stages, same shape."""
-        return _stage_sums(codes, self.num_stages, self.groups)
-
-    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
-        """(B, K) int64 -> (B, K, W) phi of each token's partial sum."""
-        return self.proj_out(self._partial(F.embedding(indices, self.codebook)))
-
-    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        """phi is affine, so phi(sum e) = sum (phi(e) - b) + b from ``table`` = phi(codebook)."""
-        bias = self.proj_out.bias
-        return self._partial(F.embedding(indices, table) - bias) + bias
-
-    def project(self, latent: torch.Tensor) -> torch.Tensor:
-        """(B, K, W) -> (B, K, D') what each token quantizes, r_{s-1}, under the greedy encoding."""
-        return self.stages(self.latent(latent))[1]
-
-    def forward(self, latent: torch.Tensor) -> VQOutput:
-        z = self.latent(latent)  # (B, G, D')
-        indices, inputs = self.stages(z.detach())
-        if self.training:
-            self.ema_update(inputs.reshape(-1, inputs.shape[-1]), indices.flatten())
-            if self.config.reassign_after_update:
-                indices, inputs = self.stages(z.detach())
-        partial = self._partial(F.embedding(indices, self.codebook))  # (B, K, D')
-        commit = F.mse_loss(z, partial[:, -self.groups:].detach())
-        target = z.repeat(1, self.num_stages, 1)  # (B, K, D'): token s * G + g reads z_g
-        straight = target + (partial - target).detach()
-        return VQOutput(self.proj_out(straight), indices, commit, inputs)
-
-
-class FSQBottleneck(nn.Module):
-    """(B, K, W) -> VQOutput by finite scalar quantization (``QuantizerConfig.kind = "fsq"``).
-
-    psi: W -> L = len(levels) (linear), each dim bounded (tanh) and rounded to its levels with a
-    straight-through gradient, phi: L -> W; the index is the mixed-radix number of the levels.
-    vector-quantize-pytorch's ``FSQ`` does the rounding and indexing. The codebook is the fixed
-    grid (``codebook``, (C, L)), so no entry dies and there is no commitment loss; ``ema_count``
-    only tracks usage, for the same statistics as the VQ's.
-    """
-
-    def __init__(self, width: int, config: QuantizerConfig) -> None:
-        super().__init__()
-        from vector_quantize_pytorch import FSQ
-
-        self.config = config
-        self.fsq = FSQ(levels=list(config.fsq_levels), dim=width)
-        self.register_buffer("ema_count", torch.zeros(config.codebook_size))
-        self.restarts_enabled = False
-        self.last_num_restarts = torch.zeros((), dtype=torch.long)
-
-    @property
-    def codebook_size(self) -> int:
-        return self.config.codebook_size
-
-    @property
-    def codebook(self) -> torch.Tensor:
-        """(C, L) every grid point, in index order."""
-        return self.fsq.implicit_codebook
-
-    @property
-    def proj_out(self) -> nn.Module:
-        """phi, under FactorizedVQ's name (lean decoding reads it); one module, saved once."""
-        return self.fsq.project_out
-
-    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
-        """(B, K) int64 -> (B, K, W) phi(grid point)."""
-        return self.proj_out(F.embedding(indices, self.codebook))
-
-    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        """``lookup`` from ``table`` = phi(codebook) (C, W), computed once: (B, K) -> (B, K, W)."""
-        return F.embedding(indices, table)
-
-    def project(self, latent: torch.Tensor) -> torch.Tensor:
-        """psi: (B, K, W) -> (B, K, L), before bounding."""
-        return self.fsq.project_in(latent)
-
-    def forward(self, latent: torch.Tensor) -> VQOutput:
-        quantized, indices = self.fsq(latent)  # (B, K, W), (B, K)
-        indices = indices.long()
-        if self.training:
-            _track_usage(self.ema_count, indices, self.config.ema_decay)
-        return VQOutput(quantized, indices, latent.new_zeros(()), self.project(latent))
 
 
 class ResidualFSQ(nn.Module):
@@ -363,7 +212,6 @@ class ResidualFSQ(nn.Module):
         # linear_code: the linear map of the chunk (H x D -> G x d) added to psi's output.
         self.skip = nn.Linear(chunk_numel, d * self.groups) if config.linear_code else None
         self.proj_out = nn.Linear(d, width)  # phi
-        self.center = nn.BatchNorm1d(d, affine=False) if config.center else None
         ids = torch.arange(config.codebook_size, dtype=torch.float64)[:, None]
         if config.token_levels:
             # One stage per token, each with levels of its own: a table per distinct level tuple.
@@ -391,7 +239,6 @@ class ResidualFSQ(nn.Module):
         self.register_buffer("radix", radix.long(), persistent=False)  # (G, d)
         self.register_buffer("token_book", token_book, persistent=False)  # (K,) token -> table
         self.register_buffer("ema_count", torch.zeros(config.codebook_size))
-        self.restarts_enabled = False
         self.last_num_restarts = torch.zeros((), dtype=torch.long)
 
     @property
@@ -406,8 +253,6 @@ class ResidualFSQ(nn.Module):
         (the forward value is clipped, the gradient passes as if it were not). ``pattern`` (B,):
         the first number of latent 0 (the pattern token, ``discrete_dims``), its other numbers 0."""
         z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, len(self.config.fsq_levels))
-        if self.center is not None:
-            z = self.center(z.reshape(-1, z.shape[-1])).view_as(z)
         if self.skip is None:
             return torch.tanh(z)
         if chunk is None:
@@ -472,13 +317,8 @@ class ResidualFSQ(nn.Module):
 def make_quantizer(
     width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None
 ) -> nn.Module:
-    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq"), ``FSQBottleneck`` ("fsq"),
-    ``ResidualVQ`` ("rvq") or ``ResidualFSQ`` ("rfsq"; both read all ``num_tokens`` query outputs
-    together)."""
-    if config.kind == "fsq":
-        return FSQBottleneck(width, config)
+    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq") or ``ResidualFSQ`` ("rfsq"; it
+    reads all ``num_tokens`` query outputs together)."""
     if config.kind == "rfsq":
         return ResidualFSQ(width, config, num_tokens, chunk_numel)
-    if config.kind == "rvq":
-        return ResidualVQ(width, config, num_tokens)
     return FactorizedVQ(width, config)

@@ -275,9 +275,6 @@ def _run(
         out_loss = ddp_model(x1)
         return out_loss.loss, out_loss.metrics
 
-    def before_step(step: int, frac: float) -> None:
-        model.quantizer.restarts_enabled = frac < cfg.restart_until
-
     def on_log(done: int, rec: dict, ema: WeightEMA | None, is_last: bool) -> None:
         if x_val is None or not (done % cfg.eval_every == 0 or is_last):
             return
@@ -341,7 +338,7 @@ def _run(
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
         accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
         on_log=on_log, callback=user_callback if callback is not None else None,
-        before_step=before_step, progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
+        progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
     )
     final_model = published.get("model", model.eval())
     tok = CATokTokenizer(model_config, normalizer, final_model)
