@@ -394,9 +394,10 @@ def test_linear_code_lr_scale_slows_exactly_the_layers_the_linear_code_sets():
 
     import numpy as np
 
+    from catok.config import OptimConfig
+    from catok.loop import LoopConfig, run_loop
     from catok.model import CATokModel
     from catok.train import LINEAR_CODE_LAYERS, param_groups
-    from catok.training import LoopConfig, run_loop
 
     cfg = _lincode_config()
     model = CATokModel(cfg)
@@ -419,7 +420,7 @@ def test_linear_code_lr_scale_slows_exactly_the_layers_the_linear_code_sets():
         return out.loss, out.metrics
 
     # Adam's first step moves every parameter with a gradient by its group's lr (|m / sqrt(v)| = 1).
-    loop = LoopConfig(steps=1, lr=1e-3, log_every=1, save_every=10**6)
+    loop = LoopConfig(steps=1, optim=OptimConfig(lr=1e-3, warmup_steps=0), log_every=1, save_every=10**6)
     run_loop(model, groups, lambda step, rng: x, loss_fn, loop, None, write_model=lambda folder: None,
              progress=False)
     moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in model.named_parameters()}

@@ -7,20 +7,22 @@ import pytest
 import torch
 
 from catok import CATokTokenizer, get_preset
+from catok.config import OptimConfig
 from catok.data import EpisodeData
 from catok.data.episodes import EpisodeSplit
+from catok.loop import LoopConfig, lr_factor, schedule_progress
 from catok.train import train
-from catok.training import LoopConfig, lr_factor, schedule_progress
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _factor(step, cfg, elapsed=0.0):
-    return lr_factor(step, schedule_progress(step, elapsed, cfg), cfg.warmup_steps, cfg.min_lr_ratio)
+    return lr_factor(step, schedule_progress(step, elapsed, cfg), cfg.optim.warmup_steps,
+                     cfg.optim.min_lr_ratio)
 
 
 def test_lr_schedule_by_steps():
-    cfg = LoopConfig(steps=100, lr=1.0, warmup_steps=10, min_lr_ratio=0.1)
+    cfg = LoopConfig(steps=100, optim=OptimConfig(lr=1.0, warmup_steps=10, min_lr_ratio=0.1))
     assert _factor(0, cfg) == pytest.approx(0.1)
     assert _factor(9, cfg) == pytest.approx(1.0)
     assert _factor(10, cfg) == pytest.approx(1.0)
@@ -30,14 +32,14 @@ def test_lr_schedule_by_steps():
 
 def test_lr_schedule_by_wall_clock():
     """With schedule_seconds the cosine follows elapsed time; warm-up still counts steps."""
-    cfg = LoopConfig(steps=10**9, lr=1.0, warmup_steps=10, min_lr_ratio=0.0, schedule_seconds=100.0)
+    cfg = LoopConfig(steps=10**9, optim=OptimConfig(lr=1.0, warmup_steps=10), schedule_seconds=100.0)
     assert _factor(0, cfg, elapsed=0.0) == pytest.approx(0.1)  # warm-up: (0 + 1) / 10
     assert _factor(5, cfg, elapsed=50.0) == pytest.approx(0.5)  # min(warm-up 0.6, cosine 0.5)
     assert _factor(500, cfg, elapsed=25.0) == pytest.approx(0.5 * (1 + np.cos(np.pi * 0.25)))
     assert _factor(500, cfg, elapsed=50.0) == pytest.approx(0.5)
     assert _factor(500, cfg, elapsed=150.0) == pytest.approx(0.0)  # clamped past the budget
     # a step cap reached before the time is up ends the schedule too
-    capped = LoopConfig(steps=1000, lr=1.0, schedule_seconds=100.0)
+    capped = LoopConfig(steps=1000, optim=OptimConfig(lr=1.0, warmup_steps=0), schedule_seconds=100.0)
     assert schedule_progress(750, 10.0, capped) == pytest.approx(0.75)
 
 

@@ -16,14 +16,14 @@ from safetensors.torch import load_file
 from catok import get_preset
 from catok.data import load_data
 from catok.data.episodes import ChunkDataset
-from catok.train import train, validation_metrics
-from catok.training import (
+from catok.loop import (
     CHECKPOINT_DIR,
     PREVIOUS_CHECKPOINT_DIR,
     CheckpointError,
     WeightEMA,
     verify_checkpoint,
 )
+from catok.train import train, validation_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS, SAVE_EVERY = 60, 10

@@ -485,17 +485,50 @@ def _drop_retired(data: dict[str, Any]) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one training run (not part of the saved architecture)."""
+class OptimConfig:
+    """AdamW with linear warm-up and cosine decay: the optimizer settings every trainer of the package
+    shares (the tokenizer's ``TrainConfig``, the policy's and OAT's train configs extend it with their
+    own defaults; ``catok.loop.run_loop`` reads it)."""
 
-    steps: int = 6000
-    batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-2
     warmup_steps: int = 200
+    # The cosine decays from lr to lr * min_lr_ratio.
     min_lr_ratio: float = 0.0
-    grad_clip: float = 1.0
+    # Clip the global gradient norm to this (None: no clipping).
+    grad_clip: float | None = 1.0
     betas: tuple[float, float] = (0.9, 0.99)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lr, bool) or not (isinstance(self.lr, int | float) and self.lr > 0):
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+        if not (isinstance(self.weight_decay, int | float) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        warmup = self.warmup_steps
+        if not isinstance(warmup, int) or isinstance(warmup, bool) or warmup < 0:
+            raise ValueError(f"warmup_steps must be an int >= 0, got {self.warmup_steps!r}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be positive or None, got {self.grad_clip!r}")
+        betas = tuple(self.betas)  # a JSON list when loaded
+        if len(betas) != 2 or not all(0.0 <= b < 1.0 for b in betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+        object.__setattr__(self, "betas", betas)
+
+    @property
+    def optim(self) -> OptimConfig:
+        """The optimizer settings alone (what ``catok.loop.LoopConfig`` takes)."""
+        return OptimConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(OptimConfig)})
+
+
+@dataclass(frozen=True)
+class TrainConfig(OptimConfig):
+    """Settings of one training run (not part of the saved architecture); the optimizer's are
+    ``OptimConfig``'s."""
+
+    steps: int = 6000
+    batch_size: int = 64
     stride: int = 1
     val_fraction: float = 0.1
     eval_every: int = 1000
@@ -524,6 +557,7 @@ class TrainConfig:
     linear_code_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         scale = self.linear_code_lr_scale
         if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 <= scale <= 1.0):
             raise ValueError(f"linear_code_lr_scale must be in [0, 1], got {self.linear_code_lr_scale!r}")

@@ -3,14 +3,9 @@
 Works in normalized action space; ``CATokTokenizer`` wraps it with the normalizer and input checks.
 
 Decoding has two paths with the same outputs (within float rounding; tests hold them to 1e-5):
-the plain one, and the lean one (the default, ``lean_decode``) that runs in eval mode without
-autograd and reuses what does not depend on the ids: the codebook projected back to width for
-every code (so looking tokens up is a gather), and per Euler time the decoder's ``step_constants``
-(and with x_0 = 0 its ``zero_start``). These are built on first use and rebuilt whenever a tensor
-they were computed from changes (its version counter or storage: an optimizer step, an EMA
-codebook update, ``load_state_dict``, ``to()``), so they never go stale; ``train()`` drops them too.
-The one change they cannot see is an in-place edit through ``.data``, which bypasses the version
-counter: call ``clear_decode_cache()`` after one.
+the plain one, and the lean one (the default, ``lean_decode``; ``catok.lean``) that runs in eval
+mode without autograd and reuses what does not depend on the ids. ``train()`` drops its tables; call
+``clear_decode_cache()`` after an in-place edit through ``.data``.
 """
 
 from __future__ import annotations
@@ -24,8 +19,9 @@ from torch import nn
 from . import flow
 from .allocation import MIN_COMPONENT_RANGE, discrete_pattern_table, principal_components  # noqa: F401
 from .config import CATokConfig
-from .decoder import FlowDecoder, StepConstants
+from .decoder import FlowDecoder
 from .encoder import DualStreamEncoder
+from .lean import LeanCache, LeanTables, decode_lean
 from .quantizer import make_quantizer
 
 
@@ -41,16 +37,6 @@ def dct_matrix(n: int) -> torch.Tensor:
 class LossOutput(NamedTuple):
     loss: torch.Tensor
     metrics: dict[str, torch.Tensor]  # 0-d tensors: read them (a host sync) only when logging
-
-
-class LeanTables(NamedTuple):
-    """What lean decoding reuses across calls, valid for the weights it was built from (``key``)."""
-
-    key: tuple
-    codes: torch.Tensor  # (C, W) phi(e) of every code
-    steps: dict[int, list[StepConstants]]  # num_steps -> one per Euler time
-    start: tuple  # ``FlowDecoder.zero_start`` at t = 0
-
 
 
 class CATokModel(nn.Module):
@@ -75,19 +61,23 @@ class CATokModel(nn.Module):
             size = config.quantizer.codebook_size
             self.register_buffer("patterns", torch.zeros(size, config.horizon, len(dims)))
         self.lean_decode = True
-        self._lean: LeanTables | None = None
-        self._lean_src: list[torch.Tensor] | None = None
+        self._lean_cache = LeanCache()
 
     def train(self, mode: bool = True) -> CATokModel:
         """``nn.Module.train``; ``train()`` also drops the lean-decoding tables."""
-        self._lean_src = None  # look up again which tensors the tables come from (one may be new)
+        self._lean_cache.forget_sources()  # look up again which tensors the tables come from
         if mode:
-            self._lean = None
+            self._lean_cache.tables = None
         return super().train(mode)
 
     def clear_decode_cache(self) -> None:
         """Drop the lean-decoding tables (they are rebuilt on the next decode)."""
-        self._lean, self._lean_src = None, None
+        self._lean_cache.clear()
+
+    @property
+    def _lean(self) -> LeanTables | None:
+        """The lean-decoding tables built so far (None before the first lean decode)."""
+        return self._lean_cache.tables
 
     def quantize(self, x1: torch.Tensor):
         """Normalized chunks (B, H, D) -> the bottleneck's ``VQOutput`` (a ``linear_code`` quantizer
@@ -229,7 +219,7 @@ class CATokModel(nn.Module):
     ) -> torch.Tensor:
         lean = self.lean_decode if lean is None else lean
         if lean and not (self.training or self.decoder.training) and not torch.is_grad_enabled():
-            tables = self._lean_tables()
+            tables = self._lean_cache.tables_for(self)
             if tables is not None:
                 return self._decode_lean(tables, indices, num_steps, x0, keep)
         tokens = self.quantizer.lookup(indices)  # (B, K, W)
@@ -245,37 +235,6 @@ class CATokModel(nn.Module):
             )
         return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
 
-    # ---- lean decoding ---------------------------------------------------------------------------
-    def _lean_sources(self) -> list[torch.Tensor]:
-        """The tensors the tables are computed from (looked up again after ``train()``/``eval()``)."""
-        if self._lean_src is None:
-            q = self.quantizer
-            self._lean_src = [q.codebook, q.proj_out.weight, q.proj_out.bias, *self.decoder.cached_tensors()]
-        return self._lean_src
-
-    def _lean_tables(self) -> LeanTables | None:
-        """The tables for the current weights, rebuilt when a source tensor changed (in place: its
-        version counter; moved or cast: its storage); None when the weights are inference tensors,
-        which keep no version counter."""
-        try:
-            key = tuple((p._version, p.data_ptr()) for p in self._lean_sources())
-        except RuntimeError:
-            return None
-        if self._lean is None or self._lean.key != key:
-            with torch.no_grad():
-                codes = self.quantizer.proj_out(self.quantizer.codebook)  # (C, W)
-                first = self._step_list(1)
-                self._lean = LeanTables(key, codes, {1: first}, self.decoder.zero_start(first[0]))
-        return self._lean
-
-    def _step_list(self, num_steps: int) -> list[StepConstants]:
-        times, _ = flow.euler_grid(num_steps)
-        like = self.decoder.x_pos
-        return [
-            self.decoder.step_constants(torch.full((1,), t, dtype=like.dtype, device=like.device))
-            for t in times
-        ]
-
     def _decode_lean(
         self,
         tables: LeanTables,
@@ -284,28 +243,7 @@ class CATokModel(nn.Module):
         x0: torch.Tensor | None,
         keep: torch.Tensor | None,
     ) -> torch.Tensor:
-        """``decode`` from the tables: the same Euler solve with the t-only work done once."""
-        _, dt = flow.euler_grid(num_steps)
-        if num_steps not in tables.steps:
-            if len(tables.steps) >= 16:
-                tables.steps.clear()
-            tables.steps[num_steps] = self._step_list(num_steps)
-        steps = tables.steps[num_steps]
-        tokens = self.quantizer.table_lookup(indices, tables.codes)  # (B, K, W)
-        if keep is not None:
-            tokens = flow.apply_token_mask(tokens, keep)
-        context = tokens + self.decoder.token_pos  # (B, K, W)
-        if self.config.decoder.objective == "direct":  # one pass at t = 0 on the input 0
-            return self.decoder.forward_step(None, tables.steps[1][0], context, tables.start)
-        shape = (indices.shape[0], self.config.horizon, self.config.action_dim)
-        x = x0 if x0 is not None else context.new_zeros(shape)  # (B, H, D)
-        for i, step in enumerate(steps):
-            start = tables.start if i == 0 and x0 is None else None
-            v = self.decoder.forward_step(x, step, context, start)  # (B, H, D)
-            if self.config.decoder.prediction == "data":
-                v = (v - x) / (1 - step.t).reshape(-1, 1, 1)
-            x = x + dt * v
-        return x
+        return decode_lean(self, tables, indices, num_steps, x0, keep)
 
     def _direct(self, tokens: torch.Tensor) -> torch.Tensor:
         b = tokens.shape[0]

@@ -1,4 +1,4 @@
-"""Train a CATok tokenizer on the package's one training loop (``catok.training.run_loop``).
+"""Train a CATok tokenizer on the package's one training loop (``catok.loop.run_loop``).
 
 ``train`` takes episodes (it splits them, fits the normalizer on the training episodes and
 validates on held-out ones); ``train_on_chunks`` takes in-memory chunks (the baselines' interface).
@@ -26,10 +26,10 @@ from ._io import atomic_write_bytes, atomic_write_json
 from .allocation import allocated_quantizer
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
+from .loop import LoopConfig, WeightEMA, open_checkpoint, run_loop
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .tokenizer import CATokTokenizer
-from .training import LoopConfig, WeightEMA, open_checkpoint, run_loop
 
 logger = logging.getLogger(__name__)
 
@@ -328,15 +328,14 @@ def _run(
             atomic_write_json(out / "split.json", split)
 
     loop_cfg = LoopConfig(
-        steps=cfg.steps, lr=cfg.lr, warmup_steps=cfg.warmup_steps, min_lr_ratio=cfg.min_lr_ratio,
-        grad_clip=cfg.grad_clip, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
+        steps=cfg.steps, optim=cfg.optim, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
         schedule_seconds=cfg.schedule_seconds, ema_decay=cfg.ema_decay,
     )
     result = run_loop(
         model, param_groups(model, cfg.weight_decay, cfg.linear_code_lr_scale), batch_fn, loss_fn, loop_cfg,
         out,
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
-        accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
+        accelerator=acc, stop_after=stop_after, max_seconds=max_seconds,
         on_log=on_log, callback=user_callback if callback is not None else None,
         progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
     )

@@ -36,6 +36,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .._io import atomic_write_dir, require_files
+from ..config import OptimConfig
 from ..normalize import QuantileNormalizer
 from ..validation import ArrayLike
 from .protocol import (
@@ -108,16 +109,13 @@ class OATConfig:
 
 
 @dataclass(frozen=True)
-class OATTrainConfig:
-    """Settings of an OAT training run (not saved with the tokenizer)."""
+class OATTrainConfig(OptimConfig):
+    """Settings of an OAT training run (not saved with the tokenizer); the optimizer's are
+    ``OptimConfig``'s, with OAT's warm-up."""
 
+    warmup_steps: int = 50
     steps: int = 2000
     batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 1e-2
-    warmup_steps: int = 50
-    grad_clip: float = 1.0
-    betas: tuple[float, float] = (0.9, 0.99)
 
     def replace(self, **changes: Any) -> OATTrainConfig:
         return dataclasses.replace(self, **changes)
@@ -256,7 +254,7 @@ class OATTokenizer(ActionTokenizer):
         ``catok.train`` does with ``schedule_seconds``, and training stops when the time is up;
         with both, progress is the larger of the two fractions.
         """
-        from ..training import LoopConfig, run_loop
+        from ..loop import LoopConfig, run_loop
 
         start = time.perf_counter()  # the budget covers the whole fit, setup included
         cfg = self.train_config
@@ -274,8 +272,8 @@ class OATTokenizer(ActionTokenizer):
         torch.manual_seed(seed)
         self.model = model = OATModel(self.config)
         loop_cfg = LoopConfig(
-            steps=total if by_steps else 10**9, lr=cfg.lr, warmup_steps=max(warmup, 1),
-            grad_clip=cfg.grad_clip,
+            steps=total if by_steps else 10**9,
+            optim=dataclasses.replace(cfg.optim, warmup_steps=max(warmup, 1)),
             log_every=max(total // 20, 1) if by_steps else 100, save_every=10**9, seed=seed,
             schedule_seconds=schedule_seconds,
         )
@@ -283,7 +281,7 @@ class OATTokenizer(ActionTokenizer):
             model, [{"params": list(model.parameters()), "weight_decay": cfg.weight_decay}],
             lambda step, rng: x[torch.from_numpy(rng.integers(0, len(x), cfg.batch_size))],
             lambda m, batch: (m.loss(batch), {}), loop_cfg, None, write_model=lambda folder: None,
-            betas=cfg.betas, progress=progress, desc="oat",
+            progress=progress, desc="oat",
         )
         step = result.steps
         loss = result.history[-1]["loss"] if result.history else float("nan")

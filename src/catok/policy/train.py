@@ -5,7 +5,7 @@ stride 1, encoded under ``torch.no_grad`` by the frozen tokenizer), so no gradie
 tokenizer and its parameters are never in the optimizer. AdamW with warm-up + cosine decay,
 gradient clipping, JSONL logs, atomic checkpoints (``checkpoint/`` is itself a policy folder plus
 ``optimizer.pt`` and ``state.json``), exact resume (every step re-seeds its batch from
-(seed, step, rank)), data parallel via Accelerate: the package's one loop, ``catok.training``.
+(seed, step, rank)), data parallel via Accelerate: the package's one loop, ``catok.loop``.
 """
 
 from __future__ import annotations
@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..config import OptimConfig
 from ..data.episodes import ChunkDataset, EpisodeData
-from ..training import CHECKPOINT_DIR, LoopConfig, open_checkpoint, run_loop
+from ..loop import CHECKPOINT_DIR, LoopConfig, open_checkpoint, run_loop
 from .model import CONFIG_NAME, VLAPolicy
 
 logger = logging.getLogger(__name__)
@@ -33,28 +34,28 @@ __all__ = ["CHECKPOINT_DIR", "PolicyTrainConfig", "build_training_set", "train_p
 
 
 @dataclass(frozen=True)
-class PolicyTrainConfig:
-    """Settings of a policy training run (not saved with the policy's architecture)."""
+class PolicyTrainConfig(OptimConfig):
+    """Settings of a policy training run (not saved with the policy's architecture); the optimizer's
+    are ``OptimConfig``'s, with the policy's defaults."""
 
-    steps: int = 2000
-    batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
     betas: tuple[float, float] = (0.9, 0.95)
+    steps: int = 2000
+    batch_size: int = 64
     seed: int = 0
     log_every: int = 50
     save_every: int = 500
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("steps", "batch_size", "log_every", "save_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"PolicyTrainConfig.{name} must be a positive int, got {v!r}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr!r}")
 
     def replace(self, **changes) -> PolicyTrainConfig:
         return dataclasses.replace(self, **changes)
@@ -240,14 +241,13 @@ def train_policy(
         return callback(done, policy) if callback is not None else None
 
     loop_cfg = LoopConfig(
-        steps=cfg.steps, lr=cfg.lr, warmup_steps=cfg.warmup_steps, min_lr_ratio=cfg.min_lr_ratio,
-        grad_clip=cfg.grad_clip, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
+        steps=cfg.steps, optim=cfg.optim, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
     )
     result = run_loop(
         model, _param_groups(policy, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
         write_model=policy.write_files, publish=lambda ema: publish_policy(policy, out),
         checkpoint_state={"train_config": dataclasses.asdict(cfg)}, resume=resume, accelerator=acc,
-        stop_after=stop_after, betas=cfg.betas,
+        stop_after=stop_after,
         callback=step_callback if (callback is not None or save_at) else None, progress=progress,
         desc="policy", samples_per_step=cfg.batch_size,
     )

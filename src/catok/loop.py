@@ -37,6 +37,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
+from .config import OptimConfig
+
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_DIR = "checkpoint"
@@ -62,10 +64,7 @@ class LoopConfig:
     """
 
     steps: int
-    lr: float
-    warmup_steps: int = 0
-    min_lr_ratio: float = 0.0
-    grad_clip: float | None = 1.0
+    optim: OptimConfig = field(default_factory=OptimConfig)
     log_every: int = 50
     save_every: int = 1000
     seed: int = 0
@@ -75,10 +74,8 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.steps, int) or self.steps <= 0:
             raise ValueError(f"steps must be a positive int, got {self.steps!r}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr!r}")
-        if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not isinstance(self.optim, OptimConfig):
+            raise ValueError(f"LoopConfig.optim must be an OptimConfig, got {self.optim!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.schedule_seconds is not None and not self.schedule_seconds > 0:
@@ -100,7 +97,8 @@ def schedule_progress(step: int, elapsed: float, cfg: LoopConfig) -> float:
     By steps, the cosine starts after the warm-up: (step - warmup) / (steps - warmup). By wall
     clock, elapsed / schedule_seconds (the warm-up is still counted in steps).
     """
-    by_steps = (step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1)
+    warmup = cfg.optim.warmup_steps
+    by_steps = (step - warmup) / max(cfg.steps - warmup, 1)
     if cfg.schedule_seconds is None:
         return by_steps
     return max(elapsed / cfg.schedule_seconds, step / cfg.steps)
@@ -257,10 +255,8 @@ def run_loop(
     accelerator=None,
     stop_after: int | None = None,
     max_seconds: float | None = None,
-    betas: tuple[float, float] = (0.9, 0.99),
     on_log: Callable[[int, dict, WeightEMA | None, bool], None] | None = None,
     callback: Callable[[int], bool | None] | None = None,
-    before_step: Callable[[int, float], None] | None = None,
     progress: bool = True,
     desc: str = "train",
     samples_per_step: int | None = None,
@@ -283,7 +279,6 @@ def run_loop(
         on_log: ``on_log(step, record, ema, is_last)`` on log steps of the main process (always on
             the last step of the call); may add entries (e.g. validation metrics) to ``record``.
         callback: ``callback(step)`` after every step on the main process; True stops training.
-        before_step: ``before_step(step, progress)`` before each step (e.g. a restart policy).
         samples_per_step: global batch size, for the throughput column of the log.
         ema: the caller's ``WeightEMA`` of ``model`` (so that its callbacks can use it); one is made
             from ``cfg.ema_decay`` if None.
@@ -295,7 +290,8 @@ def run_loop(
     out = Path(out) if out is not None else None  # None: in memory only, no log file or checkpoints
     if resume and out is None:
         raise ValueError("resume needs an output folder")
-    optimizer = torch.optim.AdamW(param_groups, lr=cfg.lr, betas=betas)
+    opt = cfg.optim
+    optimizer = torch.optim.AdamW(param_groups, lr=opt.lr, betas=opt.betas)
     if ema is None and cfg.ema_decay > 0:
         ema = WeightEMA(model, cfg.ema_decay)
     start_step = 0
@@ -347,19 +343,17 @@ def run_loop(
     for step in range(start_step, end_step):
         elapsed = time.perf_counter() - t_start
         frac = schedule_progress(step, elapsed, cfg)
-        factor = lr_factor(step, frac, cfg.warmup_steps, cfg.min_lr_ratio)
+        factor = lr_factor(step, frac, opt.warmup_steps, opt.min_lr_ratio)
         for group in optimizer.param_groups:
-            group["lr"] = cfg.lr * factor * group.get("lr_scale", 1.0)
-        if before_step is not None:
-            before_step(step, frac)
+            group["lr"] = opt.lr * factor * group.get("lr_scale", 1.0)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
         rng = np.random.default_rng([cfg.seed, step, rank])
         batch = batch_fn(step, rng)
         loss, metrics = loss_fn(ddp_model, batch)
         optimizer.zero_grad(set_to_none=True)
         acc.backward(loss)
-        if cfg.grad_clip is not None:
-            grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip)
+        if opt.grad_clip is not None:
+            grad_norm = acc.clip_grad_norm_(ddp_model.parameters(), opt.grad_clip)
         optimizer.step()
         if ema is not None:
             ema.update(model)
