@@ -191,7 +191,7 @@ def test_retired_options_load_at_their_kept_value_and_are_refused_otherwise():
     """A config.json written while the retired options existed names them at their defaults (every
     shipped tokenizer does): it loads as today's config. One that set a retired option to anything
     else describes a model this code cannot build: refused, naming the option and what to do."""
-    from catok.config import RETIRED
+    from catok.retired import RETIRED
 
     cfg = get_preset("small").model
     old = cfg.to_dict()

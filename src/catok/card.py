@@ -52,21 +52,20 @@ def _fmt(value: Any, digits: int = 5) -> str:
     return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
 
 
-def _quantizer_row(config: Any) -> str:
-    """The model card's quantizer row for a residual quantizer across the tokens."""
+def _quantizer_row(config: Any, lincode: Any = None) -> str:
+    """The model card's quantizer row for a grid quantizer (residual scalar, or the linear code)."""
     q = config.quantizer
-    if q.token_levels:
-        rows = q.component_token_levels
+    if q.kind != "linear":
+        return (f"residual across the tokens: {q.rvq_groups} latent(s) x {config.num_tokens // q.rvq_groups} "
+                "stages of scalar digits")
+    text = "the linear code of the chunk (principal components on a grid, fitted on the training chunks)"
+    if lincode is not None:
+        rows = lincode.component_token_levels
         numbers = sum(n > 1 for row in rows for n in row)
-        text = (f"one latent per token, levels allocated from the training chunks ({numbers} principal "
-                f"components in {len(rows)} tokens)")
-        if q.discrete_dims:
-            text += f"; token 0 the pattern of the discrete dims {list(q.discrete_dims)}"
-    else:
-        text = (f"residual across the tokens: {q.rvq_groups} latent(s) x {config.num_tokens // q.rvq_groups} "
-                "stages" + (" of scalar digits" if q.kind == "rfsq" else ""))
-    if q.linear_code:
-        text += ", started from the linear code of the training chunks (principal components on the grid)"
+        text += (f": one latent per token, levels allocated from the training chunks ({numbers} principal "
+                 f"components in {len(rows)} tokens)")
+        if lincode.discrete_dims:
+            text += f"; token 0 the pattern of the discrete dims {list(lincode.discrete_dims)}"
     return text
 
 
@@ -89,18 +88,20 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
         rows += [
             (
                 "width, encoder + decoder depth",
-                f"{config.width}, {config.encoder.depth} + {config.decoder.depth}",
+                f"{config.width}, "
+                + (f"{config.encoder.depth}" if config.quantizer.kind != "linear" else "no encoder")
+                + f" + {config.decoder.depth}",
             ),
             (
                 ("code dim", str(config.quantizer.code_dim))
-                if not config.quantizer.grid
-                else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels)
-                      if not config.quantizer.token_levels
-                      else "per token, allocated (config.json: quantizer.token_levels)")
+                if config.quantizer.kind == "vq"
+                else ("FSQ levels", " x ".join(str(n) for n in config.quantizer.fsq_levels))
+                if config.quantizer.kind == "rfsq"
+                else ("levels", "per token, allocated from the training chunks (lincode.json)")
             ),
             *(
-                [("quantizer", _quantizer_row(config))]
-                if config.quantizer.kind == "rfsq"
+                [("quantizer", _quantizer_row(config, getattr(tokenizer.model, "lincode", None)))]
+                if config.quantizer.grid
                 else []
             ),
             (

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from .retired import drop_retired
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -63,58 +65,24 @@ class QuantizerConfig:
     # chunk, each number bounded to (-1, 1); stage s of a latent is one base-L digit of every number,
     # so K / G stages give each number L^(K/G) levels on a fixed grid (no codebook to learn or die,
     # every id sequence decodes). Needs code_dim == len(fsq_levels) and l2_normalize=False.
-    kind: Literal["vq", "rfsq"] = "vq"
+    # "linear": the linear code (beyond the paper; ``catok.lincode``, docs/recipe.md, "The linear code
+    # path"): no encoder; each token is the grid cell of code_dim numbers (at most codebook_size
+    # ids), the principal components of the chunk with levels allocated per token, all fitted on the
+    # training chunks by ``catok train`` and saved beside the normalizer (lincode.json,
+    # lincode.safetensors). Needs l2_normalize=False; decodes by x-prediction.
+    kind: Literal["vq", "rfsq", "linear"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
     # "rfsq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
-    # "rfsq" only (beyond the paper; docs/recipe.md, "The linear code path"): a linear map of the
-    # whole chunk is added to psi's output, each number is bounded by a straight-through clip to
-    # [-1, 1] in place of tanh, and training starts from the linear code of the training chunks
-    # (``CATokModel.init_linear_code``: principal components on the grid, the numbers with more
-    # levels taking the components of more variance, and the decoder's linear read their inverse).
-    # Needs the decoder's linear read and x-prediction.
-    linear_code: bool = False
-    # linear_code only: each component's grid spans its training range widened by this fraction of
-    # the range on each side, so that held-out chunks a little beyond the training chunks are not
-    # clipped (docs/recipe.md, "A margin on the grid"); 0 is the training range itself.
-    linear_code_margin: float = 0.0
-    # "rfsq" only (beyond the paper; docs/recipe.md, "Allocated levels"): the levels of each token,
-    # one tuple of code_dim levels per token (1 = the number is not used), each token its own latent
-    # of one stage (rvq_groups = num_tokens); the product of a token's levels is at most
-    # codebook_size. Empty: every token has ``fsq_levels``. With ``allocate_levels`` and
-    # ``linear_code``, ``catok train`` fills it from the training chunks before step 1
-    # (``catok.allocation.allocate_token_levels``: the bits of the K tokens given greedily to the
-    # principal components where they remove the most training error) and saves it in config.json.
-    token_levels: tuple[tuple[int, ...], ...] = ()
-    allocate_levels: bool = False
-    # "rfsq" with linear_code and one latent per token only (beyond the paper; docs/recipe.md,
-    # "Discrete dims in a token of their own"): token 0 codes the discrete dims' part of the chunk
-    # (a gripper's open/closed over the H steps) as the nearest of up to codebook_size patterns, the
-    # most frequent ones of the training chunks, and decoding writes that pattern into those dims;
-    # the principal components are taken over the other dims. ``catok train`` fills
-    # ``discrete_dims`` with the dims it finds discrete (``TrainConfig.discrete_levels``); with none,
-    # every token codes the components as before.
-    discrete_patterns: bool = False
-    discrete_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        self._check_token_levels()
-        if not isinstance(self.linear_code, bool):
-            raise ValueError(f"QuantizerConfig.linear_code must be a bool, got {self.linear_code!r}")
-        if self.linear_code and self.kind != "rfsq":
-            raise ValueError(f"QuantizerConfig.linear_code needs kind='rfsq', got kind={self.kind!r}")
-        margin = self.linear_code_margin
-        if isinstance(margin, bool) or not (isinstance(margin, (int, float)) and 0.0 <= margin <= 1.0):
+        if self.kind not in ("vq", "rfsq", "linear"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'rfsq' or 'linear', got {self.kind!r}")
+        if self.kind != "vq" and self.l2_normalize:
             raise ValueError(
-                f"QuantizerConfig.linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}"
-            )
-        if self.kind not in ("vq", "rfsq"):
-            raise ValueError(f"QuantizerConfig.kind must be 'vq' or 'rfsq', got {self.kind!r}")
-        if self.kind == "rfsq" and self.l2_normalize:
-            raise ValueError(
-                "QuantizerConfig.kind='rfsq' quantizes each number on a fixed grid in (-1, 1), not on "
-                "the unit sphere: set l2_normalize=False"
+                f"QuantizerConfig.kind={self.kind!r} quantizes each number on a fixed grid in (-1, 1), not "
+                "on the unit sphere: set l2_normalize=False"
             )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
@@ -122,7 +90,9 @@ class QuantizerConfig:
             raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rfsq', got kind={self.kind!r}")
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
-        if self.grid:
+        if self.kind == "linear" and self.codebook_size < 2:
+            raise ValueError(f"a linear code's token needs codebook_size >= 2, got {self.codebook_size!r}")
+        if self.kind == "rfsq":
             if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in levels):
                 raise ValueError(f"fsq_levels must be ints >= 2 for kind={self.kind!r}, got {levels!r}")
             if math.prod(levels) != self.codebook_size:
@@ -130,82 +100,16 @@ class QuantizerConfig:
                     f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
                     f"{self.codebook_size}; set codebook_size to their product"
                 )
-        if self.kind == "rfsq" and self.code_dim != len(levels):
-            raise ValueError(
-                f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
-                f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
-            )
-
-    def _check_token_levels(self) -> None:
-        if not isinstance(self.allocate_levels, bool):
-            raise ValueError(f"QuantizerConfig.allocate_levels must be a bool, got {self.allocate_levels!r}")
-        if self.allocate_levels and not self.linear_code:
-            raise ValueError("QuantizerConfig.allocate_levels allocates over the linear code's principal "
-                             "components: it needs linear_code=True")
-        try:  # JSON lists when loaded from config.json
-            table = tuple(tuple(row) for row in self.token_levels)
-        except TypeError:
-            raise ValueError(f"QuantizerConfig.token_levels must be a sequence of level tuples, got "
-                             f"{self.token_levels!r}") from None
-        object.__setattr__(self, "token_levels", table)
-        self._check_discrete()
-        if not table:
-            return
-        if self.kind != "rfsq":
-            raise ValueError(f"QuantizerConfig.token_levels needs kind='rfsq', got kind={self.kind!r}")
-        if self.rvq_groups != len(table):
-            raise ValueError(f"QuantizerConfig.token_levels gives each of its {len(table)} tokens a latent "
-                             f"of its own, so rvq_groups must be {len(table)}, got {self.rvq_groups}")
-        for k, row in enumerate(table):
-            if len(row) != self.code_dim or any(
-                not isinstance(n, int) or isinstance(n, bool) or n < 1 for n in row
-            ):
+            if self.code_dim != len(levels):
                 raise ValueError(
-                    f"token_levels[{k}] must be {self.code_dim} (code_dim) ints >= 1, got {row!r}"
+                    f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
+                    f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
                 )
-            if math.prod(row) > self.codebook_size or math.prod(row) < 2:
-                raise ValueError(f"token_levels[{k}] = {row} gives {math.prod(row)} ids; a token needs "
-                                 f"2 to codebook_size = {self.codebook_size}")
-
-    def _check_discrete(self) -> None:
-        if not isinstance(self.discrete_patterns, bool):
-            raise ValueError(
-                f"QuantizerConfig.discrete_patterns must be a bool, got {self.discrete_patterns!r}"
-            )
-        dims = tuple(self.discrete_dims)  # a JSON list when loaded from config.json
-        object.__setattr__(self, "discrete_dims", dims)
-        if self.discrete_patterns and not (self.linear_code and (self.allocate_levels or self.token_levels)):
-            raise ValueError("QuantizerConfig.discrete_patterns needs linear_code=True and one latent per "
-                             "token (allocate_levels=True or token_levels)")
-        if dims and not self.discrete_patterns:
-            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs discrete_patterns=True")
-        if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in dims) or list(dims) != sorted(
-            set(dims)
-        ):
-            raise ValueError(
-                f"QuantizerConfig.discrete_dims must be distinct ints >= 0 in order, got {dims!r}"
-            )
-        if dims and not self.token_levels:
-            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs token_levels, token 0 the pattern "
-                             f"token {self.pattern_row} (catok train allocates both together)")
-        if dims and tuple(self.token_levels[0]) != self.pattern_row:
-            raise ValueError(f"with discrete_dims, token 0 codes the patterns: token_levels[0] must be "
-                             f"{self.pattern_row}, got {tuple(self.token_levels[0])}")
-
-    @property
-    def component_token_levels(self) -> tuple[tuple[int, ...], ...]:
-        """``token_levels`` of the tokens that code principal components (all but the pattern token)."""
-        return self.token_levels[1:] if self.discrete_dims else self.token_levels
-
-    @property
-    def pattern_row(self) -> tuple[int, ...]:
-        """The levels of the pattern token (token 0 with ``discrete_dims``): one number of |C| levels."""
-        return (self.codebook_size,) + (1,) * (self.code_dim - 1)
 
     @property
     def grid(self) -> bool:
-        """A fixed grid of codes ("rfsq"): nothing to fit, no entry can die."""
-        return self.kind == "rfsq"
+        """A fixed grid of codes ("rfsq", "linear"): no entry to fill with data, none can die."""
+        return self.kind in ("rfsq", "linear")
 
 
 @dataclass(frozen=True)
@@ -314,33 +218,10 @@ class CATokConfig:
                 f"factorized codes need code_dim < width, got code_dim={self.quantizer.code_dim}, "
                 f"width={self.width}"
             )
-        if self.quantizer.allocate_levels and self.quantizer.rvq_groups != self.num_tokens:
-            raise ValueError(
-                f"quantizer.allocate_levels gives each token a latent of its own: rvq_groups must be "
-                f"num_tokens = {self.num_tokens}, got {self.quantizer.rvq_groups}"
-            )
-        if any(i >= self.action_dim for i in self.quantizer.discrete_dims):
-            raise ValueError(f"quantizer.discrete_dims {self.quantizer.discrete_dims} must be below "
-                             f"action_dim = {self.action_dim}")
-        if self.quantizer.discrete_dims and self.num_tokens < 2:
-            raise ValueError("quantizer.discrete_dims takes token 0 for the patterns: num_tokens must be "
-                             f">= 2, got {self.num_tokens}")
-        if self.quantizer.token_levels and len(self.quantizer.token_levels) != self.num_tokens:
-            raise ValueError(
-                f"quantizer.token_levels has {len(self.quantizer.token_levels)} tokens but num_tokens is "
-                f"{self.num_tokens}"
-            )
         if self.num_tokens % self.quantizer.rvq_groups:
             raise ValueError(
                 f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
                 f"{self.quantizer.rvq_groups} (each latent gets num_tokens / rvq_groups stages)"
-            )
-        reads = self.decoder.linear_read and self.decoder.prediction == "data"
-        if self.quantizer.linear_code and not reads:
-            raise ValueError(
-                "quantizer.linear_code starts the decoder from a linear read of the tokens: it needs "
-                f"decoder.linear_read=True and decoder.prediction='data', got linear_read="
-                f"{self.decoder.linear_read!r}, prediction={self.decoder.prediction!r}"
             )
         for name, heads in (("encoder", self.encoder.num_heads), ("decoder", self.decoder.num_heads)):
             if self.width % heads:
@@ -377,21 +258,9 @@ class CATokConfig:
         keeps its stages per latent, the depth of each latent's refinement, and gets ``K / stages``
         latents, so more tokens buy more numbers at the same precision rather than finer digits of
         the same numbers. A K that is not a multiple of the stages is refused, naming the valid ones.
-        Allocated levels (``quantizer.allocate_levels``) and the discrete dims beside them are
-        dropped, to be found again for the new K by ``catok train``; fixed ``token_levels`` of another
-        K are refused.
+        A linear code is fitted for its K by ``catok train``.
         """
         groups = self.quantizer.rvq_groups
-        q = self.quantizer
-        if q.token_levels and num_tokens != self.num_tokens:
-            if not q.allocate_levels:
-                raise ValueError(
-                    f"num_tokens {num_tokens!r}: quantizer.token_levels fixes the levels of "
-                    f"{self.num_tokens} tokens; set new token_levels, or allocate_levels=True to "
-                    "allocate them again from the training chunks"
-                )
-            q = dataclasses.replace(q, token_levels=(), discrete_dims=())  # both found again by train
-            return self.replace(quantizer=q).with_num_tokens(num_tokens)
         if groups == 1:
             return self.replace(num_tokens=num_tokens)
         stages = self.num_tokens // groups
@@ -419,7 +288,7 @@ class CATokConfig:
             "decoder": DecoderConfig,
             "loss": LossConfig,
         }
-        data = _drop_retired(data)
+        data = drop_retired(data)
         kwargs: dict[str, Any] = {"decode_clamp": False}  # absent from configs saved before it
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known
@@ -436,52 +305,6 @@ class CATokConfig:
             else:
                 kwargs[key] = value
         return cls(**kwargs)
-
-
-# Options that lost their experiment and left the code (docs/recipe.md, "Retired options"), with
-# the value that is the behaviour kept: a config.json that names one at that value loads (it is
-# dropped); any other value is refused, since this code can no longer build what it describes.
-RETIRED_LAST_COMMIT = "e1e1ac9"
-RETIRED: dict[tuple[str, str], Any] = {
-    ("", "decode_x0"): "zeros",
-    ("quantizer", "center"): False,
-    ("quantizer", "reassign_after_update"): True,
-    ("loss", "t_zero_fraction"): 0.0,
-    ("loss", "t_loc"): 0.0,  # read only by the non-uniform draws of t_sampling
-    ("loss", "t_scale"): 1.0,
-    ("loss", "t_sampling"): "uniform",
-    ("loss", "norm"): "l1",
-}
-RETIRED_KINDS = ("fsq", "rvq")
-
-
-def _retired_error(name: str, value: Any) -> ValueError:
-    return ValueError(
-        f"config.json sets {name}={value!r}, a retired option this version of catok cannot build "
-        f"(it last existed in commit {RETIRED_LAST_COMMIT}; docs/recipe.md, \"Retired options\"): "
-        "retrain the tokenizer with a current preset, or load it with catok at that commit"
-    )
-
-
-def _drop_retired(data: dict[str, Any]) -> dict[str, Any]:
-    """``data`` (a config.json's fields) without the retired options at their kept values; a retired
-    option at any other value raises ValueError naming it."""
-    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
-    kind = data.get("quantizer", {}).get("kind") if isinstance(data.get("quantizer"), dict) else None
-    if kind in RETIRED_KINDS:
-        raise _retired_error("quantizer.kind", kind)
-    loss = data.get("loss")
-    uniform = not isinstance(loss, dict) or loss.get("t_sampling", "uniform") == "uniform"
-    for (section, name), kept in RETIRED.items():
-        holder = data if not section else data.get(section)
-        if not isinstance(holder, dict) or name not in holder:
-            continue
-        value = holder.pop(name)
-        if name in ("t_loc", "t_scale") and uniform:  # the uniform draw never read them
-            continue
-        if value != kept:
-            raise _retired_error(f"{section}.{name}" if section else name, value)
-    return data
 
 
 @dataclass(frozen=True)
@@ -549,18 +372,17 @@ class TrainConfig(OptimConfig):
     # open or closed) are recorded as discrete in the normalizer, and decoding snaps them to the
     # nearest recorded value (catok.normalize; beyond the paper). 0 = off (8 in `small-rvq`).
     discrete_levels: int = 0
-    # With quantizer.linear_code: the learning rate of the layers the linear code sets (psi, phi,
-    # the linear map of the chunk, the decoder's linear read and the slot embeddings it reads) is
-    # the schedule's times this, so that the start is refined rather than overwritten; 0 keeps
-    # them as they start: the ids stay the linear code's and the networks learn to decode them
-    # better (docs/recipe.md, "The linear code path").
-    linear_code_lr_scale: float = 1.0
+    # quantizer.kind "linear" only: each principal component's grid spans its training range
+    # widened by this fraction of the range on each side, so that held-out chunks a little beyond
+    # the training chunks are not clipped (docs/recipe.md, "A margin on the grid"); 0 is the
+    # training range itself. The discrete dims (``discrete_levels``) get the pattern token.
+    linear_code_margin: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        scale = self.linear_code_lr_scale
-        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 <= scale <= 1.0):
-            raise ValueError(f"linear_code_lr_scale must be in [0, 1], got {self.linear_code_lr_scale!r}")
+        margin = self.linear_code_margin
+        if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0.0 <= margin <= 1.0):
+            raise ValueError(f"linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}")
         if self.steps <= 0:
             raise ValueError(f"steps must be positive, got {self.steps}")
         if self.batch_size <= 0:

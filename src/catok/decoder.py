@@ -15,6 +15,7 @@ Axes: B batch, H horizon, D action dims, K tokens, W width.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -24,6 +25,9 @@ from torch import nn
 from . import flow
 from .config import CATokConfig
 from .mmdit import JointBlock, TimestepEmbedding, modulate
+
+# A fixed read of the tokens: active tokens (B or 1, K) bool, or None when all are -> (B, H, D).
+ReadFn = Callable[[torch.Tensor | None], torch.Tensor]
 
 
 class StepConstants(NamedTuple):
@@ -104,17 +108,23 @@ class FlowDecoder(nn.Module):
         k = torch.where(torch.rand(batch, device=device) < self.tail_dropout_prob, k, self.num_tokens)
         return torch.arange(self.num_tokens, device=device)[None] < k[:, None]
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        """x_t (B, H, D), t (B,), tokens (B, K, W) = phi(e_c) -> velocity (B, H, D)."""
-        cond = flow.apply_token_mask(tokens, self.active_tokens(t)) + self.token_pos  # (B, K, W)
-        read = self._read(cond)
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, tokens: torch.Tensor, read: ReadFn | None = None
+    ) -> torch.Tensor:
+        """x_t (B, H, D), t (B,), tokens (B, K, W) = phi(e_c) -> velocity (B, H, D) (or x_1 with
+        x-prediction). ``read``: a fixed read of the tokens (the linear code's), called with the
+        active tokens (B, K) and added to the output."""
+        active = self.active_tokens(t)  # (B, K)
+        cond = flow.apply_token_mask(tokens, active) + self.token_pos  # (B, K, W)
+        own = self._read(cond)
         x = self.x_in(x_t) + self.x_pos  # (B, H, W)
         temb = self.t_embed(t)  # (B, W)
         for block in self.blocks:
             x, cond = block(x, cond, temb)
         shift, scale = self.final_mod(F.silu(temb)).chunk(2, dim=-1)
         out = self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
-        return out if read is None else out + read
+        out = out if own is None else out + own
+        return out if read is None else out + read(active)
 
     def _read(self, cond: torch.Tensor) -> torch.Tensor | None:
         """The linear read (B, H, D) of the masked conditioning stream cond (B, K, W), or None."""
@@ -164,16 +174,18 @@ class FlowDecoder(nn.Module):
         step: StepConstants,
         context: torch.Tensor,
         start: tuple[torch.Tensor, tuple] | None = None,
+        read: ReadFn | None = None,
     ) -> torch.Tensor:
         """``forward`` at the time of ``step``: x_t (B, H, D) (None with ``start``, the zero input's
-        ``zero_start``), context = tokens + token_pos (B, K, W) -> velocity (B, H, D).
+        ``zero_start``), context = tokens + token_pos (B, K, W) -> velocity (B, H, D); ``read`` as in
+        ``forward`` (called with the step's active tokens, None when all are).
 
         A masked token's context is its slot embedding alone, as in ``forward``
         (``apply_token_mask`` then ``+ token_pos``)."""
         cond = context
         if step.active is not None:
             cond = torch.where(step.active[..., None], context, self.token_pos)  # (B, K, W)
-        read = self._read(cond)
+        own = self._read(cond)
         if start is None:
             x, qkv = self.x_in(x_t) + self.x_pos, None  # (B, H, W)
         else:
@@ -182,4 +194,5 @@ class FlowDecoder(nn.Module):
             x, cond = block.modulated(x, cond, *step.mods[i], qkv if i == 0 else None)
         shift, scale = step.final
         out = self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
-        return out if read is None else out + read
+        out = out if own is None else out + own
+        return out if read is None else out + read(step.active)

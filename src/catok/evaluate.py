@@ -10,6 +10,7 @@ import torch
 
 from . import metrics
 from .breakdown import error_breakdown
+from .model import CATokModel
 from .search import check_search
 from .tokenizer import CATokTokenizer
 
@@ -123,3 +124,40 @@ def format_report(report: dict) -> str:
             + ", ".join(f"{k} {v:,.0f}" for k, v in t.items() if k != "threads")
         )
     return "\n".join(lines)
+
+
+def validation_metrics(
+    model: CATokModel, x_val: torch.Tensor, decode_steps: tuple[int, ...] = (1, 10)
+) -> dict:
+    """Held-out loss (fixed seed), MSE/VRR (normalized units) and codebook usage."""
+    model.eval()
+    with torch.no_grad():
+        state = torch.get_rng_state()
+        torch.manual_seed(12345)
+        val_loss = float(model.loss(x_val).loss)
+        torch.set_rng_state(state)
+        ids = model.encode(x_val)
+        out: dict = {
+            "val_loss": val_loss,
+            **{
+                f"val_{k}": v
+                for k, v in metrics.codebook_stats(ids.cpu().numpy(), model.config.vocab_size).items()
+            },
+        }
+        for steps in decode_steps:
+            rec = metrics.reconstruction_metrics(model.decode(ids, steps).cpu().numpy(), x_val.cpu().numpy())
+            out[f"val_mse_steps{steps}"] = rec["mse"]
+            out[f"val_vrr_steps{steps}"] = rec["vrr"]
+        out["live_codes"] = int(
+            (model.quantizer.ema_count >= model.config.quantizer.dead_code_threshold).sum()
+        )
+    model.train()
+    return out
+
+
+def _fit_mse(model: CATokModel, x: torch.Tensor) -> float:
+    model.eval()
+    with torch.no_grad():
+        pred = model.decode(model.encode(x), 1)
+    model.train()
+    return float(((pred - x) ** 2).mean())

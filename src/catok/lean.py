@@ -103,14 +103,16 @@ def decode_lean(
     if keep is not None:
         tokens = flow.apply_token_mask(tokens, keep)
     context = tokens + model.decoder.token_pos  # (B, K, W)
+    read = model.fixed_read(indices, keep)  # the linear code's read, None for the learned bottlenecks
+    kw = {} if read is None else {"read": read}
     if cfg.decoder.objective == "direct":  # one pass at t = 0 on the input 0
         if 1 not in tables.steps:
             tables.steps[1] = step_list(model, 1)
-        return model.decoder.forward_step(None, tables.steps[1][0], context, tables.start)
+        return model.decoder.forward_step(None, tables.steps[1][0], context, tables.start, **kw)
     x = x0 if x0 is not None else context.new_zeros(indices.shape[0], cfg.horizon, cfg.action_dim)
     for i, step in enumerate(steps):
         start = tables.start if i == 0 and x0 is None else None
-        v = model.decoder.forward_step(x, step, context, start)  # (B, H, D)
+        v = model.decoder.forward_step(x, step, context, start, **kw)  # (B, H, D)
         if cfg.decoder.prediction == "data":
             v = (v - x) / (1 - step.t).reshape(-1, 1, 1)
         x = x + dt * v

@@ -345,7 +345,7 @@ def run_loop(
         frac = schedule_progress(step, elapsed, cfg)
         factor = lr_factor(step, frac, opt.warmup_steps, opt.min_lr_ratio)
         for group in optimizer.param_groups:
-            group["lr"] = opt.lr * factor * group.get("lr_scale", 1.0)
+            group["lr"] = opt.lr * factor
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)
         rng = np.random.default_rng([cfg.seed, step, rank])
         batch = batch_fn(step, rng)

@@ -1,5 +1,9 @@
 """CATokModel: encoder -> factorized VQ -> flow-matching decoder, and the training loss.
 
+A linear-code model (``QuantizerConfig.kind = "linear"``, ``catok.lincode``) has no encoder: its
+bottleneck ``LinearCode`` reads the chunk itself, and its fixed linear read of the tokens is added
+to the decoder's output.
+
 Works in normalized action space; ``CATokTokenizer`` wraps it with the normalizer and input checks.
 
 Decoding has two paths with the same outputs (within float rounding; tests hold them to 1e-5):
@@ -11,17 +15,18 @@ mode without autograd and reuses what does not depend on the ids. ``train()`` dr
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from . import flow
-from .allocation import MIN_COMPONENT_RANGE, discrete_pattern_table, principal_components  # noqa: F401
 from .config import CATokConfig
 from .decoder import FlowDecoder
 from .encoder import DualStreamEncoder
 from .lean import LeanCache, LeanTables, decode_lean
+from .lincode import LinearCode, LinearCodeState
 from .quantizer import make_quantizer
 
 
@@ -43,23 +48,29 @@ class CATokModel(nn.Module):
     """Encoder -> factorized VQ -> flow decoder.
 
     ``lean_decode`` (default True): ``decode`` takes the lean path when a call does not pass
-    ``lean``; False: the plain one.
+    ``lean``; False: the plain one. ``lincode``: the fitted state a linear-code model
+    (``QuantizerConfig.kind = "linear"``) is built from (``catok.lincode.fit_linear_code``).
     """
 
-    def __init__(self, config: CATokConfig) -> None:
+    def __init__(self, config: CATokConfig, lincode: LinearCodeState | None = None) -> None:
         super().__init__()
         self.config = config
-        self.encoder = DualStreamEncoder(config)
-        self.quantizer = make_quantizer(
-            config.width, config.quantizer, config.num_tokens, config.horizon * config.action_dim
-        )
+        self.linear = config.quantizer.kind == "linear"
+        if self.linear:
+            if lincode is None:
+                raise ValueError("a linear-code model (quantizer.kind='linear') is built from its fitted "
+                                 "state: CATokModel(config, lincode=catok.lincode.fit_linear_code(...)); "
+                                 "catok train fits it from the training chunks")
+            self.encoder = None  # the ids are the chunk's own linear code
+            self.quantizer = LinearCode(config, lincode)
+        else:
+            if lincode is not None:
+                raise ValueError(f"lincode is the fitted state of quantizer.kind='linear', got kind="
+                                 f"{config.quantizer.kind!r}")
+            self.encoder = DualStreamEncoder(config)
+            self.quantizer = make_quantizer(config.width, config.quantizer, config.num_tokens)
         self.decoder = FlowDecoder(config)
         self.register_buffer("dct", dct_matrix(config.horizon), persistent=False)
-        dims = config.quantizer.discrete_dims
-        if dims:  # the pattern token's table (quantizer.discrete_dims), set by init_linear_code
-            self.register_buffer("discrete_index", torch.tensor(dims, dtype=torch.long), persistent=False)
-            size = config.quantizer.codebook_size
-            self.register_buffer("patterns", torch.zeros(size, config.horizon, len(dims)))
         self.lean_decode = True
         self._lean_cache = LeanCache()
 
@@ -79,107 +90,44 @@ class CATokModel(nn.Module):
         """The lean-decoding tables built so far (None before the first lean decode)."""
         return self._lean_cache.tables
 
-    def quantize(self, x1: torch.Tensor):
-        """Normalized chunks (B, H, D) -> the bottleneck's ``VQOutput`` (a ``linear_code`` quantizer
-        reads the chunk beside the encoder's queries; with ``discrete_dims`` token 0 is the id of the
-        nearest pattern)."""
-        if self.config.quantizer.linear_code:
-            pattern = None
-            if self.config.quantizer.discrete_dims:
-                size = self.patterns.shape[0]
-                pattern = 2 * (self.pattern_ids(x1).to(x1.dtype) + 0.5) / size - 1  # its cell's midpoint
-            return self.quantizer(self.encoder(x1), x1, pattern)
-        return self.quantizer(self.encoder(x1))
+    @property
+    def lincode(self) -> LinearCodeState | None:
+        """The fitted state of a linear-code model (None for the learned bottlenecks)."""
+        return self.quantizer.state if self.linear else None
 
-    @torch.no_grad()
-    def pattern_ids(self, x1: torch.Tensor) -> torch.Tensor:
-        """Normalized chunks (B, H, D) -> (B,) the nearest pattern of their discrete dims (Euclidean;
-        the first, most frequent, of equally near ones)."""
-        sub = x1[:, :, self.discrete_index].flatten(1)  # (B, H * n)
-        return torch.cdist(sub.float(), self.patterns.flatten(1).float()).argmin(dim=1)
+    def save_fitted(self, folder: str | Path) -> None:
+        """Write the fitted state beside the weights (the linear code's ``lincode.json`` and
+        ``lincode.safetensors``; nothing for the learned bottlenecks)."""
+        if self.linear:
+            self.quantizer.state.save(folder)
+
+    @classmethod
+    def for_folder(cls, config: CATokConfig, folder: str | Path) -> CATokModel:
+        """A fresh model of ``config`` with the fitted state saved in ``folder`` (weights not loaded)."""
+        return cls(config, LinearCodeState.load(folder) if config.quantizer.kind == "linear" else None)
+
+    def quantize(self, x1: torch.Tensor):
+        """Normalized chunks (B, H, D) -> the bottleneck's ``VQOutput`` (a linear code reads the chunk
+        itself)."""
+        return self.quantizer(x1) if self.linear else self.quantizer(self.encoder(x1))
 
     def encode(self, x1: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
         return self.quantize(x1).indices
 
-    @torch.no_grad()
-    def init_linear_code(self, chunks: torch.Tensor, tail: float = 1e-3) -> dict:
-        """Start a ``linear_code`` model from the linear code of ``chunks`` (N, H, D), normalized
-        training chunks; returns what was set (for the training log).
+    def fixed_read(self, indices: torch.Tensor, keep: torch.Tensor | None = None):
+        """The linear code's read of the tokens ``indices`` (B, K), for the decoder's ``read``
+        argument: active tokens -> (B, H, D); None for the learned bottlenecks."""
+        if not self.linear:
+            return None
+        values = self.quantizer.values(indices)  # (B, K, d)
 
-        The principal components of the chunks, in order of variance, go to the G x d numbers in
-        order of their levels (``fsq_levels`` or ``token_levels``; more levels first, then latent by
-        latent; a number of one level takes none). Number n
-        reads its component c as 2 (c - lo) / (hi - lo) - 1, with lo, hi the ``tail`` and 1 - ``tail``
-        quantiles of c over the chunks (widened by ``quantizer.linear_code_margin`` x (hi - lo) on each
-        side), so that the grid spans the training range. psi's own output
-        starts at zero, so the tokens are at first exactly the linear code's. The decoder's linear
-        read of the last stage's tokens (the full value of every latent) is set to map the
-        numbers back to the chunk, x = mean + sum_n component_n c_n, and the network's own output
-        starts at zero (as always), so decoding reproduces the linear code until training moves it.
-        Numbers beyond the rank of the chunks (components whose range is below
-        ``MIN_COMPONENT_RANGE``) stay at 0.
-        """
-        q, cfg = self.quantizer, self.config
-        if getattr(q, "skip", None) is None:
-            raise ValueError("init_linear_code needs a model with quantizer.linear_code=True")
-        if chunks.ndim != 3 or chunks.shape[1:] != (cfg.horizon, cfg.action_dim) or len(chunks) < 2:
-            raise ValueError(
-                f"init_linear_code expects normalized chunks (N >= 2, {cfg.horizon}, {cfg.action_dim}), "
-                f"got shape {tuple(chunks.shape)}"
-            )
-        levels = q.levels.double().flatten()  # (G * d,) slot g * d + i
-        groups, d, stages, k = q.groups, q.levels.shape[1], q.num_stages, cfg.num_tokens
-        dims = list(cfg.quantizer.discrete_dims)
-        info = {}
-        if dims:  # token 0 is the pattern token: its numbers take no component
-            info = self._fit_patterns(chunks)
-            levels[:d] = 1
-            chunks = chunks.clone()
-            chunks[:, :, dims] = 0.0  # the components of the other dims
-        x = chunks.double().flatten(1)  # (N, H*D)
-        n = int((levels > 1).sum())  # a number of one level (token_levels) carries nothing
-        mean, comps, coef, lo, hi = principal_components(chunks, n, tail, cfg.quantizer.linear_code_margin)
-        half, mid = (hi - lo) / 2, (hi + lo) / 2
-        # Slots g * d + i, the numbers with more levels first (stable: latent by latent).
-        slots = sorted((s for s in range(groups * d) if levels[s] > 1), key=lambda s: (-float(levels[s]), s))
-        w_skip = torch.zeros(groups * d, x.shape[1], dtype=torch.float64)
-        b_skip = torch.zeros(groups * d, dtype=torch.float64)
-        to_chunk = torch.zeros(x.shape[1], groups * d, dtype=torch.float64)  # number value -> chunk
-        const = mean.clone()
-        for rank, slot in enumerate(slots[: len(comps)]):
-            w_skip[slot] = comps[rank] / half[rank]
-            b_skip[slot] = -(mean @ comps[rank] + mid[rank]) / half[rank]
-            to_chunk[:, slot] = comps[rank] * half[rank]
-            const += comps[rank] * mid[rank]
-        q.skip.weight.copy_(w_skip)
-        q.skip.bias.copy_(b_skip)
-        q.proj_in.weight.zero_()
-        q.proj_in.bias.zero_()
-        # The read of the masked stream: cond_k = phi(value_k) + token_pos_k for an active token.
-        read = self.decoder.read
-        phi_w, phi_b = q.proj_out.weight.double(), q.proj_out.bias.double()  # (W, d), (W,)
-        inv = torch.linalg.pinv(phi_w)  # (d, W)
-        pos = self.decoder.token_pos[0].double()  # (K, W)
-        weight = torch.zeros(x.shape[1], k, cfg.width, dtype=torch.float64)
-        bias = const
-        for g in range(groups):
-            tok = (stages - 1) * groups + g  # the last stage of latent g
-            block = to_chunk[:, g * d : (g + 1) * d] @ inv  # (H*D, W)
-            weight[:, tok] = block
-            bias = bias - block @ (phi_b + pos[tok])
-        read.weight.copy_(weight.reshape(x.shape[1], k * cfg.width))
-        read.bias.copy_(bias)
-        self.clear_decode_cache()
-        explained = float(coef.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
-        return {"components": len(comps), "explained_variance": explained, **info}
+        def read(active: torch.Tensor | None) -> torch.Tensor:
+            if keep is not None:
+                active = keep if active is None else active & keep
+            return self.quantizer.read(values, active)
 
-    def _fit_patterns(self, chunks: torch.Tensor) -> dict:
-        """The pattern table from ``chunks`` (N, H, D): ``discrete_pattern_table`` of their
-        discrete dims' parts, copied into ``patterns``."""
-        table, info = discrete_pattern_table(chunks[:, :, self.discrete_index], self.patterns.shape[0])
-        self.patterns.copy_(table.to(self.patterns.dtype))
-        return info
+        return read
 
     def decode(
         self,
@@ -201,12 +149,8 @@ class CATokModel(nn.Module):
         its ground truth.
         """
         x = self._decode(indices, num_steps, x0, keep, lean)
-        if self.config.quantizer.discrete_dims:  # token 0 names the discrete dims' pattern exactly
-            known = indices[:, 0] if keep is None else indices[:, 0].where(keep[:, 0], -1)
-            sub = self.patterns[known.clamp(min=0) % self.patterns.shape[0]]  # (B, H, n)
-            write = (known >= 0).view(-1, 1, 1)
-            x = x.clone()
-            x[:, :, self.discrete_index] = torch.where(write, sub.to(x.dtype), x[:, :, self.discrete_index])
+        if self.linear:  # token 0 names the discrete dims' pattern exactly
+            x = self.quantizer.write_patterns(x, indices, keep)
         return x.clamp(-1.0, 1.0) if self.config.decode_clamp else x
 
     def _decode(
@@ -226,14 +170,16 @@ class CATokModel(nn.Module):
         if keep is not None:
             tokens = flow.apply_token_mask(tokens, keep)
         if self.config.decoder.objective == "direct":  # VQ-VAE ablations: one pass, no ODE
-            return self._direct(tokens)
+            return self._direct(tokens, self.fixed_read(indices, keep))
         if x0 is None:
             x0 = tokens.new_zeros(indices.shape[0], self.config.horizon, self.config.action_dim)
+        read = self.fixed_read(indices, keep)
+        kw = {} if read is None else {"read": read}
         if self.config.decoder.prediction == "data":  # v = (x1_hat - x_t) / (1 - t); t < 1 on the grid
             return flow.euler(
-                lambda x, t: (self.decoder(x, t, tokens) - x) / (1 - t).reshape(-1, 1, 1), x0, num_steps
+                lambda x, t: (self.decoder(x, t, tokens, **kw) - x) / (1 - t).reshape(-1, 1, 1), x0, num_steps
             )
-        return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
+        return flow.euler(lambda x, t: self.decoder(x, t, tokens, **kw), x0, num_steps)
 
     def _decode_lean(
         self,
@@ -245,10 +191,11 @@ class CATokModel(nn.Module):
     ) -> torch.Tensor:
         return decode_lean(self, tables, indices, num_steps, x0, keep)
 
-    def _direct(self, tokens: torch.Tensor) -> torch.Tensor:
+    def _direct(self, tokens: torch.Tensor, read=None) -> torch.Tensor:
         b = tokens.shape[0]
         zeros = tokens.new_zeros(b, self.config.horizon, self.config.action_dim)
-        return self.decoder(zeros, tokens.new_zeros(b), tokens)  # (B, H, D)
+        kw = {} if read is None else {"read": read}
+        return self.decoder(zeros, tokens.new_zeros(b), tokens, **kw)  # (B, H, D)
 
     def sample_t(self, batch: int, device: torch.device) -> torch.Tensor:
         """(B,) training flow times, U[0, 1] (rectified flow)."""
@@ -264,7 +211,7 @@ class CATokModel(nn.Module):
         vq = self.quantize(x1)
         if self.config.decoder.objective == "direct":
             # VQ-VAE ablations: the same loss terms on the one-pass reconstruction.
-            v, target = self._direct(vq.quantized), x1
+            v, target = self._direct(vq.quantized, self.fixed_read(vq.indices)), x1
         else:
             t = self.sample_t(x1.shape[0], x1.device)  # (B,)
             x0 = torch.randn_like(x1)
@@ -273,8 +220,10 @@ class CATokModel(nn.Module):
                 t[-n_start:] = 0.0
                 x0[-n_start:] = 0.0
             x_t = flow.interpolate(x0, x1, t)
+            read = self.fixed_read(vq.indices)
+            kw = {} if read is None else {"read": read}
             if self.config.decoder.prediction == "data":  # x-prediction: the loss is on x1_hat
-                v, target = self.decoder(x_t, t, vq.quantized), x1
+                v, target = self.decoder(x_t, t, vq.quantized, **kw), x1
             else:
                 target = flow.target_velocity(x0, x1)  # (B, H, D)
                 v = self.decoder(x_t, t, vq.quantized)

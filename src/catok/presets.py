@@ -120,32 +120,23 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "small-lin",
-            # `small-rvq` started from the linear code of the training chunks (docs/recipe.md, "The
-            # linear code path"; beyond the paper): a linear map of the chunk into the latents, each
-            # latent 5 numbers of levels (8, 8, 4, 4, 4) x 2 stages (6, 6, 4, 4, 4 bits: more numbers
-            # than 4 x 6 bits in the same 12 bits per token), the principal components of most
-            # variance on the finest numbers. The layers that start sets stay as they start
-            # (linear_code_lr_scale 0): on teleop (K = 30, 2 seeds, 1000 steps) held-out VRR@0.02
-            # is 0.976 kept, 0.933 at 1/30 of the learning rate and 0.000 at the full rate
-            # (benchmarks/results/recipe_lc_teleop.md).
-            # The levels of each token are allocated from the training chunks (docs/recipe.md,
-            # "Allocated levels"): every token its own latent of up to 5 numbers, the K x 12 bits
-            # given to the principal components where they remove the most training error. Token 0
-            # is the pattern of the discrete dims ("Discrete dims in a token of their own"), and
-            # each component's grid spans its training range plus 10% on each side ("A margin on
-            # the grid"). Linear start, held-out VRR@0.02, fixed levels -> small-lin: joint targets
-            # 0.734 -> 0.985 (K = 12), teleop 0.779 -> 1.000 (24), 8 episodes 0.954 -> 1.000 (30),
-            # bimanual 0.707 -> 0.952 (44) (benchmarks/results/linear_start.md).
-            # (8, 8, 4, 4, 4) are the levels before allocation.
+            # The linear code (docs/recipe.md, "The linear code path"; beyond the paper; catok.lincode):
+            # no encoder, each token the grid cell of up to 5 principal components of the chunk,
+            # with the K x 12 bits given to the components where they remove the most training error
+            # ("Allocated levels"); token 0 the pattern of the discrete dims ("Discrete dims in a token
+            # of their own"); each component's grid its training range plus 10% on each side ("A margin
+            # on the grid", TrainConfig.linear_code_margin). The fitted state is saved beside the
+            # normalizer. The flow decoder (x-prediction) learns what the linear read of the tokens
+            # leaves. Linear start, held-out VRR@0.02, fixed levels -> allocated: joint targets 0.734
+            # -> 0.985 (K = 12), teleop 0.779 -> 1.000 (24), 8 episodes 0.954 -> 1.000 (30), bimanual
+            # 0.707 -> 0.952 (44) (benchmarks/results/linear_start.md).
             _SMALL_RVQ_MODEL.replace(
-                quantizer=dataclasses.replace(
-                    _SMALL_RVQ_MODEL.quantizer, fsq_levels=(8, 8, 4, 4, 4), code_dim=5, linear_code=True,
-                    rvq_groups=16, allocate_levels=True, discrete_patterns=True, linear_code_margin=0.1,
-                ),
+                quantizer=QuantizerConfig(kind="linear", codebook_size=4096, code_dim=5, l2_normalize=False),
+                decoder=dataclasses.replace(_SMALL_RVQ_MODEL.decoder, linear_read=False, prediction="data"),
             ),
-            _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_lr_scale=0.0),
-            "`small-rvq` started from the linear code of the training chunks (a linear map of the chunk "
-            "into one latent of 5 numbers per token, their levels allocated from the data): for data "
+            _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_margin=0.1),
+            "the linear code of the training chunks (one token per grid cell of up to 5 principal "
+            "components, their levels allocated from the data) and a flow decoder on top: for data "
             "unlike Meta-World",
         ),
         Preset(

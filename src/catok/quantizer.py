@@ -183,18 +183,9 @@ class ResidualFSQ(nn.Module):
     stage (``codebook``, (S, C, d), fixed), so lookups are a table gather and a running sum. The
     straight-through gradient of every partial value goes to its bounded latent. No entry can die,
     there is no commitment loss, and every id sequence decodes; ``ema_count`` tracks usage only.
-
-    With ``token_levels`` (allocated levels, ``catok.allocation``) every token is a latent of its own
-    (G = K, one stage) with levels of its own, ``levels`` (G, d); a number of one level is always 0
-    and carries nothing, and ids beyond a token's product of levels wrap onto its grid (they still
-    decode). ``codebook`` then holds one table per distinct level tuple, ``token_book`` naming each
-    token's. With ``discrete_dims`` the first number of latent 0 is set by the model (``pattern``:
-    the cell of the nearest pattern's index) rather than by psi.
     """
 
-    def __init__(
-        self, width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None
-    ) -> None:
+    def __init__(self, width: int, config: QuantizerConfig, num_tokens: int) -> None:
         super().__init__()
         if num_tokens % config.rvq_groups:
             raise ValueError(f"num_tokens {num_tokens} is not divisible by rvq_groups={config.rvq_groups}")
@@ -203,38 +194,20 @@ class ResidualFSQ(nn.Module):
         self.num_stages = num_tokens // config.rvq_groups
         levels = list(config.fsq_levels)
         d = len(levels)
-        if config.token_levels and self.num_stages != 1:
-            raise ValueError(f"token_levels gives each token a latent of its own: rvq_groups must be "
-                             f"num_tokens = {num_tokens}, got {config.rvq_groups}")
         self.proj_in = nn.Linear(width * num_tokens, d * self.groups)  # psi over all K
-        if config.linear_code and chunk_numel is None:
-            raise ValueError("QuantizerConfig.linear_code needs chunk_numel (H x D) for its linear map")
-        # linear_code: the linear map of the chunk (H x D -> G x d) added to psi's output.
-        self.skip = nn.Linear(chunk_numel, d * self.groups) if config.linear_code else None
         self.proj_out = nn.Linear(d, width)  # phi
         ids = torch.arange(config.codebook_size, dtype=torch.float64)[:, None]
-        if config.token_levels:
-            # One stage per token, each with levels of its own: a table per distinct level tuple.
-            lv = torch.tensor(config.token_levels, dtype=torch.float64)  # (G, d)
-            books = sorted(set(config.token_levels))
-            radix = _radix(lv)
-            values = torch.stack([
-                2 * ((ids // _radix(b)) % b + 0.5) / b - 1
-                for b in (torch.tensor(row, dtype=torch.float64) for row in books)
-            ])  # (U, C, d); a number of 1 level is always 0
-            token_book = torch.tensor([books.index(row) for row in config.token_levels])
-        else:
-            lv = torch.tensor(levels, dtype=torch.float64).expand(self.groups, d)  # (G, d)
-            radix = _radix(lv)
-            digits = (ids // radix[0]) % lv[0]  # (C, d)
-            stage = torch.arange(self.num_stages, dtype=torch.float64)[:, None, None]
-            # Stage 0: the cell midpoint 2 (j + 1/2) / L - 1; stage s > 0: what the finer digit adds
-            # to the midpoint of the coarser cell, 2 (j + 1/2) / L^(s+1) - 1 / L^s.
-            values = 2 * (digits + 0.5) / lv[0] ** (stage + 1) - torch.where(
-                stage == 0, 1.0, 1.0 / lv[0] ** stage
-            )  # (S, C, d)
-            token_book = torch.arange(num_tokens) // self.groups  # a table per stage
-        self.register_buffer("codebook", values.float(), persistent=False)  # (S or U, C, d)
+        lv = torch.tensor(levels, dtype=torch.float64).expand(self.groups, d)  # (G, d)
+        radix = _radix(lv)
+        digits = (ids // radix[0]) % lv[0]  # (C, d)
+        stage = torch.arange(self.num_stages, dtype=torch.float64)[:, None, None]
+        # Stage 0: the cell midpoint 2 (j + 1/2) / L - 1; stage s > 0: what the finer digit adds
+        # to the midpoint of the coarser cell, 2 (j + 1/2) / L^(s+1) - 1 / L^s.
+        values = 2 * (digits + 0.5) / lv[0] ** (stage + 1) - torch.where(
+            stage == 0, 1.0, 1.0 / lv[0] ** stage
+        )  # (S, C, d)
+        token_book = torch.arange(num_tokens) // self.groups  # a table per stage
+        self.register_buffer("codebook", values.float(), persistent=False)  # (S, C, d)
         self.register_buffer("levels", lv.float().contiguous(), persistent=False)  # (G, d)
         self.register_buffer("radix", radix.long(), persistent=False)  # (G, d)
         self.register_buffer("token_book", token_book, persistent=False)  # (K,) token -> table
@@ -245,25 +218,10 @@ class ResidualFSQ(nn.Module):
     def codebook_size(self) -> int:
         return self.config.codebook_size
 
-    def latent(
-        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """(B, K, W) query outputs (and, with ``linear_code``, the chunks (B, H, D)) -> (B, G, d)
-        bounded latents: tanh, in (-1, 1); with ``linear_code`` a straight-through clip to [-1, 1]
-        (the forward value is clipped, the gradient passes as if it were not). ``pattern`` (B,):
-        the first number of latent 0 (the pattern token, ``discrete_dims``), its other numbers 0."""
+    def latent(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, K, W) query outputs -> (B, G, d) latents bounded by tanh to (-1, 1)."""
         z = self.proj_in(latent.flatten(1)).view(latent.shape[0], self.groups, len(self.config.fsq_levels))
-        if self.skip is None:
-            return torch.tanh(z)
-        if chunk is None:
-            raise ValueError("a linear_code quantizer reads the chunk too: call quantizer(latent, chunk)")
-        z = z + self.skip(chunk.flatten(1)).view_as(z)
-        z = z + (z.clamp(-1.0, 1.0) - z).detach()
-        if pattern is None:
-            return z
-        first = torch.zeros_like(z[:, :1])
-        first[:, 0, 0] = pattern
-        return torch.cat([first, z[:, 1:]], dim=1)
+        return torch.tanh(z)
 
     @torch.no_grad()
     def digits(self, zb: torch.Tensor) -> torch.Tensor:
@@ -295,16 +253,12 @@ class ResidualFSQ(nn.Module):
         bias = self.proj_out.bias
         return self._partial(table[self.token_book, indices] - bias) + bias
 
-    def project(
-        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def project(self, latent: torch.Tensor) -> torch.Tensor:
         """(B, K, W) -> (B, K, d): the bounded latent each token's digit is taken from."""
-        return self.latent(latent, chunk, pattern).repeat(1, self.num_stages, 1)
+        return self.latent(latent).repeat(1, self.num_stages, 1)
 
-    def forward(
-        self, latent: torch.Tensor, chunk: torch.Tensor | None = None, pattern: torch.Tensor | None = None
-    ) -> VQOutput:
-        zb = self.latent(latent, chunk, pattern)  # (B, G, d)
+    def forward(self, latent: torch.Tensor) -> VQOutput:
+        zb = self.latent(latent)  # (B, G, d)
         indices = self.digits(zb.detach())
         if self.training:
             _track_usage(self.ema_count, indices, self.config.ema_decay)
@@ -314,11 +268,12 @@ class ResidualFSQ(nn.Module):
         return VQOutput(self.proj_out(straight), indices, latent.new_zeros(()), target)
 
 
-def make_quantizer(
-    width: int, config: QuantizerConfig, num_tokens: int, chunk_numel: int | None = None
-) -> nn.Module:
-    """The bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq") or ``ResidualFSQ`` ("rfsq"; it
-    reads all ``num_tokens`` query outputs together)."""
+def make_quantizer(width: int, config: QuantizerConfig, num_tokens: int) -> nn.Module:
+    """The learned bottleneck ``config.kind`` names: ``FactorizedVQ`` ("vq") or ``ResidualFSQ``
+    ("rfsq"; it reads all ``num_tokens`` query outputs together). The linear code ("linear") is
+    ``catok.lincode.LinearCode``, built from its fitted state."""
     if config.kind == "rfsq":
-        return ResidualFSQ(width, config, num_tokens, chunk_numel)
+        return ResidualFSQ(width, config, num_tokens)
+    if config.kind != "vq":
+        raise ValueError(f"make_quantizer builds the learned bottlenecks 'vq', 'rfsq'; got {config.kind!r}")
     return FactorizedVQ(width, config)

@@ -163,6 +163,7 @@ class CATokTokenizer:
             state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "library": "catok"})
             self.normalizer.save(tmp / NORMALIZER_NAME)
+            self.model.save_fitted(tmp)  # the linear code's fitted state, beside the normalizer
 
         return atomic_write_dir(path, write)
 
@@ -189,7 +190,7 @@ class CATokTokenizer:
             state = load_file(str(path / WEIGHTS_NAME))
         except (SafetensorError, OSError, RuntimeError) as e:
             raise ValueError(f"{path / WEIGHTS_NAME} is corrupted or not a safetensors file: {e}") from e
-        model = CATokModel(config)
+        model = CATokModel.for_folder(config, path)  # with the linear code's fitted state, if any
         try:
             model.load_state_dict(state, strict=True)
         except RuntimeError as e:

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from . import metrics
 from ._io import atomic_write_bytes, atomic_write_json
-from .allocation import allocated_quantizer
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
+from .evaluate import _fit_mse, validation_metrics
+from .lincode import LinearCodeState, fit_linear_code
 from .loop import LoopConfig, WeightEMA, open_checkpoint, run_loop
 from .model import CATokModel
 from .normalize import QuantileNormalizer
@@ -38,7 +38,7 @@ BEST_NAME = "best.safetensors"
 # Warn when the held-out MSE is this many times the training MSE (and above OVERFIT_MIN_MSE).
 OVERFIT_RATIO = 3.0
 OVERFIT_MIN_MSE = 1e-3
-# Training chunks the linear code (quantizer.linear_code) is fitted on: evenly spaced over the set.
+# Training chunks the linear code (quantizer.kind "linear") is fitted on: evenly spaced over the set.
 LINEAR_CODE_CHUNKS = 20_000
 
 
@@ -95,34 +95,12 @@ def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
     return None
 
 
-# The layers a linear-code start sets (CATokModel.init_linear_code); TrainConfig.linear_code_lr_scale
-# scales their learning rate.
-LINEAR_CODE_LAYERS = (
-    "quantizer.skip.", "quantizer.proj_in.", "quantizer.proj_out.", "decoder.read.", "decoder.token_pos"
-)
-
-
-def param_groups(
-    model: torch.nn.Module, weight_decay: float, linear_code_lr_scale: float = 1.0
-) -> list[dict]:
-    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings.
-
-    With ``linear_code_lr_scale`` != 1 and a ``linear_code`` model, the layers of
-    ``LINEAR_CODE_LAYERS`` form groups of their own whose learning rate is scaled by it (the loop
-    reads a group's ``lr_scale``).
-    """
-    linear = getattr(getattr(model, "quantizer", None), "skip", None) is not None
-    slow = linear_code_lr_scale != 1.0 and linear
-    # (slowed, decayed) -> parameters; the two plain groups come first (the log reads group 0's lr).
-    groups: dict[tuple[bool, bool], list] = {(False, True): [], (False, False): []}
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings."""
+    groups: dict[bool, list] = {True: [], False: []}
     for name, p in model.named_parameters():
-        decay = p.dim() >= 2 and "pos" not in name and "queries" not in name
-        groups.setdefault((slow and name.startswith(LINEAR_CODE_LAYERS), decay), []).append(p)
-    return [
-        {"params": params, "weight_decay": weight_decay if decay else 0.0,
-         "lr_scale": linear_code_lr_scale if is_slow else 1.0}
-        for (is_slow, decay), params in groups.items()
-    ]
+        groups[p.dim() >= 2 and "pos" not in name and "queries" not in name].append(p)
+    return [{"params": ps, "weight_decay": weight_decay if decay else 0.0} for decay, ps in groups.items()]
 
 
 def fit_normalizer(
@@ -140,43 +118,6 @@ def fit_normalizer(
     return QuantileNormalizer.fit(rows, max_levels=max_levels)
 
 
-def validation_metrics(
-    model: CATokModel, x_val: torch.Tensor, decode_steps: tuple[int, ...] = (1, 10)
-) -> dict:
-    """Held-out loss (fixed seed), MSE/VRR (normalized units) and codebook usage."""
-    model.eval()
-    with torch.no_grad():
-        state = torch.get_rng_state()
-        torch.manual_seed(12345)
-        val_loss = float(model.loss(x_val).loss)
-        torch.set_rng_state(state)
-        ids = model.encode(x_val)
-        out: dict = {
-            "val_loss": val_loss,
-            **{
-                f"val_{k}": v
-                for k, v in metrics.codebook_stats(ids.cpu().numpy(), model.config.vocab_size).items()
-            },
-        }
-        for steps in decode_steps:
-            rec = metrics.reconstruction_metrics(model.decode(ids, steps).cpu().numpy(), x_val.cpu().numpy())
-            out[f"val_mse_steps{steps}"] = rec["mse"]
-            out[f"val_vrr_steps{steps}"] = rec["vrr"]
-        out["live_codes"] = int(
-            (model.quantizer.ema_count >= model.config.quantizer.dead_code_threshold).sum()
-        )
-    model.train()
-    return out
-
-
-def _fit_mse(model: CATokModel, x: torch.Tensor) -> float:
-    model.eval()
-    with torch.no_grad():
-        pred = model.decode(model.encode(x), 1)
-    model.train()
-    return float(((pred - x) ** 2).mean())
-
-
 def _save_tokenizer_files(out: Path, tok: CATokTokenizer) -> None:
     """Make ``out`` itself a tokenizer folder: each file replaced atomically."""
     staging = out / ".tokenizer-staging"
@@ -189,6 +130,27 @@ def _save_tokenizer_files(out: Path, tok: CATokTokenizer) -> None:
 
 def _state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone().contiguous() for k, v in model.state_dict().items()}
+
+
+def _fit_lincode(train_ds, normalizer: QuantileNormalizer, config: CATokConfig, cfg: TrainConfig,
+                 log: bool) -> LinearCodeState:
+    """The linear code of evenly spaced training chunks (the same on every rank)."""
+    pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
+    chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
+    q = config.quantizer
+    state = fit_linear_code(chunks, config.num_tokens, q.code_dim, q.codebook_size, normalizer.discrete_dims,
+                            cfg.linear_code_margin)
+    if log:
+        info, rows = state.info, state.component_token_levels
+        if state.discrete_dims:
+            logger.info("discrete dims %s: token 0 codes their patterns (%d distinct in the training chunks, "
+                        "the %d most frequent kept, %.4f of the chunks)", list(state.discrete_dims),
+                        info["patterns"], info["patterns_kept"], info["pattern_coverage"])
+        bits = [round(math.log2(math.prod(row))) for row in rows]
+        logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance); "
+                    "%d bits in %d tokens (bits per token %s)", info["components"], len(chunks),
+                    info["explained_variance"], sum(bits), len(rows), bits)
+    return state
 
 
 def _run(
@@ -224,44 +186,24 @@ def _run(
         logger.info("discrete action dims (decoding snaps them to these raw values): %s",
                     "; ".join(f"{dim}: {list(values)}" for dim, values in normalizer.levels))
 
-    lin_chunks = None
-    if model_config.quantizer.linear_code:  # the same chunks, so the same start, on every rank
-        pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
-        lin_chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
-    if lin_chunks is not None:
-        q = allocated_quantizer(model_config.quantizer, model_config.num_tokens, lin_chunks,
-                                normalizer.discrete_dims)
-        if q != model_config.quantizer:
-            model_config = model_config.replace(quantizer=q)
-            if acc.is_main_process:
-                if q.discrete_dims:
-                    logger.info("discrete dims %s: token 0 codes their patterns", list(q.discrete_dims))
-                rows = q.component_token_levels
-                bits = [round(math.log2(math.prod(row))) for row in rows]
-                logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
-                            sum(bits), sum(n > 1 for row in rows for n in row), len(rows), bits)
-    torch.manual_seed(cfg.seed)
-    model = CATokModel(model_config)
-    best: dict = {"step": None, "mse": math.inf, "state": None}
-    ckpt_state: dict = {"split": split}
+    lincode = None
     if resume:
         folder, state = open_checkpoint(out)
         saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
         if saved != model_config:
             raise ValueError(f"--resume: {folder} was trained with a different model config")
+        lincode = CATokModel.for_folder(saved, folder).lincode
+    elif model_config.quantizer.kind == "linear":
+        lincode = _fit_lincode(train_ds, normalizer, model_config, cfg, acc.is_main_process)
+    torch.manual_seed(cfg.seed)
+    model = CATokModel(model_config, lincode)
+    best: dict = {"step": None, "mse": math.inf, "state": None}
+    ckpt_state: dict = {"split": split}
+    if resume:
         model.load_state_dict(load_file(str(folder / "model.safetensors")))
         if state.get("best") and (folder / BEST_NAME).is_file():
             best.update(step=state["best"]["step"], mse=state["best"]["mse"],
                         state=load_file(str(folder / BEST_NAME)))
-    if lin_chunks is not None and not resume:
-        info = model.init_linear_code(lin_chunks)
-        if acc.is_main_process:
-            logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance)",
-                        info["components"], len(lin_chunks), info["explained_variance"])
-            if "patterns" in info:
-                logger.info("discrete dims: %d distinct patterns in those chunks, the %d most frequent "
-                            "kept (%.4f of the chunks)", info["patterns"], info["patterns_kept"],
-                            info["pattern_coverage"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
@@ -303,6 +245,7 @@ def _run(
         (folder / "config.json").write_text(json.dumps(model_config.to_dict(), indent=2))
         (folder / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
         normalizer.save(folder / "normalizer.json")
+        model.save_fitted(folder)
         if best["state"] is not None:
             save_file(best["state"], str(folder / BEST_NAME))
 
@@ -320,7 +263,7 @@ def _run(
         if cfg.keep_best and best["state"] is not None:
             final = best["state"]
             published["best_step"] = best["step"]
-        pub = CATokModel(model_config)
+        pub = CATokModel(model_config, lincode)
         pub.load_state_dict(final)
         published["model"] = pub.eval()
         if out is not None:
@@ -332,8 +275,7 @@ def _run(
         schedule_seconds=cfg.schedule_seconds, ema_decay=cfg.ema_decay,
     )
     result = run_loop(
-        model, param_groups(model, cfg.weight_decay, cfg.linear_code_lr_scale), batch_fn, loss_fn, loop_cfg,
-        out,
+        model, param_groups(model, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
         accelerator=acc, stop_after=stop_after, max_seconds=max_seconds,
         on_log=on_log, callback=user_callback if callback is not None else None,

@@ -1,8 +1,8 @@
 """Levels per token for the linear code: K tokens' bits given to the principal components.
 
-Beyond the paper (docs/recipe.md, "Allocated levels"). A ``linear_code`` tokenizer starts from the
-principal components of the training chunks on a uniform grid (``CATokModel.init_linear_code``).
-With the same levels on every latent (``fsq_levels``), every kind of data gets the same number of
+Beyond the paper (docs/recipe.md, "Allocated levels"). The linear code puts the principal
+components of the training chunks on a uniform grid (``catok.lincode.fit``). With the same levels
+on every token, every kind of data gets the same number of
 components at the same precision, whatever its spectrum: joint targets need a few components
 very finely, teleoperation many coarsely. Here the K tokens' bits (log2 of the vocabulary each)
 are given to the components by reverse water-filling on the training chunks, as a transform coder
@@ -19,53 +19,25 @@ are given to the components by reverse water-filling on the training chunks, as 
 
 The result is one tuple of d levels (2^bits, 1 for an unused number) per token, in the order the
 tokens were filled: the first tokens hold the components of most variance, so a prefix of the ids
-is the coarse part of the chunk. ``init_linear_code`` then puts the components, in order of
+is the coarse part of the chunk. ``fit_linear_code`` then puts the components, in order of
 variance, on the numbers in order of their levels.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Sequence
 
 import numpy as np
 import torch
 
-from .config import QuantizerConfig
+from .components import principal_components
 
-__all__ = [
-    "allocate_token_levels", "allocated_quantizer", "discrete_pattern_table", "grid_errors",
-    "levels_for_chunks", "principal_components",
-]
-
-# Components whose training range (normalized units) is below this are left out: their grid would
-# need a huge weight to stretch it (beyond the rank of the chunks).
-MIN_COMPONENT_RANGE = 1e-4
-
-
-def principal_components(
-    chunks: torch.Tensor, n: int, tail: float = 1e-3, margin: float = 0.0
-) -> tuple[torch.Tensor, ...]:
-    """(N, H, D) chunks -> mean (H*D,), components (n', H*D), coefficients (N, n'), lo (n',), hi (n',)
-    in float64: the first n principal components, in order of variance, each with the ``tail`` and
-    1 - ``tail`` quantiles of its coefficient as its range, widened by ``margin`` x the range on each
-    side; components of a range below ``MIN_COMPONENT_RANGE`` are left out (n' <= n)."""
-    x = chunks.double().flatten(1)  # (N, H*D)
-    mean = x.mean(0)
-    _, _, vt = torch.linalg.svd(x - mean, full_matrices=False)  # (r, H*D), variance order
-    comps = vt[:n]
-    coef = (x - mean) @ comps.T  # (N, n)
-    lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
-    keep = (hi - lo) > MIN_COMPONENT_RANGE
-    lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
-    return mean, comps[keep], coef[:, keep], lo[keep], hi[keep]
-
+__all__ = ["allocate_token_levels", "grid_errors", "levels_for_chunks"]
 
 def levels_for_chunks(chunks: torch.Tensor, num_tokens: int, slots: int, codebook_size: int,
                       tail: float = 1e-3, margin: float = 0.0) -> tuple[tuple[int, ...], ...]:
     """``allocate_token_levels`` over the principal components of (N, H, D) normalized training
-    chunks, on the ranges ``CATokModel.init_linear_code`` codes them over."""
+    chunks, on the ranges the linear code codes them over."""
     _, _, coef, lo, hi = principal_components(chunks, chunks.shape[1] * chunks.shape[2], tail, margin)
     return allocate_token_levels(coef.numpy(), lo.numpy(), hi.numpy(), num_tokens, slots, codebook_size)
 
@@ -189,93 +161,3 @@ def allocate_token_levels(
             row = [2]
         out.append(tuple(row + [1] * (slots - len(row))))
     return tuple(out)
-
-
-def _switch_sequences(levels: torch.Tensor, horizon: int, switches: int, limit: int) -> torch.Tensor | None:
-    """Every sequence of ``horizon`` values from ``levels`` (L,) that changes value at most
-    ``switches`` times, as (M, horizon); None when there are more than ``limit``."""
-    out: list[list[float]] = []
-
-    def grow(seq: list[float], left: int) -> bool:
-        if len(out) > limit:
-            return False
-        if len(seq) == horizon:
-            out.append(seq)
-            return True
-        ok = grow(seq + [seq[-1]], left)
-        if left:
-            for v in levels.tolist():
-                if v != seq[-1]:
-                    ok = grow(seq + [v], left - 1) and ok
-        return ok
-
-    for v in levels.tolist():
-        if not grow([v], switches):
-            return None
-    return torch.tensor(out, dtype=torch.float64) if len(out) <= limit else None
-
-
-def discrete_pattern_table(sub: torch.Tensor, size: int) -> tuple[torch.Tensor, dict]:
-    """(N, H, n) discrete-dim parts of normalized training chunks -> a (size, H, n) pattern table.
-
-    First the distinct parts seen, most frequent first (ties in ``torch.unique``'s order); then, while
-    there is room, every part whose dims each change value at most s times between the levels seen
-    in that dim, for s = 1, 2, ... as long as all of them fit: a gripper's held-out switch at a step
-    no training chunk switched at is still coded exactly. A shorter table is padded with its last
-    entry, which nearest-pattern search never prefers to the first copy.
-    """
-    n_chunks, horizon, n = sub.shape
-    sub = sub.double().round(decimals=4)
-    uniq, counts = torch.unique(sub.flatten(1), dim=0, return_counts=True)
-    order = torch.sort(counts, descending=True, stable=True).indices
-    rows = [tuple(r) for r in uniq[order[:size]].tolist()]
-    seen = set(rows)
-    levels = [torch.unique(sub[:, :, j]) for j in range(n)]
-    added, switches = 0, 0
-    for s in range(1, horizon):
-        per_dim = []
-        for lv in levels:
-            seq = _switch_sequences(lv, horizon, s, size)
-            if seq is None:
-                break
-            per_dim.append(seq)
-        if len(per_dim) < n or math.prod(len(p) for p in per_dim) > size:
-            break
-        grids = torch.meshgrid(*[torch.arange(len(p)) for p in per_dim], indexing="ij")
-        # (M, H, n): every combination of the dims' sequences
-        combos = torch.stack([p[g.flatten()] for p, g in zip(per_dim, grids, strict=True)], dim=2)
-        fresh = [r for r in (tuple(c) for c in combos.flatten(1).tolist()) if r not in seen]
-        if len(rows) + len(fresh) > size:
-            break
-        rows += fresh
-        seen.update(fresh)
-        added, switches = added + len(fresh), s
-    table = torch.tensor(rows, dtype=torch.float64)
-    table = table[torch.arange(size).clamp(max=len(table) - 1)].view(size, horizon, n)
-    covered = float(counts[order[:size]].sum() / counts.sum())
-    return table, {"patterns": len(uniq), "patterns_kept": min(len(uniq), size), "pattern_coverage": covered,
-                   "patterns_added": added, "pattern_switches": switches}
-
-
-def allocated_quantizer(config: QuantizerConfig, num_tokens: int, chunks: torch.Tensor,
-                        discrete_dims: Sequence[int] = ()) -> QuantizerConfig:
-    """The quantizer config ``catok train`` builds the model with, from (N, H, D) normalized
-    training chunks: with ``discrete_patterns``, ``discrete_dims`` filled from ``discrete_dims`` (the
-    dims the normalizer found discrete); with ``allocate_levels``, ``token_levels`` allocated (token 0
-    the pattern token when there are discrete dims, the other tokens over the other dims). A config
-    that has them already, or asks for neither, comes back as it is."""
-    q = config
-    dims = q.discrete_dims
-    if q.discrete_patterns and not dims and not q.token_levels:
-        dims = tuple(int(i) for i in discrete_dims)
-    if not q.allocate_levels or q.token_levels:
-        return q
-    head: tuple[tuple[int, ...], ...] = ()
-    if dims:
-        head = (q.pattern_row,)
-        chunks = chunks.clone()
-        chunks[:, :, list(dims)] = 0.0
-    levels = levels_for_chunks(chunks, num_tokens - len(head), q.code_dim, q.codebook_size,
-                               margin=q.linear_code_margin)
-    # One replace: discrete dims need the pattern token's levels beside them.
-    return dataclasses.replace(q, discrete_dims=dims, token_levels=head + levels)

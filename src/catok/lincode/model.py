@@ -1,0 +1,137 @@
+"""``LinearCode``: the bottleneck of a linear-code tokenizer (``QuantizerConfig.kind = "linear"``).
+
+Beyond the paper (docs/recipe.md, "The linear code path"). The ids are not learned: each is the
+grid cell (``catok.lincode.grid``) of the chunk's principal components, fitted on the training
+chunks (``fit_linear_code``). Every fitted layer is a buffer built from the fitted state:
+
+- the encoding map, chunk -> numbers: number ``slots[j]`` reads component j as
+  2 (c_j - lo_j) / (hi_j - lo_j) - 1, clipped to [-1, 1];
+- the read, numbers -> chunk: mean + sum_j component_j (half_j v_j + mid_j), the linear decode the
+  flow network's output is added to (x-prediction). A token left out (annealing, a prefix) reads as
+  the middle of its grid (v = 0);
+- with discrete dims, token 0 is the index of the nearest pattern of those dims in the pattern
+  table, and decoding writes that pattern back into them.
+
+The one learned layer here is phi (``proj_out``: d numbers -> width), which embeds each token's
+cell midpoints for the flow network, as the other bottlenecks' phi does.
+
+Axes: B batch, H horizon, D action dims, K tokens, d numbers per token, W width, C ids per token.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..quantizer import VQOutput, _track_usage
+from .fit import LinearCodeState
+from .grid import grid_ids, value_tables
+
+
+class LinearCode(nn.Module):
+    """(B, H, D) normalized chunks -> ``VQOutput``; the fitted layers are non-persistent buffers
+    (the state is saved apart from the weights, ``LinearCodeState.save``)."""
+
+    def __init__(self, config, state: LinearCodeState) -> None:
+        super().__init__()
+        q = config.quantizer
+        self.config = q
+        k, d, hd = config.num_tokens, q.code_dim, config.horizon * config.action_dim
+        if config.decoder.prediction != "data":
+            raise ValueError("a linear-code tokenizer decodes by x-prediction (its read is an estimate of "
+                             f"the chunk): decoder.prediction must be 'data', got "
+                             f"{config.decoder.prediction!r}")
+        if state.num_tokens != k or any(len(row) != d for row in state.token_levels):
+            raise ValueError(f"the linear code's fitted state has {state.num_tokens} tokens of "
+                             f"{len(state.token_levels[0])} numbers; the config has K = {k} of code_dim {d}")
+        if state.mean.shape[0] != hd:
+            raise ValueError(f"the linear code was fitted on chunks of {state.mean.shape[0]} numbers, the "
+                             f"config has H x D = {hd}")
+        self.state = state
+        self.num_tokens, self.per_token = k, d
+        self.chunk_shape = (config.horizon, config.action_dim)
+        self.proj_out = nn.Linear(d, config.width)  # phi
+        half, mid = (state.hi - state.lo) / 2, (state.hi + state.lo) / 2
+        enc_w = torch.zeros(k * d, hd, dtype=torch.float64)
+        enc_b = torch.zeros(k * d, dtype=torch.float64)
+        read_w = torch.zeros(hd, k * d, dtype=torch.float64)
+        const = state.mean.double().clone()
+        for j, slot in enumerate(state.slots):
+            comp = state.components[j].double()
+            enc_w[slot] = comp / half[j]
+            enc_b[slot] = -(state.mean.double() @ comp + mid[j]) / half[j]
+            read_w[:, slot] = comp * half[j]
+            const += comp * mid[j]
+        values, token_book, levels, place = value_tables(state.token_levels, q.codebook_size)
+        for name, tensor in (("enc_w", enc_w), ("enc_b", enc_b), ("read_w", read_w), ("read_b", const),
+                             ("codebook", values), ("levels", levels)):
+            self.register_buffer(name, tensor.float().contiguous(), persistent=False)
+        self.register_buffer("token_book", token_book, persistent=False)  # (K,) token -> table
+        self.register_buffer("place", place.long(), persistent=False)  # (K, d)
+        if state.discrete_dims:
+            self.register_buffer("discrete_index", torch.tensor(state.discrete_dims), persistent=False)
+            self.register_buffer("patterns", state.patterns.float().contiguous(), persistent=False)
+        self.register_buffer("ema_count", torch.zeros(q.codebook_size))  # usage statistics only
+        self.last_num_restarts = torch.zeros((), dtype=torch.long)
+
+    @property
+    def codebook_size(self) -> int:
+        return self.config.codebook_size
+
+    @torch.no_grad()
+    def pattern_ids(self, x1: torch.Tensor) -> torch.Tensor:
+        """(B, H, D) -> (B,) the nearest pattern of the discrete dims (Euclidean; the first, most
+        frequent, of equally near ones)."""
+        sub = x1[:, :, self.discrete_index].flatten(1)  # (B, H * n)
+        return torch.cdist(sub.float(), self.patterns.flatten(1).float()).argmin(dim=1)
+
+    def numbers(self, x1: torch.Tensor) -> torch.Tensor:
+        """(B, H, D) -> (B, K, d) the numbers the ids are the grid cells of, in [-1, 1]."""
+        z = F.linear(x1.flatten(1), self.enc_w, self.enc_b).view(-1, self.num_tokens, self.per_token)
+        z = z.clamp(-1.0, 1.0)
+        if not self.state.discrete_dims:
+            return z
+        first = torch.zeros_like(z[:, :1])
+        pid = self.pattern_ids(x1).to(z.dtype)
+        first[:, 0, 0] = 2 * (pid + 0.5) / self.codebook_size - 1  # the midpoint of the pattern's cell
+        return torch.cat([first, z[:, 1:]], dim=1)
+
+    def values(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, d) each token's cell midpoints."""
+        return self.codebook[self.token_book, indices]
+
+    def lookup(self, indices: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 -> (B, K, W) phi of each token's cell midpoints."""
+        return self.proj_out(self.values(indices))
+
+    def table_lookup(self, indices: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """``lookup`` from ``table`` = phi(codebook) (U, C, W), computed once."""
+        return table[self.token_book, indices]
+
+    def read(self, values: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+        """(B, K, d) cell midpoints, (B or 1, K) bool (None: all) -> (B, H, D) the linear decode."""
+        if active is not None:
+            values = values * active[..., None].to(values.dtype)
+        out = F.linear(values.flatten(1), self.read_w, self.read_b)  # (B, H*D)
+        return out.view(values.shape[0], *self.chunk_shape)
+
+    def write_patterns(
+        self, x: torch.Tensor, indices: torch.Tensor, keep: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Decoded (B, H, D) with the discrete dims set to the pattern token 0 names (where kept)."""
+        if not self.state.discrete_dims:
+            return x
+        known = indices[:, 0] if keep is None else indices[:, 0].where(keep[:, 0], -1)
+        sub = self.patterns[known.clamp(min=0) % self.patterns.shape[0]]  # (B, H, n)
+        write = (known >= 0).view(-1, 1, 1)
+        x = x.clone()
+        x[:, :, self.discrete_index] = torch.where(write, sub.to(x.dtype), x[:, :, self.discrete_index])
+        return x
+
+    def forward(self, x1: torch.Tensor) -> VQOutput:
+        z = self.numbers(x1)  # (B, K, d)
+        indices = grid_ids(z.detach(), self.levels, self.place)  # (B, K)
+        if self.training:
+            _track_usage(self.ema_count, indices, self.config.ema_decay)
+        return VQOutput(self.lookup(indices), indices, x1.new_zeros(()), z)
