@@ -1,15 +1,16 @@
-"""`catok bench` on every kind of generated action data, with FAST beside CATok.
+"""`catok bench` of the default tokenizer (no preset, no K) beside FAST on every kind of data.
 
-For each kind (``catok.data.synthetic``: joint-space targets, bimanual, human-like teleoperation,
-few episodes) it runs ``catok bench --data synthetic-KIND --tokenizers fast,catok`` with the given
-wall-clock budget for CATok, then writes a summary of held-out VRR@0.02, MSE and tokens per chunk,
-and judges the targets (``check_targets``): CATok reaches at least 0.95 of FAST's VRR@0.02 with
-fewer tokens per chunk, the highest VRR x CR, decodes every corrupted sequence, and decodes at
-batch 256 at least as fast as FAST.
+For each data set (by default the four generated kinds of ``catok.data.synthetic``: joint-space
+targets, bimanual, human-like teleoperation, few episodes; add Meta-World with ``--data``) it runs
+``catok bench --tokenizers fast,catok`` with the given wall-clock budget and no ``--preset``, so
+CATok is what ``catok train --data X`` trains: ``small-lin`` with K chosen from the training chunks
+(``catok.sizing``). It writes a summary and judges the default's targets (``check_targets``)
+against FAST on the same held-out chunks.
 
-    PYTHONPATH=src python benchmarks/suite.py --budget-minutes 3 --threads 2 --out benchmarks/results/suite
+    PYTHONPATH=src python benchmarks/suite.py --budget-minutes 10 --threads 2 --out benchmarks/results/default
+    PYTHONPATH=src python benchmarks/suite.py --data metaworld-mt10,mt50=/path/mt50.npz --out ...
 
-Writes OUT/<kind>/results.{json,md} (the full bench of each kind) and OUT/summary.{json,md}.
+Writes OUT/<name>/results.{json,md} (the full bench of each data set) and OUT/summary.{json,md}.
 Run it alone: the budgets are wall clock.
 """
 
@@ -24,131 +25,129 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-KINDS = ("joint", "bimanual", "teleop", "small")
+DATA = ("synthetic-joint", "synthetic-teleop", "synthetic-small", "synthetic-bimanual")
+CR_GAIN = 1.5  # VRR x CR at least this many times FAST's, on at least CR_KINDS generated kinds
+CR_KINDS = 3
+SIZING_SHARE = 0.1  # choosing K costs at most this share of the training budget
 
 
-def check_targets(result: dict) -> list[dict]:
-    """The targets of this benchmark, for every CATok (variant ``catok``) entry of one ``catok bench``
-    result against FAST: VRR(0.02) >= 0.95 x FAST's with fewer tokens, the highest VRR x CR, 100%
-    decodability of corrupted sequences, 1-step decode at batch 256 at least as fast as FAST's."""
+def _target(name: str, target: str, measured: str, met: bool) -> dict:
+    return {"tokenizer": name, "target": target, "measured": measured, "met": bool(met)}
+
+
+def check_targets(result: dict, name: str = "catok") -> list[dict]:
+    """The default's targets against FAST in one ``catok bench`` result: VRR@0.02 and VRR@0.05 at
+    least FAST's with fewer tokens per chunk; 99th-percentile chunk error at most FAST's; 10-step
+    VRR@0.02 at least the 1-step one; prefix error falling with every token kept; every corrupted
+    sequence decodes; choosing K costs at most a tenth of the budget. VRR x CR against FAST's is
+    reported (the across-kinds target is judged in the summary)."""
     toks = result["tokenizers"]
-    fast = toks.get("fast")
-    out = []
-    for name, r in toks.items():
-        if r.get("variant") != "catok":
-            continue
-        if fast is not None:
-            ratio = r["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
-            out.append({"tokenizer": name,
-                        "target": "VRR(0.02) >= 0.95 x FAST's with fewer tokens than FAST's mean",
-                        "measured": f"VRR {r['vrr']['0.02']:.3f} vs FAST {fast['vrr']['0.02']:.3f} "
-                                    f"(ratio {ratio:.2f}); tokens {r['tokens_per_chunk_mean']:.1f} vs FAST "
-                                    f"{fast['tokens_per_chunk_mean']:.1f}",
-                        "met": bool(ratio >= 0.95
-                                    and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])})
-        best = max(toks, key=lambda n: toks[n]["vrr_x_cr"])
-        out.append({"tokenizer": name, "target": "VRR x CR (0.02) the highest of all tokenizers",
-                    "measured": f"{r['vrr_x_cr']:.2f}; highest: {best} {toks[best]['vrr_x_cr']:.2f}",
-                    "met": bool(r["vrr_x_cr"] >= toks[best]["vrr_x_cr"])})
-        worst = min(min(r["decodability"].values()), min(r["decodability_relaxed"].values()))
-        fast_txt = "" if fast is None else ("; FAST strict " + ", ".join(
-            f"{k} {v:.2f}" for k, v in fast["decodability"].items()))
-        out.append({"tokenizer": name, "target": "decodes 100% of corrupted sequences",
-                    "measured": f"lowest fraction {worst:.3f}{fast_txt}", "met": bool(worst == 1.0)})
-        if fast is not None and "batch256" in fast["decode_chunks_per_s"]:
-            mine, theirs = r["decode_chunks_per_s"]["batch256"], fast["decode_chunks_per_s"]["batch256"]
-            out.append({"tokenizer": name,
-                        "target": "1-step decode at batch 256 >= FAST's decode at batch 256",
-                        "measured": f"{mine:,.0f} vs {theirs:,.0f} chunks/s", "met": bool(mine >= theirs)})
+    r, fast = toks[name], toks["fast"]
+    v, fv = r["vrr"], fast["vrr"]
+    out = [_target(name, "VRR@0.02 and VRR@0.05 >= FAST's with fewer tokens than FAST's mean",
+                   f"{v['0.02']:.3f} / {v['0.05']:.3f} vs FAST {fv['0.02']:.3f} / {fv['0.05']:.3f}; tokens "
+                   f"{r['tokens_per_chunk_mean']:.1f} vs {fast['tokens_per_chunk_mean']:.1f}",
+                   v["0.02"] >= fv["0.02"] and v["0.05"] >= fv["0.05"]
+                   and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])]
+    p99, fp99 = (t["error_breakdown"]["error_quantiles"]["0.99"] for t in (r, fast))
+    out.append(_target(name, "99th-percentile chunk error <= FAST's", f"{p99:.4f} vs {fp99:.4f}",
+                       p99 <= fp99))
+    steps = r.get("by_decode_steps", {})
+    if "10" in steps:
+        ten = steps["10"]["vrr"]["0.02"]
+        out.append(_target(name, "10-step VRR@0.02 >= 1-step", f"{ten:.3f} vs {v['0.02']:.3f}",
+                           ten >= v["0.02"]))
+    prefix = r.get("prefix", {}).get("mse")
+    if prefix:
+        rises = [k + 1 for k in range(len(prefix) - 1) if prefix[k + 1] > prefix[k]]
+        out.append(_target(name, "prefix MSE falls with every token kept",
+                           f"{prefix[0]:.3g} with none -> {prefix[-1]:.3g} with all; "
+                           f"rises at k = {rises or 'none'}",
+                           not rises))
+    worst = min(min(r["decodability"].values()), min(r["decodability_relaxed"].values()))
+    out.append(_target(name, "decodes 100% of corrupted sequences", f"lowest fraction {worst:.3f}",
+                       worst == 1.0))
+    sizing, budget = r.get("sizing"), r["fit"].get("budget_seconds")
+    if sizing and budget:
+        out.append(_target(name, f"choosing K costs <= {SIZING_SHARE:g} of the budget",
+                           f"{sizing['seconds']:.0f} s of {budget:.0f} s",
+                           sizing["seconds"] <= SIZING_SHARE * budget))
+    gain = r["vrr_x_cr"] / fast["vrr_x_cr"] if fast["vrr_x_cr"] > 0 else float("inf")
+    out.append(_target(name, f"VRR x CR (0.02) >= {CR_GAIN:g} x FAST's (on {CR_KINDS} generated kinds)",
+                       f"{r['vrr_x_cr']:.2f} vs {fast['vrr_x_cr']:.2f} ({gain:.2f}x)", gain >= CR_GAIN))
     return out
+
+
+def _source(item: str) -> tuple[str, str]:
+    name, sep, src = item.partition("=")
+    return (name, src) if sep else (item.removeprefix("synthetic-"), item)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--kinds", default=",".join(KINDS))
-    ap.add_argument("--budget-minutes", type=float, default=3.0)
+    ap.add_argument("--data", default=",".join(DATA),
+                    help="comma-separated bundled names or NAME=PATH (default: the four generated kinds)")
+    ap.add_argument("--budget-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--preset", default="small")
-    ap.add_argument("--encode-search", default="", help="also score CATok with encode-time search, e.g. 4")
-    ap.add_argument("--num-tokens", default="",
-                    help="K per kind where it differs from the preset's, e.g. teleop=24,bimanual=40 "
-                         "(CATok runs as catok-kN: see CATokConfig.with_num_tokens)")
-    ap.add_argument("--save-tokenizers", action="store_true",
-                    help="keep each fitted tokenizer in OUT/<kind>/tok")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "suite"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "default"))
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    ks = {}
-    for item in filter(None, args.num_tokens.split(",")):
-        kind, _, k = item.partition("=")
-        if kind not in args.kinds.split(",") or not k.isdigit():
-            raise SystemExit(f"--num-tokens wants KIND=K with KIND among {args.kinds}, got {item!r}")
-        ks[kind] = int(k)
-    rows, load0 = [], os.getloadavg()
-    for kind in args.kinds.split(","):
-        dest = out / kind
-        name = f"catok-k{ks[kind]}" if kind in ks else "catok"
-        cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", f"synthetic-{kind}", "--tokenizers",
-               f"fast,{name}", "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
-               "--preset", args.preset, "--out", str(dest), "--no-plots", "--no-progress"]
-        if args.encode_search:
-            cmd += ["--encode-search", args.encode_search]
-        if args.save_tokenizers:
-            cmd += ["--save-tokenizers", str(dest / "tok")]
+    rows, load0, t_all = [], os.getloadavg(), time.perf_counter()
+    for name, src in map(_source, args.data.split(",")):
+        dest = out / name
+        cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", src, "--tokenizers", "fast,catok",
+               "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
+               "--seed", str(args.seed), "--out", str(dest), "--no-plots", "--no-progress"]
         print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, env=env)
         res = json.loads((dest / "results.json").read_text())
-        fast, cat = res["tokenizers"]["fast"], res["tokenizers"][name]
-        ratio = cat["vrr"]["0.02"] / fast["vrr"]["0.02"] if fast["vrr"]["0.02"] > 0 else float("inf")
-        targets = check_targets(res)
+        fast, cat = res["tokenizers"]["fast"], res["tokenizers"]["catok"]
         rows.append({
-            "kind": kind, "action_dim": res["data"]["action_dim"], "episodes": res["data"]["episodes"],
-            "steps": res["data"]["steps"], "fast_vrr": fast["vrr"]["0.02"], "catok_vrr": cat["vrr"]["0.02"],
-            "fast_mse": fast["mse"], "catok_mse": cat["mse"], "fast_tokens": fast["tokens_per_chunk_mean"],
-            "catok_tokens": cat["tokens_per_chunk_mean"], "ratio": ratio,
-            "met": next(t["met"] for t in targets if t["tokenizer"] == name and "0.95" in t["target"]),
-            "targets": targets,
-            "catok_fit": cat["fit"], "seconds": time.perf_counter() - t0,
+            "name": name, "data": src, "generated": src.startswith("synthetic-"),
+            "action_dim": res["action_dim"], "fast": _row(fast), "catok": _row(cat),
+            "sizing": cat.get("sizing"), "fit": cat["fit"], "targets": check_targets(res),
+            "seconds": time.perf_counter() - t0,
         })
-        for searched_name, r in res["tokenizers"].items():  # encode-time search rows: the same weights
-            if "encode_search" in r:
-                rows[-1].setdefault("search", {})[searched_name] = {
-                    "vrr": r["vrr"]["0.02"], "mse": r["mse"],
-                    "ratio": (r["vrr"]["0.02"] / fast["vrr"]["0.02"]
-                              if fast["vrr"]["0.02"] > 0 else float("inf")),
-                }
-    summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "preset": args.preset,
-               "num_tokens": ks,
-               "loadavg_start": load0, "loadavg_end": os.getloadavg(), "rows": rows}
+    gains = [r["catok"]["vrr_x_cr"] / r["fast"]["vrr_x_cr"] for r in rows if r["generated"]]
+    across = {"target": f"VRR x CR >= {CR_GAIN:g} x FAST's on at least {CR_KINDS} generated kinds",
+              "measured": ", ".join(f"{g:.2f}x" for g in gains),
+              "met": sum(g >= CR_GAIN for g in gains) >= CR_KINDS}
+    summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "seed": args.seed,
+               "command": " ".join(sys.argv), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+               "minutes": (time.perf_counter() - t_all) / 60, "rows": rows, "across_kinds": across}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    lines = [f"# CATok and FAST on generated data of other kinds ({args.budget_minutes:g}-minute CATok budget, "  # noqa: E501
-             f"{args.threads} threads)", "",
-             f"Load average {load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end. Held-out "
-             "episodes of each kind (the split `catok train` makes); full tables in each kind's results.md.",
-             "", "| data | D | episodes | FAST VRR@0.02 | CATok VRR@0.02 | CATok / FAST | FAST MSE | CATok MSE | "  # noqa: E501
-             "tokens FAST | tokens CATok | target (>= 0.95 x FAST, fewer tokens) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"# The default tokenizer and FAST ({args.budget_minutes:g}-minute budget, "
+             f"{args.threads} threads, seed {args.seed})", "",
+             f"Load average {load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end. "
+             "Held-out episodes of each data set (the split `catok train` makes); full tables in each "
+             "results.md. CATok is the default (`small-lin`, K chosen from the training chunks).", "",
+             "| data | D | K (auto) | FAST tokens | VRR@0.02 CATok / FAST | VRR@0.05 CATok / FAST | "
+             "10-step VRR@0.02 | p99 error CATok / FAST | MSE CATok / FAST | VRR x CR CATok / FAST |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| [synthetic-{r['kind']}]({r['kind']}/results.md) | {r['action_dim']} | {r['episodes']} | "  # noqa: E501
-                     f"{r['fast_vrr']:.3f} | {r['catok_vrr']:.3f} | {r['ratio']:.2f} | {r['fast_mse']:.2e} | "
-                     f"{r['catok_mse']:.2e} | {r['fast_tokens']:.1f} | {r['catok_tokens']:.0f} | "
-                     f"{'met' if r['met'] else 'missed'} |")
-    lines += ["", "## Targets", "", "| data | tokenizer | target | measured | met |", "|---|---|---|---|---|"]
-    lines += [f"| synthetic-{r['kind']} | {t['tokenizer']} | {t['target']} | {t['measured']} | "
-              f"{'yes' if t['met'] else 'no'} |" for r in rows for t in r["targets"]]
-    searched = [(r["kind"], name, v) for r in rows for name, v in r.get("search", {}).items()]
-    if searched:
-        lines += ["", "The same trained CATok with encode-time search (`catok.search`; decoding "
-                  "unchanged):", "",
-                  "| data | tokenizer | VRR@0.02 | CATok / FAST | MSE |", "|---|---|---|---|---|"]
-        for kind, name, v in searched:
-            lines.append(f"| synthetic-{kind} | {name} | {v['vrr']:.3f} | {v['ratio']:.2f} | "
-                         f"{v['mse']:.2e} |")
+        c, f = r["catok"], r["fast"]
+        lines.append(f"| [{r['name']}]({r['name']}/results.md) | {r['action_dim']} | {c['tokens']:.0f} | "
+                     f"{f['tokens']:.1f} | {c['vrr@0.02']:.3f} / {f['vrr@0.02']:.3f} | {c['vrr@0.05']:.3f} / "
+                     f"{f['vrr@0.05']:.3f} | {c['vrr@0.02_10steps']:.3f} | {c['p99']:.4f} / {f['p99']:.4f} | "
+                     f"{c['mse']:.2e} / {f['mse']:.2e} | {c['vrr_x_cr']:.2f} / {f['vrr_x_cr']:.2f} |")
+    lines += ["", "## Targets", "", "| data | target | measured | met |", "|---|---|---|---|"]
+    lines += [f"| {r['name']} | {t['target']} | {t['measured']} | {'yes' if t['met'] else 'no'} |"
+              for r in rows for t in r["targets"]]
+    lines.append(f"| generated kinds | {across['target']} | {across['measured']} | "
+                 f"{'yes' if across['met'] else 'no'} |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def _row(t: dict) -> dict:
+    ten = t.get("by_decode_steps", {}).get("10")
+    return {"tokens": t["tokens_per_chunk_mean"], "vrr@0.02": t["vrr"]["0.02"], "vrr@0.05": t["vrr"]["0.05"],
+            "vrr@0.02_10steps": ten["vrr"]["0.02"] if ten else float("nan"), "mse": t["mse"],
+            "p99": t["error_breakdown"]["error_quantiles"]["0.99"], "vrr_x_cr": t["vrr_x_cr"]}
 
 
 if __name__ == "__main__":

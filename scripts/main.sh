@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The main job: a fresh virtual environment, then train the CPU-sized CATok (`small` preset) on the
-# bundled Meta-World MT10 demonstrations (the 180 training episodes of `metaworld-mt10` plus the 1000
+# The main job: a fresh virtual environment, then train the default tokenizer (no preset, no K: the
+# `small-lin` linear code with K chosen from the data) on the bundled Meta-World MT10 demonstrations (the 180 training episodes of `metaworld-mt10` plus the 1000
 # of `metaworld-mt10-extra`) and evaluate it on the 20 held-out episodes of `metaworld-mt10`. The evaluation, with
 # the machine, threads, load average, steps, seed and versions, is written to
 # benchmarks/results/main_job.json (and .md).
@@ -14,8 +14,7 @@ python3 -m venv .venv-main
 .venv-main/bin/pip install -q --upgrade pip
 .venv-main/bin/pip install -q -c constraints.txt -e .
 TRAIN_START=$(date +%s)
-.venv-main/bin/catok train --data metaworld-mt10 --extra-train metaworld-mt10-extra --preset small --out "$OUT" \
-    --threads 2
+.venv-main/bin/catok train --data metaworld-mt10 --extra-train metaworld-mt10-extra --out "$OUT" --threads 2
 END=$(date +%s)
 .venv-main/bin/python - "$OUT" "$START" "$TRAIN_START" "$END" "$LOAD_START" <<'PY'
 import json, os, sys
@@ -27,7 +26,9 @@ log = [json.loads(line) for line in open(Path(out) / "log.jsonl")]
 split = json.load(open(Path(out) / "split.json"))
 result = {
     "command": "bash scripts/main.sh",
-    "preset": "small",
+    "preset": run.get("preset", "small-lin"),
+    "num_tokens": "auto",
+    "sizing": json.load(open(Path(out) / "sizing.json")) if (Path(out) / "sizing.json").is_file() else None,
     "data": "metaworld-mt10",
     "extra_train": run.get("extra_train"),
     "threads": 2,
@@ -47,7 +48,7 @@ s1, s10 = run["steps1"], run["steps10"]
 md = [
     "# Main job: `bash scripts/main.sh`",
     "",
-    f"`small` preset on the bundled MT10 data (the training episodes of `metaworld-mt10` plus "
+    f"The default tokenizer (`small-lin`, K={run['num_tokens']} chosen from the data) on the bundled MT10 data (the training episodes of `metaworld-mt10` plus "
     f"{(result['extra_train'] or {}).get('episodes', 0)} of `metaworld-mt10-extra`), {result['steps']} steps, "
     f"seed {result['seed']}, 2 threads; "
     f"{result['minutes_total']:.1f} min in all ({result['minutes_training']:.1f} min training and evaluation); "

@@ -170,19 +170,18 @@ def test_encode_search_entry_scores_the_same_weights_and_never_worse(bench):
 
 
 def test_the_suite_script_judges_the_targets_of_a_bench_result(bench, benchmark_script):
+    """benchmarks/suite.py judges the default's entry against FAST by the rules it states."""
     result, _ = bench
-    targets = benchmark_script("suite").check_targets(result)
-    judged = {t["tokenizer"] for t in targets}
-    assert {"catok", "catok+search2", "catok-k4"} <= judged and "fast" not in judged
-    toks = result["tokenizers"]
-    for t in targets:
-        if t["target"].startswith("VRR(0.02) >= 0.95"):
-            r, fast = toks[t["tokenizer"]], toks["fast"]
-            expected = (r["vrr"]["0.02"] >= 0.95 * fast["vrr"]["0.02"]
-                        and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])
-            assert t["met"] == expected, t
-        if t["target"] == "decodes 100% of corrupted sequences":
-            assert t["met"]  # fixed-length CATok decodes every corrupted sequence
+    targets = {t["target"]: t for t in benchmark_script("suite").check_targets(result)}
+    r, fast = result["tokenizers"]["catok"], result["tokenizers"]["fast"]
+    first = targets["VRR@0.02 and VRR@0.05 >= FAST's with fewer tokens than FAST's mean"]
+    v, fv = r["vrr"], fast["vrr"]
+    assert first["met"] == (v["0.02"] >= fv["0.02"] and v["0.05"] >= fv["0.05"]
+                            and r["tokens_per_chunk_mean"] < fast["tokens_per_chunk_mean"])
+    p99 = [t["error_breakdown"]["error_quantiles"]["0.99"] for t in (r, fast)]
+    assert targets["99th-percentile chunk error <= FAST's"]["met"] == (p99[0] <= p99[1])
+    assert targets["decodes 100% of corrupted sequences"]["met"]  # fixed-length CATok decodes every one
+    assert all(t["tokenizer"] == "catok" for t in targets.values())
 
 
 def test_bench_holds_out_the_episodes_train_holds_out_on_a_mixture(tmp_path):

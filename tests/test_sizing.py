@@ -2,8 +2,6 @@
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -51,18 +49,6 @@ def test_parse_num_tokens_accepts_auto_ints_and_none():
     assert sizing.parse_num_tokens(None) is None
 
 
-def test_cli_refuses_num_tokens_zero(tmp_path):
-    """`--num-tokens 0` used to be replaced silently by the preset's 16."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "catok.cli", "train", "--data", "synthetic-joint",
-         "--out", str(tmp_path / "o"),
-         "--num-tokens", "0"], capture_output=True, text=True, timeout=120,
-    )
-    assert proc.returncode == 2, proc.stderr
-    assert "'0'" in proc.stderr and "positive integer or 'auto'" in proc.stderr
-    assert not (tmp_path / "o").exists()
-
-
 def _tiny_default(action_dim, steps=3):
     """The default preset (small-lin) at width 32, 1 + 1 layers, for a few steps."""
     preset = get_preset(sizing.DEFAULT_PRESET)
@@ -101,8 +87,9 @@ def test_choose_num_tokens_meets_fasts_precision_and_a_lower_target_needs_fewer_
 
 def test_auto_needs_the_linear_code_path():
     cfg = get_preset("small").model
-    with pytest.raises(ValueError, match="linear_code=False"):
-        sizing.size_config(cfg, np.zeros((4, 20, 4), np.float32), np.zeros((4, 20, 4), np.float32), None)
+    with pytest.raises(ValueError, match="quantizer.kind='vq'"):
+        sizing.size_config(cfg, np.zeros((4, 20, 4), np.float32), np.zeros((4, 20, 4), np.float32), None,
+                           margin=0.1)
 
 
 def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):

@@ -49,6 +49,26 @@ def _load_data(args: argparse.Namespace, check: bool = True):
     )
 
 
+def _positive_int(flag: str):
+    """An argparse ``type`` that refuses anything but an int >= 1, naming the value."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive integer, got {value}")
+        return value
+
+    return parse
+
+
+def _num_tokens(text: str) -> int | str:
+    """``--num-tokens``: 'auto' or a positive int, refused by argparse naming the value."""
+    return text if text == "auto" else _positive_int("--num-tokens")(text)
+
+
 def _set_threads(n: int | None) -> None:
     if n:
         import torch
@@ -119,7 +139,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"--extra-train: {extra_info['episodes']} episodes of {args.extra_train} added to the "
               f"{len(base_split.train)} training episodes of {args.data}")
     model_cfg = preset.model.replace(action_dim=data.action_dim)
-    if args.horizon:
+    if args.horizon is not None:
         model_cfg = model_cfg.replace(horizon=args.horizon)
     if isinstance(num_tokens, int):
         model_cfg = model_cfg.with_num_tokens(num_tokens)
@@ -300,8 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
-    t.add_argument("--horizon", type=int, help="override the preset's H")
-    t.add_argument("--num-tokens", help="K tokens per chunk (a positive integer), or 'auto': the smallest K "
+    t.add_argument("--horizon", type=_positive_int("--horizon"), help="override the preset's H")
+    t.add_argument("--num-tokens", type=_num_tokens, help="K tokens per chunk (a positive integer), or 'auto': the smallest K "
                    "whose linear start reaches --target-vrr on the validation episodes (the default "
                    "without --preset; with a preset its own K)")
     t.add_argument("--target-vrr", type=float, metavar="V", help="with --num-tokens auto: the VRR@0.02 and "
@@ -322,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--discrete-levels", type=int, metavar="N",
                    help="record the action dims with at most N distinct training values (a gripper's "
                    "open/closed commands) and snap their decoded values to the nearest one; 0: off "
-                   "(default: the preset's, 8 in small-rvq and 0 elsewhere)")
+                   "(default: the preset's, 8 in small-rvq and small-lin, 0 elsewhere)")
     t.add_argument("--encoded-dims", metavar="RANGES", help="the action dims to encode, as LeRobot writes "
                    "them: half-open ranges '0:6,7:23' (default: every dim)")
     t.add_argument("--relative-dims", metavar="DIMS", help="dims encoded relative to the state at each "

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from .retired import drop_retired
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -57,186 +59,57 @@ class QuantizerConfig:
     eps: float = 1e-5
     dead_code_threshold: float = 0.03
     dead_code_reset_count: float = 0.035
-    # Assign again against the codebook just updated by the EMA step (the assignment the decoder
-    # and the commitment loss see); False keeps the assignment made before the update.
-    reassign_after_update: bool = True
-    # Standardize psi(q) per code dim over the batch (a batch norm without affine parameters, its
-    # running statistics in eval mode) before the l2-normalization: latents that all share one
-    # direction (level-dominated chunks) are spread over the sphere instead of piling into a few
-    # codes. A deviation (docs/deviations.md).
-    center: bool = False
-    # "vq": the paper's factorized VQ with an EMA codebook. "fsq": finite scalar quantization
-    # (Mentzer et al. 2023, as OAT uses): psi maps to len(fsq_levels) dims, each bounded and rounded
-    # to its levels; the codebook is the fixed grid of prod(fsq_levels) points, so no code can die
-    # and there is no commitment loss or EMA. A deviation (docs/deviations.md), off in every preset.
-    # "rvq": residual quantization across the K token positions with the one shared codebook
-    # (RQ-VAE style, beyond the paper; ``catok.quantizer.ResidualVQ``): ``rvq_groups`` latents of
-    # code_dim numbers per chunk, each token the nearest code to what the earlier stages of its
-    # latent left. Entry 0 is reserved as the zero vector. Codes are not l2-normalized there (the
-    # residuals shrink), so it needs ``l2_normalize=False``.
+    # "vq": the paper's factorized VQ with an EMA codebook.
     # "rfsq": residual finite scalar quantization across the K positions (beyond the paper;
     # ``catok.quantizer.ResidualFSQ``): ``rvq_groups`` latents of len(fsq_levels) numbers per
     # chunk, each number bounded to (-1, 1); stage s of a latent is one base-L digit of every number,
     # so K / G stages give each number L^(K/G) levels on a fixed grid (no codebook to learn or die,
     # every id sequence decodes). Needs code_dim == len(fsq_levels) and l2_normalize=False.
-    kind: Literal["vq", "fsq", "rvq", "rfsq"] = "vq"
+    # "linear": the linear code (beyond the paper; ``catok.lincode``, docs/recipe.md, "The linear code
+    # path"): no encoder; each token is the grid cell of code_dim numbers (at most codebook_size
+    # ids), the principal components of the chunk with levels allocated per token, all fitted on the
+    # training chunks by ``catok train`` and saved beside the normalizer (lincode.json,
+    # lincode.safetensors). Needs l2_normalize=False; decodes by x-prediction.
+    kind: Literal["vq", "rfsq", "linear"] = "vq"
     fsq_levels: tuple[int, ...] = (8, 8, 8, 8)
-    # "rvq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
+    # "rfsq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
-    # "rfsq" only (beyond the paper; docs/recipe.md, "The linear code path"): a linear map of the
-    # whole chunk is added to psi's output, each number is bounded by a straight-through clip to
-    # [-1, 1] in place of tanh, and training starts from the linear code of the training chunks
-    # (``CATokModel.init_linear_code``: principal components on the grid, the numbers with more
-    # levels taking the components of more variance, and the decoder's linear read their inverse).
-    # Needs the decoder's linear read and x-prediction.
-    linear_code: bool = False
-    # linear_code only: each component's grid spans its training range widened by this fraction of
-    # the range on each side, so that held-out chunks a little beyond the training chunks are not
-    # clipped (docs/recipe.md, "A margin on the grid"); 0 is the training range itself.
-    linear_code_margin: float = 0.0
-    # "rfsq" only (beyond the paper; docs/recipe.md, "Allocated levels"): the levels of each token,
-    # one tuple of code_dim levels per token (1 = the number is not used), each token its own latent
-    # of one stage (rvq_groups = num_tokens); the product of a token's levels is at most
-    # codebook_size. Empty: every token has ``fsq_levels``. With ``allocate_levels`` and
-    # ``linear_code``, ``catok train`` fills it from the training chunks before step 1
-    # (``catok.allocation.allocate_token_levels``: the bits of the K tokens given greedily to the
-    # principal components where they remove the most training error) and saves it in config.json.
-    token_levels: tuple[tuple[int, ...], ...] = ()
-    allocate_levels: bool = False
-    # "rfsq" with linear_code and one latent per token only (beyond the paper; docs/recipe.md,
-    # "Discrete dims in a token of their own"): token 0 codes the discrete dims' part of the chunk
-    # (a gripper's open/closed over the H steps) as the nearest of up to codebook_size patterns, the
-    # most frequent ones of the training chunks, and decoding writes that pattern into those dims;
-    # the principal components are taken over the other dims. ``catok train`` fills
-    # ``discrete_dims`` with the dims it finds discrete (``TrainConfig.discrete_levels``); with none,
-    # every token codes the components as before.
-    discrete_patterns: bool = False
-    discrete_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        self._check_token_levels()
-        if not isinstance(self.linear_code, bool):
-            raise ValueError(f"QuantizerConfig.linear_code must be a bool, got {self.linear_code!r}")
-        if self.linear_code and self.kind != "rfsq":
-            raise ValueError(f"QuantizerConfig.linear_code needs kind='rfsq', got kind={self.kind!r}")
-        margin = self.linear_code_margin
-        if isinstance(margin, bool) or not (isinstance(margin, (int, float)) and 0.0 <= margin <= 1.0):
+        if self.kind not in ("vq", "rfsq", "linear"):
+            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'rfsq' or 'linear', got {self.kind!r}")
+        if self.kind != "vq" and self.l2_normalize:
             raise ValueError(
-                f"QuantizerConfig.linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}"
-            )
-        if self.linear_code and self.center:
-            raise ValueError("QuantizerConfig.linear_code and center cannot be combined: set center=False")
-        if self.kind not in ("vq", "fsq", "rvq", "rfsq"):
-            raise ValueError(f"QuantizerConfig.kind must be 'vq', 'fsq', 'rvq' or 'rfsq', got {self.kind!r}")
-        if self.kind == "rfsq" and self.l2_normalize:
-            raise ValueError(
-                "QuantizerConfig.kind='rfsq' quantizes each number on a fixed grid in (-1, 1), not on "
-                "the unit sphere: set l2_normalize=False"
-            )
-        if self.kind == "rvq" and self.l2_normalize:
-            raise ValueError(
-                "QuantizerConfig.kind='rvq' quantizes residuals, whose norms shrink from token to "
-                "token, so its codes cannot lie on the unit sphere: set l2_normalize=False"
-            )
-        if self.kind == "rvq" and self.codebook_size < 2:
-            raise ValueError(
-                f"QuantizerConfig.kind='rvq' reserves entry 0 as the zero vector, so it needs "
-                f"codebook_size >= 2, got {self.codebook_size!r}"
+                f"QuantizerConfig.kind={self.kind!r} quantizes each number on a fixed grid in (-1, 1), not "
+                "on the unit sphere: set l2_normalize=False"
             )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
-        if self.rvq_groups > 1 and self.kind not in ("rvq", "rfsq"):
-            raise ValueError(
-                f"rvq_groups={self.rvq_groups} needs kind='rvq' or 'rfsq', got kind={self.kind!r}"
-            )
+        if self.rvq_groups > 1 and self.kind != "rfsq":
+            raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rfsq', got kind={self.kind!r}")
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json
         object.__setattr__(self, "fsq_levels", levels)
-        if self.grid:
-            low = 3 if self.kind == "fsq" else 2  # a residual digit may be binary
-            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < low for n in levels):
-                raise ValueError(f"fsq_levels must be ints >= {low} for kind={self.kind!r}, got {levels!r}")
+        if self.kind == "linear" and self.codebook_size < 2:
+            raise ValueError(f"a linear code's token needs codebook_size >= 2, got {self.codebook_size!r}")
+        if self.kind == "rfsq":
+            if not levels or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in levels):
+                raise ValueError(f"fsq_levels must be ints >= 2 for kind={self.kind!r}, got {levels!r}")
             if math.prod(levels) != self.codebook_size:
                 raise ValueError(
                     f"fsq_levels {levels} give {math.prod(levels)} codes but codebook_size is "
                     f"{self.codebook_size}; set codebook_size to their product"
                 )
-        if self.kind == "rfsq" and self.code_dim != len(levels):
-            raise ValueError(
-                f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
-                f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
-            )
-
-    def _check_token_levels(self) -> None:
-        if not isinstance(self.allocate_levels, bool):
-            raise ValueError(f"QuantizerConfig.allocate_levels must be a bool, got {self.allocate_levels!r}")
-        if self.allocate_levels and not self.linear_code:
-            raise ValueError("QuantizerConfig.allocate_levels allocates over the linear code's principal "
-                             "components: it needs linear_code=True")
-        try:  # JSON lists when loaded from config.json
-            table = tuple(tuple(row) for row in self.token_levels)
-        except TypeError:
-            raise ValueError(f"QuantizerConfig.token_levels must be a sequence of level tuples, got "
-                             f"{self.token_levels!r}") from None
-        object.__setattr__(self, "token_levels", table)
-        self._check_discrete()
-        if not table:
-            return
-        if self.kind != "rfsq":
-            raise ValueError(f"QuantizerConfig.token_levels needs kind='rfsq', got kind={self.kind!r}")
-        if self.rvq_groups != len(table):
-            raise ValueError(f"QuantizerConfig.token_levels gives each of its {len(table)} tokens a latent "
-                             f"of its own, so rvq_groups must be {len(table)}, got {self.rvq_groups}")
-        for k, row in enumerate(table):
-            if len(row) != self.code_dim or any(
-                not isinstance(n, int) or isinstance(n, bool) or n < 1 for n in row
-            ):
+            if self.code_dim != len(levels):
                 raise ValueError(
-                    f"token_levels[{k}] must be {self.code_dim} (code_dim) ints >= 1, got {row!r}"
+                    f"kind='rfsq' quantizes latents of len(fsq_levels) = {len(levels)} numbers, but "
+                    f"code_dim is {self.code_dim}; set code_dim={len(levels)}"
                 )
-            if math.prod(row) > self.codebook_size or math.prod(row) < 2:
-                raise ValueError(f"token_levels[{k}] = {row} gives {math.prod(row)} ids; a token needs "
-                                 f"2 to codebook_size = {self.codebook_size}")
-
-    def _check_discrete(self) -> None:
-        if not isinstance(self.discrete_patterns, bool):
-            raise ValueError(
-                f"QuantizerConfig.discrete_patterns must be a bool, got {self.discrete_patterns!r}"
-            )
-        dims = tuple(self.discrete_dims)  # a JSON list when loaded from config.json
-        object.__setattr__(self, "discrete_dims", dims)
-        if self.discrete_patterns and not (self.linear_code and (self.allocate_levels or self.token_levels)):
-            raise ValueError("QuantizerConfig.discrete_patterns needs linear_code=True and one latent per "
-                             "token (allocate_levels=True or token_levels)")
-        if dims and not self.discrete_patterns:
-            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs discrete_patterns=True")
-        if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in dims) or list(dims) != sorted(
-            set(dims)
-        ):
-            raise ValueError(
-                f"QuantizerConfig.discrete_dims must be distinct ints >= 0 in order, got {dims!r}"
-            )
-        if dims and not self.token_levels:
-            raise ValueError(f"QuantizerConfig.discrete_dims {dims} needs token_levels, token 0 the pattern "
-                             f"token {self.pattern_row} (catok train allocates both together)")
-        if dims and tuple(self.token_levels[0]) != self.pattern_row:
-            raise ValueError(f"with discrete_dims, token 0 codes the patterns: token_levels[0] must be "
-                             f"{self.pattern_row}, got {tuple(self.token_levels[0])}")
-
-    @property
-    def component_token_levels(self) -> tuple[tuple[int, ...], ...]:
-        """``token_levels`` of the tokens that code principal components (all but the pattern token)."""
-        return self.token_levels[1:] if self.discrete_dims else self.token_levels
-
-    @property
-    def pattern_row(self) -> tuple[int, ...]:
-        """The levels of the pattern token (token 0 with ``discrete_dims``): one number of |C| levels."""
-        return (self.codebook_size,) + (1,) * (self.code_dim - 1)
 
     @property
     def grid(self) -> bool:
-        """A fixed grid of codes ("fsq", "rfsq"): nothing to fit, no entry can die."""
-        return self.kind in ("fsq", "rfsq")
+        """A fixed grid of codes ("rfsq", "linear"): no entry to fill with data, none can die."""
+        return self.kind in ("rfsq", "linear")
 
 
 @dataclass(frozen=True)
@@ -292,55 +165,27 @@ class DecoderConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """L = L_FM + alpha * L_smooth + beta * L_VQ (paper Eq. 5), with the flow-time distribution.
+    """L = L_FM + alpha * L_smooth + beta * L_VQ (paper Eq. 5), with L1 errors (Eq. 4 and 6).
 
     ``L_VQ`` is the commitment term averaged over tokens and code dims (the paper's sum over K
-    tokens divided by the constant K*D', which ``beta`` absorbs).
-    ``t_zero_fraction``: fraction of each batch trained at exactly t=0 (all tokens active), the
-    point used by single-step decoding; 0 gives pure U[0, 1] flow times as in rectified flow.
+    tokens divided by the constant K*D', which ``beta`` absorbs). Flow times are drawn from U[0, 1]
+    (rectified flow).
     ``zero_start_fraction``: fraction of each batch trained at t=0 from x_0 = 0 (not a noise
     draw), exactly the point one-step decoding evaluates (it starts the ODE at x_0 = 0); the
     velocity target there is x_1 itself, which is also what the flow's own field E[x_1 - x_0 | x_t]
     is at (x_t = 0, t = 0), so it concentrates training where one-step decoding reads the field
     without changing the field. Nothing is masked at t=0, so conditional annealing is unchanged.
     Beyond the paper (docs/recipe.md, "Zero-start rows").
-    ``norm``: the error norm of L_FM and L_smooth. ``"l1"`` is the paper's (Eq. 4 and 6);
-    ``"l2"`` is the squared error of standard flow matching (the velocity then regresses the
-    conditional mean, and a large error, such as a misplaced step, weighs more than many small
-    ones; with the orthonormal DCT, L_smooth then equals L_FM, so the total weight is 1 + alpha).
     """
 
     alpha: float = 0.5
     beta: float = 0.25
-    t_zero_fraction: float = 0.0
     zero_start_fraction: float = 0.0
-    # Flow-time distribution of training: "uniform" (rectified flow, the paper's default),
-    # "logit_normal" (t = sigmoid(N(t_loc, t_scale)), SD3's choice) or "power" (t = u ** t_scale
-    # with u ~ U[0, 1]: t_scale > 1 biases toward small t, where one-step decoding evaluates).
-    t_sampling: Literal["uniform", "logit_normal", "power"] = "uniform"
-    t_loc: float = 0.0
-    t_scale: float = 1.0
-    norm: Literal["l1", "l2"] = "l1"
 
     def __post_init__(self) -> None:
-        if self.norm not in ("l1", "l2"):
-            raise ValueError(f"loss.norm must be 'l1' or 'l2', got {self.norm!r}")
-        if self.t_sampling not in ("uniform", "logit_normal", "power"):
-            raise ValueError(
-                f"loss.t_sampling must be 'uniform', 'logit_normal' or 'power', got {self.t_sampling!r}"
-            )
-        if not self.t_scale > 0:
-            raise ValueError(f"loss.t_scale must be positive, got {self.t_scale!r}")
-        if not 0.0 <= self.t_zero_fraction < 1.0:
-            raise ValueError(f"loss.t_zero_fraction must be in [0, 1), got {self.t_zero_fraction!r}")
         if not 0.0 <= self.zero_start_fraction < 1.0:
             raise ValueError(
                 f"loss.zero_start_fraction must be in [0, 1), got {self.zero_start_fraction!r}"
-            )
-        if self.t_zero_fraction + self.zero_start_fraction >= 1.0:
-            raise ValueError(
-                "loss.t_zero_fraction + loss.zero_start_fraction must be below 1 (some rows must "
-                f"train the flow), got {self.t_zero_fraction!r} + {self.zero_start_fraction!r}"
             )
 
 
@@ -356,8 +201,6 @@ class CATokConfig:
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    # Decoding: x_0 used by the deterministic ODE solve. "zeros" (the mean of the training noise).
-    decode_x0: Literal["zeros"] = "zeros"
     # Clamp decoded normalized chunks to [-1, 1], the normalizer's range (beyond the paper). A
     # config.json written before this field existed loads with False, so a saved tokenizer keeps
     # the actions it decoded.
@@ -375,33 +218,10 @@ class CATokConfig:
                 f"factorized codes need code_dim < width, got code_dim={self.quantizer.code_dim}, "
                 f"width={self.width}"
             )
-        if self.quantizer.allocate_levels and self.quantizer.rvq_groups != self.num_tokens:
-            raise ValueError(
-                f"quantizer.allocate_levels gives each token a latent of its own: rvq_groups must be "
-                f"num_tokens = {self.num_tokens}, got {self.quantizer.rvq_groups}"
-            )
-        if any(i >= self.action_dim for i in self.quantizer.discrete_dims):
-            raise ValueError(f"quantizer.discrete_dims {self.quantizer.discrete_dims} must be below "
-                             f"action_dim = {self.action_dim}")
-        if self.quantizer.discrete_dims and self.num_tokens < 2:
-            raise ValueError("quantizer.discrete_dims takes token 0 for the patterns: num_tokens must be "
-                             f">= 2, got {self.num_tokens}")
-        if self.quantizer.token_levels and len(self.quantizer.token_levels) != self.num_tokens:
-            raise ValueError(
-                f"quantizer.token_levels has {len(self.quantizer.token_levels)} tokens but num_tokens is "
-                f"{self.num_tokens}"
-            )
         if self.num_tokens % self.quantizer.rvq_groups:
             raise ValueError(
                 f"num_tokens {self.num_tokens} is not divisible by quantizer.rvq_groups="
                 f"{self.quantizer.rvq_groups} (each latent gets num_tokens / rvq_groups stages)"
-            )
-        reads = self.decoder.linear_read and self.decoder.prediction == "data"
-        if self.quantizer.linear_code and not reads:
-            raise ValueError(
-                "quantizer.linear_code starts the decoder from a linear read of the tokens: it needs "
-                f"decoder.linear_read=True and decoder.prediction='data', got linear_read="
-                f"{self.decoder.linear_read!r}, prediction={self.decoder.prediction!r}"
             )
         for name, heads in (("encoder", self.encoder.num_heads), ("decoder", self.decoder.num_heads)):
             if self.width % heads:
@@ -438,21 +258,9 @@ class CATokConfig:
         keeps its stages per latent, the depth of each latent's refinement, and gets ``K / stages``
         latents, so more tokens buy more numbers at the same precision rather than finer digits of
         the same numbers. A K that is not a multiple of the stages is refused, naming the valid ones.
-        Allocated levels (``quantizer.allocate_levels``) and the discrete dims beside them are
-        dropped, to be found again for the new K by ``catok train``; fixed ``token_levels`` of another
-        K are refused.
+        A linear code is fitted for its K by ``catok train``.
         """
         groups = self.quantizer.rvq_groups
-        q = self.quantizer
-        if q.token_levels and num_tokens != self.num_tokens:
-            if not q.allocate_levels:
-                raise ValueError(
-                    f"num_tokens {num_tokens!r}: quantizer.token_levels fixes the levels of "
-                    f"{self.num_tokens} tokens; set new token_levels, or allocate_levels=True to "
-                    "allocate them again from the training chunks"
-                )
-            q = dataclasses.replace(q, token_levels=(), discrete_dims=())  # both found again by train
-            return self.replace(quantizer=q).with_num_tokens(num_tokens)
         if groups == 1:
             return self.replace(num_tokens=num_tokens)
         stages = self.num_tokens // groups
@@ -480,6 +288,7 @@ class CATokConfig:
             "decoder": DecoderConfig,
             "loss": LossConfig,
         }
+        data = drop_retired(data)
         kwargs: dict[str, Any] = {"decode_clamp": False}  # absent from configs saved before it
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known
@@ -499,17 +308,50 @@ class CATokConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one training run (not part of the saved architecture)."""
+class OptimConfig:
+    """AdamW with linear warm-up and cosine decay: the optimizer settings every trainer of the package
+    shares (the tokenizer's ``TrainConfig``, the policy's and OAT's train configs extend it with their
+    own defaults; ``catok.loop.run_loop`` reads it)."""
 
-    steps: int = 6000
-    batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-2
     warmup_steps: int = 200
+    # The cosine decays from lr to lr * min_lr_ratio.
     min_lr_ratio: float = 0.0
-    grad_clip: float = 1.0
+    # Clip the global gradient norm to this (None: no clipping).
+    grad_clip: float | None = 1.0
     betas: tuple[float, float] = (0.9, 0.99)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lr, bool) or not (isinstance(self.lr, int | float) and self.lr > 0):
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+        if not (isinstance(self.weight_decay, int | float) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        warmup = self.warmup_steps
+        if not isinstance(warmup, int) or isinstance(warmup, bool) or warmup < 0:
+            raise ValueError(f"warmup_steps must be an int >= 0, got {self.warmup_steps!r}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be positive or None, got {self.grad_clip!r}")
+        betas = tuple(self.betas)  # a JSON list when loaded
+        if len(betas) != 2 or not all(0.0 <= b < 1.0 for b in betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+        object.__setattr__(self, "betas", betas)
+
+    @property
+    def optim(self) -> OptimConfig:
+        """The optimizer settings alone (what ``catok.loop.LoopConfig`` takes)."""
+        return OptimConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(OptimConfig)})
+
+
+@dataclass(frozen=True)
+class TrainConfig(OptimConfig):
+    """Settings of one training run (not part of the saved architecture); the optimizer's are
+    ``OptimConfig``'s."""
+
+    steps: int = 6000
+    batch_size: int = 64
     stride: int = 1
     val_fraction: float = 0.1
     eval_every: int = 1000
@@ -523,27 +365,24 @@ class TrainConfig:
     # Exponential moving average of the weights, used for validation and the published tokenizer
     # (0 = off).
     ema_decay: float = 0.0
-    # Dead-code restarts stop once this fraction of the schedule is done (1.0 = never stop), so the
-    # decoder sees a fixed codebook while the learning rate anneals.
-    restart_until: float = 1.0
     # Publish the weights of the evaluation step with the lowest held-out MSE (1 flow step) rather
     # than the last ones: small data overfits. Needs a validation split.
     keep_best: bool = True
     # Action dims with at most this many distinct values in the training rows (a gripper commanded
     # open or closed) are recorded as discrete in the normalizer, and decoding snaps them to the
-    # nearest recorded value (catok.normalize; beyond the paper). 0 = off (8 in `small-rvq`).
+    # nearest recorded value (catok.normalize; beyond the paper). 0 = off (8 in `small-rvq` and `small-lin`).
     discrete_levels: int = 0
-    # With quantizer.linear_code: the learning rate of the layers the linear code sets (psi, phi,
-    # the linear map of the chunk, the decoder's linear read and the slot embeddings it reads) is
-    # the schedule's times this, so that the start is refined rather than overwritten; 0 keeps
-    # them as they start: the ids stay the linear code's and the networks learn to decode them
-    # better (docs/recipe.md, "The linear code path").
-    linear_code_lr_scale: float = 1.0
+    # quantizer.kind "linear" only: each principal component's grid spans its training range
+    # widened by this fraction of the range on each side, so that held-out chunks a little beyond
+    # the training chunks are not clipped (docs/recipe.md, "A margin on the grid"); 0 is the
+    # training range itself. The discrete dims (``discrete_levels``) get the pattern token.
+    linear_code_margin: float = 0.0
 
     def __post_init__(self) -> None:
-        scale = self.linear_code_lr_scale
-        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 <= scale <= 1.0):
-            raise ValueError(f"linear_code_lr_scale must be in [0, 1], got {self.linear_code_lr_scale!r}")
+        super().__post_init__()
+        margin = self.linear_code_margin
+        if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0.0 <= margin <= 1.0):
+            raise ValueError(f"linear_code_margin must be in [0, 1], got {self.linear_code_margin!r}")
         if self.steps <= 0:
             raise ValueError(f"steps must be positive, got {self.steps}")
         if self.batch_size <= 0:
@@ -554,8 +393,6 @@ class TrainConfig:
             raise ValueError(f"stride must be positive, got {self.stride}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if not 0.0 <= self.restart_until <= 1.0:
-            raise ValueError(f"restart_until must be in [0, 1], got {self.restart_until}")
         if not isinstance(self.discrete_levels, int) or isinstance(self.discrete_levels, bool) \
                 or self.discrete_levels < 0:
             raise ValueError(f"discrete_levels must be an int >= 0, got {self.discrete_levels!r}")

@@ -91,7 +91,8 @@ def fit_processor(
         normalizer = normalizer.with_levels(tr.reshape(-1, action_dim), train_cfg.discrete_levels)
     choice = None
     if num_tokens == "auto":
-        model_cfg, choice = size_config(model_cfg, tr, val, normalizer, target_vrr=target_vrr)
+        model_cfg, choice = size_config(model_cfg, tr, val, normalizer, margin=train_cfg.linear_code_margin,
+                                        target_vrr=target_vrr)
         logger.info("fit: K=%d chosen from the data", choice["num_tokens"])
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="catok-fit-"))
     result = train_on_chunks(

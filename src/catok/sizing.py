@@ -67,20 +67,19 @@ def fast_reference(train_raw: np.ndarray, val_raw: np.ndarray, normalize: Callab
 
 
 def linear_start_score(model_config, num_tokens: int, x_train: torch.Tensor, x_val: torch.Tensor,
-                       discrete_dims) -> dict:
-    """The linear start of ``model_config`` (a ``linear_code`` config) with ``num_tokens`` tokens,
-    fitted on ``x_train`` and scored on ``x_val`` (normalized chunks), with 1 flow step."""
-    from .allocation import allocated_quantizer
-    from .model import CATokModel
+                       discrete_dims, margin: float) -> dict:
+    """The linear code (``catok.lincode``) of ``model_config`` with ``num_tokens`` tokens, fitted on
+    ``x_train`` and scored on ``x_val`` (normalized chunks): what the default decodes before its
+    first training step (the flow network's output starts at zero)."""
+    from .lincode import LinearCode, fit_linear_code
 
     cfg = model_config.with_num_tokens(num_tokens)
-    cfg = cfg.replace(quantizer=allocated_quantizer(cfg.quantizer, num_tokens, x_train, discrete_dims))
-    torch.manual_seed(0)
-    model = CATokModel(cfg)
-    model.init_linear_code(x_train)
-    model.eval()
+    q = cfg.quantizer
+    state = fit_linear_code(x_train, num_tokens, q.code_dim, q.codebook_size, discrete_dims, margin)
+    code = LinearCode(cfg, state)
     with torch.no_grad():
-        pred = model.decode(model.encode(x_val), 1)
+        ids = code(x_val).indices
+        pred = code.write_patterns(code.read(code.values(ids), None), ids, None)
     return _score(pred.numpy(), x_val.clamp(-1, 1).numpy())
 
 
@@ -122,8 +121,8 @@ def search_smallest(evaluate: Callable[[int], dict], target: dict, low: int, hig
 
 
 def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, normalizer, *,
-                      discrete_dims=(), target_vrr: float | None = None, max_tokens: int | None = None,
-                      train_chunks: int = 20_000) -> dict:
+                      discrete_dims=(), margin: float = 0.0, target_vrr: float | None = None,
+                      max_tokens: int | None = None, train_chunks: int = 20_000) -> dict:
     """Choose K for ``model_config`` (a linear-code config) from raw training and validation chunks
     (N, H, D); see the module docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets;
     ``max_tokens`` caps the candidates. Returns the choice as a JSON-ready dict."""
@@ -155,7 +154,8 @@ def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, 
     x_train = torch.from_numpy(normalize(train_raw))
     x_val = torch.from_numpy(normalize(val_raw))
     k, tried, reason = search_smallest(
-        lambda n: linear_start_score(model_config, n, x_train, x_val, discrete_dims), target, low, high
+        lambda n: linear_start_score(model_config, n, x_train, x_val, discrete_dims, margin), target, low,
+        high
     )
     chosen = tried[k]
     below_fast = k < fast["tokens_per_chunk"]
@@ -204,14 +204,15 @@ def parse_num_tokens(value) -> int | str | None:
     return k
 
 
-def size_config(model_config, train_chunks, val_chunks, normalizer, *, target_vrr: float | None = None,
-                max_tokens: int | None = None, sample: int = 20_000):
+def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: float,
+                target_vrr: float | None = None, max_tokens: int | None = None, sample: int = 20_000):
     """``model_config`` with K chosen by :func:`choose_num_tokens` on ``train_chunks`` and
     ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice."""
-    if not model_config.quantizer.linear_code:
+    if model_config.quantizer.kind != "linear":
         raise ValueError("--num-tokens auto sizes the linear code path (the default, "
-                         f"{DEFAULT_PRESET!r}); this config has quantizer.linear_code=False: give "
-                         "--num-tokens K, or leave the preset out")
+                         f"{DEFAULT_PRESET!r}); this config has "
+                         f"quantizer.kind={model_config.quantizer.kind!r}: "
+                         "give --num-tokens K, or leave the preset out")
 
     def rows(ds, n):
         if isinstance(ds, np.ndarray):
@@ -222,19 +223,20 @@ def size_config(model_config, train_chunks, val_chunks, normalizer, *, target_vr
         raise ValueError("--num-tokens auto chooses K on validation episodes, and this split holds none "
                          "out (val_fraction 0, or too few episodes); give --num-tokens K")
     choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
-                               normalizer, discrete_dims=normalizer.discrete_dims, target_vrr=target_vrr,
-                               max_tokens=max_tokens)
+                               normalizer, discrete_dims=normalizer.discrete_dims, margin=margin,
+                               target_vrr=target_vrr, max_tokens=max_tokens)
     return model_config.with_num_tokens(choice["num_tokens"]), choice
 
 
-def size_on_chunks(model_config, chunks: np.ndarray, normalizer, *, val_fraction: float = 0.1,
-                   target_vrr: float | None = None):
+def size_on_chunks(model_config, chunks: np.ndarray, normalizer, *, margin: float,
+                   val_fraction: float = 0.1, target_vrr: float | None = None):
     """:func:`size_config` on in-memory raw chunks (N, H, D) with no episode split: K is chosen on
     their last ``val_fraction`` (consecutive chunks, so mostly other episodes than the rest)."""
     cut = len(chunks) - max(1, int(round(val_fraction * len(chunks))))
     if cut < 2:
         raise ValueError(f"choosing K needs more than {len(chunks)} training chunks; give num_tokens=K")
-    config, choice = size_config(model_config, chunks[:cut], chunks[cut:], normalizer, target_vrr=target_vrr)
+    config, choice = size_config(model_config, chunks[:cut], chunks[cut:], normalizer, margin=margin,
+                                 target_vrr=target_vrr)
     logger.info("num_tokens auto: %s", describe(choice))
     return config, choice
 

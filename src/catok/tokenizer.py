@@ -192,6 +192,7 @@ class CATokTokenizer(ActionTokenizer):
                 self.normalizer = self.normalizer.with_levels(chunks.reshape(-1, chunks.shape[-1]),
                                                               base.discrete_levels)
             self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,
+                                                             margin=base.linear_code_margin,
                                                              target_vrr=target_vrr)
         elif num_tokens is not None:
             self.config = self.config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
@@ -369,6 +370,7 @@ class CATokTokenizer(ActionTokenizer):
             (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
             save_weights(model, tmp / WEIGHTS_NAME)
             norm.save(tmp / NORMALIZER_NAME)
+            model.save_fitted(tmp)  # the linear code's fitted state, beside the normalizer
             if self.sizing is not None:
                 (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
             if self.action_transform is not None:
@@ -402,7 +404,7 @@ class CATokTokenizer(ActionTokenizer):
             normalizer = QuantileNormalizer.load(path / NORMALIZER_NAME)
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"{path / NORMALIZER_NAME} is not a valid normalizer file: {e}") from e
-        model = CATokModel(config)
+        model = CATokModel.for_folder(config, path)  # with the linear code's fitted state, if any
         load_weights(model, path / WEIGHTS_NAME, path / CONFIG_NAME)
         from .action_transform import load_transform
 

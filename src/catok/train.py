@@ -1,4 +1,4 @@
-"""Train a CATok tokenizer on the package's one training loop (``catok.training.run_loop``).
+"""Train a CATok tokenizer on the package's one training loop (``catok.loop.run_loop``).
 
 ``train`` takes episodes (it splits them, fits the normalizer on the training episodes and
 validates on held-out ones); ``train_on_chunks`` takes in-memory chunks (the baselines' interface).
@@ -21,16 +21,17 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from . import metrics, sizing
+from . import sizing
 from ._io import atomic_write_bytes, atomic_write_json
-from .allocation import allocated_quantizer
 from .config import CATokConfig, TrainConfig
 from .data.episodes import ChunkDataset, EpisodeData, EpisodeSplit, split_data
+from .evaluate import _fit_mse, validation_metrics
+from .lincode import LinearCodeState, fit_linear_code
+from .loop import LoopConfig, WeightEMA, open_checkpoint, run_loop
 from .model import CATokModel
 from .normalize import QuantileNormalizer
 from .sizing import SIZING_NAME
 from .tokenizer import CATokTokenizer
-from .training import LoopConfig, WeightEMA, open_checkpoint, run_loop
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +40,7 @@ BEST_NAME = "best.safetensors"
 # Warn when the held-out MSE is this many times the training MSE (and above OVERFIT_MIN_MSE).
 OVERFIT_RATIO = 3.0
 OVERFIT_MIN_MSE = 1e-3
-# Training chunks the linear code (quantizer.linear_code) is fitted on: evenly spaced over the set.
+# Training chunks the linear code (quantizer.kind "linear") is fitted on: evenly spaced over the set.
 LINEAR_CODE_CHUNKS = 20_000
 
 
@@ -97,34 +98,12 @@ def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
     return None
 
 
-# The layers a linear-code start sets (CATokModel.init_linear_code); TrainConfig.linear_code_lr_scale
-# scales their learning rate.
-LINEAR_CODE_LAYERS = (
-    "quantizer.skip.", "quantizer.proj_in.", "quantizer.proj_out.", "decoder.read.", "decoder.token_pos"
-)
-
-
-def param_groups(
-    model: torch.nn.Module, weight_decay: float, linear_code_lr_scale: float = 1.0
-) -> list[dict]:
-    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings.
-
-    With ``linear_code_lr_scale`` != 1 and a ``linear_code`` model, the layers of
-    ``LINEAR_CODE_LAYERS`` form groups of their own whose learning rate is scaled by it (the loop
-    reads a group's ``lr_scale``).
-    """
-    linear = getattr(getattr(model, "quantizer", None), "skip", None) is not None
-    slow = linear_code_lr_scale != 1.0 and linear
-    # (slowed, decayed) -> parameters; the two plain groups come first (the log reads group 0's lr).
-    groups: dict[tuple[bool, bool], list] = {(False, True): [], (False, False): []}
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings."""
+    groups: dict[bool, list] = {True: [], False: []}
     for name, p in model.named_parameters():
-        decay = p.dim() >= 2 and "pos" not in name and "queries" not in name
-        groups.setdefault((slow and name.startswith(LINEAR_CODE_LAYERS), decay), []).append(p)
-    return [
-        {"params": params, "weight_decay": weight_decay if decay else 0.0,
-         "lr_scale": linear_code_lr_scale if is_slow else 1.0}
-        for (is_slow, decay), params in groups.items()
-    ]
+        groups[p.dim() >= 2 and "pos" not in name and "queries" not in name].append(p)
+    return [{"params": ps, "weight_decay": weight_decay if decay else 0.0} for decay, ps in groups.items()]
 
 
 def fit_normalizer(
@@ -142,43 +121,6 @@ def fit_normalizer(
     return QuantileNormalizer.fit(rows, max_levels=max_levels)
 
 
-def validation_metrics(
-    model: CATokModel, x_val: torch.Tensor, decode_steps: tuple[int, ...] = (1, 10)
-) -> dict:
-    """Held-out loss (fixed seed), MSE/VRR (normalized units) and codebook usage."""
-    model.eval()
-    with torch.no_grad():
-        state = torch.get_rng_state()
-        torch.manual_seed(12345)
-        val_loss = float(model.loss(x_val).loss)
-        torch.set_rng_state(state)
-        ids = model.encode(x_val)
-        out: dict = {
-            "val_loss": val_loss,
-            **{
-                f"val_{k}": v
-                for k, v in metrics.codebook_stats(ids.cpu().numpy(), model.config.vocab_size).items()
-            },
-        }
-        for steps in decode_steps:
-            rec = metrics.reconstruction_metrics(model.decode(ids, steps).cpu().numpy(), x_val.cpu().numpy())
-            out[f"val_mse_steps{steps}"] = rec["mse"]
-            out[f"val_vrr_steps{steps}"] = rec["vrr"]
-        out["live_codes"] = int(
-            (model.quantizer.ema_count >= model.config.quantizer.dead_code_threshold).sum()
-        )
-    model.train()
-    return out
-
-
-def _fit_mse(model: CATokModel, x: torch.Tensor) -> float:
-    model.eval()
-    with torch.no_grad():
-        pred = model.decode(model.encode(x), 1)
-    model.train()
-    return float(((pred - x) ** 2).mean())
-
-
 def _save_tokenizer_files(out: Path, tok: CATokTokenizer) -> None:
     """Make ``out`` itself a tokenizer folder: each file replaced atomically."""
     staging = out / ".tokenizer-staging"
@@ -191,6 +133,27 @@ def _save_tokenizer_files(out: Path, tok: CATokTokenizer) -> None:
 
 def _state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone().contiguous() for k, v in model.state_dict().items()}
+
+
+def _fit_lincode(train_ds, normalizer: QuantileNormalizer, config: CATokConfig, cfg: TrainConfig,
+                 log: bool) -> LinearCodeState:
+    """The linear code of evenly spaced training chunks (the same on every rank)."""
+    pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
+    chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
+    q = config.quantizer
+    state = fit_linear_code(chunks, config.num_tokens, q.code_dim, q.codebook_size, normalizer.discrete_dims,
+                            cfg.linear_code_margin)
+    if log:
+        info, rows = state.info, state.component_token_levels
+        if state.discrete_dims:
+            logger.info("discrete dims %s: token 0 codes their patterns (%d distinct in the training chunks, "
+                        "the %d most frequent kept, %.4f of the chunks)", list(state.discrete_dims),
+                        info["patterns"], info["patterns_kept"], info["pattern_coverage"])
+        bits = [round(math.log2(math.prod(row))) for row in rows]
+        logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance); "
+                    "%d bits in %d tokens (bits per token %s)", info["components"], len(chunks),
+                    info["explained_variance"], sum(bits), len(rows), bits)
+    return state
 
 
 def _run(
@@ -227,44 +190,24 @@ def _run(
         logger.info("discrete action dims (decoding snaps them to these raw values): %s",
                     "; ".join(f"{dim}: {list(values)}" for dim, values in normalizer.levels))
 
-    lin_chunks = None
-    if model_config.quantizer.linear_code:  # the same chunks, so the same start, on every rank
-        pick = np.linspace(0, len(train_ds) - 1, min(LINEAR_CODE_CHUNKS, len(train_ds))).astype(np.int64)
-        lin_chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
-    if lin_chunks is not None:
-        q = allocated_quantizer(model_config.quantizer, model_config.num_tokens, lin_chunks,
-                                normalizer.discrete_dims)
-        if q != model_config.quantizer:
-            model_config = model_config.replace(quantizer=q)
-            if acc.is_main_process:
-                if q.discrete_dims:
-                    logger.info("discrete dims %s: token 0 codes their patterns", list(q.discrete_dims))
-                rows = q.component_token_levels
-                bits = [round(math.log2(math.prod(row))) for row in rows]
-                logger.info("allocated levels: %d bits over %d numbers in %d tokens (bits per token %s)",
-                            sum(bits), sum(n > 1 for row in rows for n in row), len(rows), bits)
-    torch.manual_seed(cfg.seed)
-    model = CATokModel(model_config)
-    best: dict = {"step": None, "mse": math.inf, "state": None}
-    ckpt_state: dict = {"split": split}
+    lincode = None
     if resume:
         folder, state = open_checkpoint(out)
         saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
         if saved != model_config:
             raise ValueError(f"--resume: {folder} was trained with a different model config")
+        lincode = CATokModel.for_folder(saved, folder).lincode
+    elif model_config.quantizer.kind == "linear":
+        lincode = _fit_lincode(train_ds, normalizer, model_config, cfg, acc.is_main_process)
+    torch.manual_seed(cfg.seed)
+    model = CATokModel(model_config, lincode)
+    best: dict = {"step": None, "mse": math.inf, "state": None}
+    ckpt_state: dict = {"split": split}
+    if resume:
         model.load_state_dict(load_file(str(folder / "model.safetensors")))
         if state.get("best") and (folder / BEST_NAME).is_file():
             best.update(step=state["best"]["step"], mse=state["best"]["mse"],
                         state=load_file(str(folder / BEST_NAME)))
-    if lin_chunks is not None and not resume:
-        info = model.init_linear_code(lin_chunks)
-        if acc.is_main_process:
-            logger.info("linear code: %d principal components of %d training chunks (%.4f of their variance)",
-                        info["components"], len(lin_chunks), info["explained_variance"])
-            if "patterns" in info:
-                logger.info("discrete dims: %d distinct patterns in those chunks, the %d most frequent "
-                            "kept (%.4f of the chunks)", info["patterns"], info["patterns_kept"],
-                            info["pattern_coverage"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
@@ -277,9 +220,6 @@ def _run(
     def loss_fn(ddp_model, x1):
         out_loss = ddp_model(x1)
         return out_loss.loss, out_loss.metrics
-
-    def before_step(step: int, frac: float) -> None:
-        model.quantizer.restarts_enabled = frac < cfg.restart_until
 
     def on_log(done: int, rec: dict, ema: WeightEMA | None, is_last: bool) -> None:
         if x_val is None or not (done % cfg.eval_every == 0 or is_last):
@@ -309,6 +249,7 @@ def _run(
         (folder / "config.json").write_text(json.dumps(model_config.to_dict(), indent=2))
         (folder / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
         normalizer.save(folder / "normalizer.json")
+        model.save_fitted(folder)
         if choice is not None:  # how K was chosen (catok.sizing), beside the config it sized
             (folder / SIZING_NAME).write_text(json.dumps(choice, indent=2))
         if best["state"] is not None:
@@ -328,7 +269,7 @@ def _run(
         if cfg.keep_best and best["state"] is not None:
             final = best["state"]
             published["best_step"] = best["step"]
-        pub = CATokModel(model_config)
+        pub = CATokModel(model_config, lincode)
         pub.load_state_dict(final)
         published["model"] = pub.eval()
         if out is not None:
@@ -338,17 +279,15 @@ def _run(
             atomic_write_json(out / "split.json", split)
 
     loop_cfg = LoopConfig(
-        steps=cfg.steps, lr=cfg.lr, warmup_steps=cfg.warmup_steps, min_lr_ratio=cfg.min_lr_ratio,
-        grad_clip=cfg.grad_clip, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
+        steps=cfg.steps, optim=cfg.optim, log_every=cfg.log_every, save_every=cfg.save_every, seed=cfg.seed,
         schedule_seconds=cfg.schedule_seconds, ema_decay=cfg.ema_decay,
     )
     result = run_loop(
-        model, param_groups(model, cfg.weight_decay, cfg.linear_code_lr_scale), batch_fn, loss_fn, loop_cfg,
-        out,
+        model, param_groups(model, cfg.weight_decay), batch_fn, loss_fn, loop_cfg, out,
         write_model=write_model, publish=publish, checkpoint_state=ckpt_state, resume=resume,
-        accelerator=acc, stop_after=stop_after, max_seconds=max_seconds, betas=cfg.betas,
+        accelerator=acc, stop_after=stop_after, max_seconds=max_seconds,
         on_log=on_log, callback=user_callback if callback is not None else None,
-        before_step=before_step, progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
+        progress=progress, desc="train", samples_per_step=cfg.batch_size, ema=ema,
     )
     final_model = published.get("model", model.eval())
     tok = CATokTokenizer(model_config, normalizer, final_model)
@@ -456,7 +395,7 @@ def train(
         per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
         logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
     model_config, choice = _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds,
-                                               val_ds, normalizer)
+                                               val_ds, normalizer, cfg.linear_code_margin)
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
@@ -469,7 +408,8 @@ def train(
     )
 
 
-def _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer):
+def _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer,
+                        margin):
     """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; see ``train``)."""
     num_tokens = sizing.parse_num_tokens(num_tokens)
     if num_tokens is None:
@@ -482,7 +422,8 @@ def _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train
         choice_file = folder / sizing.SIZING_NAME
         choice = json.loads(choice_file.read_text()) if choice_file.is_file() else None
         return model_config.with_num_tokens(saved.num_tokens), choice
-    config, choice = sizing.size_config(model_config, train_ds, val_ds, normalizer, target_vrr=target_vrr)
+    config, choice = sizing.size_config(model_config, train_ds, val_ds, normalizer, margin=margin,
+                                        target_vrr=target_vrr)
     logger.info("num_tokens auto: %s", sizing.describe(choice))
     return config, choice
 
@@ -524,7 +465,9 @@ def train_on_chunks(
         x_val = normalizer.normalize(torch.from_numpy(v[pick]))
     choice = None
     if sizing.parse_num_tokens(num_tokens) == "auto":
-        model_config, choice = sizing.size_on_chunks(model_config, chunks, normalizer, target_vrr=target_vrr)
+        model_config, choice = sizing.size_on_chunks(model_config, chunks, normalizer,
+                                                     margin=train_config.linear_code_margin,
+                                                     target_vrr=target_vrr)
     elif num_tokens is not None:
         model_config = model_config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
     split = {"train": "<in-memory chunks>", "num_train_chunks": len(chunks),
