@@ -31,42 +31,29 @@ RESULTS = "benchmarks/results"
 # DATA -> TOKENIZER -> (result file, tokenizer name inside it or None) ; None: not measured.
 RECONSTRUCTION: dict[str, dict[str, tuple[str, str | None] | None]] = {
     "metaworld-mt10": {
-        "small": (f"{RESULTS}/main_job.json", None),  # `bash scripts/main.sh`
+        "default": (f"{RESULTS}/main_job.json", None),  # `bash scripts/main.sh`: the default + extra data
+        "small": (f"{RESULTS}/main_job_small.json", None),  # the main job when it trained `small` (3961119)
         "small-2h": (f"{RESULTS}/bench_mt10_zero_start/results.json", "catok16-2h"),  # metaworld-mt10-2h
-        "small-lin": (f"{RESULTS}/bench_mt10_pat_k16/results.json", "catok-k16"),
-        "fast": (f"{RESULTS}/bench_mt10_zero_start/results.json", "fast"),
+        "fast": (f"{RESULTS}/default/metaworld-mt10/results.json", "fast"),
     },
     "metaworld-mt50": {
+        "default": (f"{RESULTS}/default/mt50/results.json", "catok"),
         "small": (f"{RESULTS}/bench_mt50_zero_start/results.json", "catok"),
-        "small-lin": None,
-        "fast": (f"{RESULTS}/bench_mt50_zero_start/results.json", "fast"),
+        "fast": (f"{RESULTS}/default/mt50/results.json", "fast"),
     },
-    "synthetic-joint": {
-        "small": (f"{RESULTS}/suite_10min/joint/results.json", "catok"),
-        "small-lin": (f"{RESULTS}/bench_joint_margin_k12/results.json", "catok-k12"),
-        "fast": (f"{RESULTS}/bench_joint_margin_k12/results.json", "fast"),
-    },
-    "synthetic-teleop": {
-        "small": (f"{RESULTS}/suite_10min/teleop/results.json", "catok"),
-        "small-lin": (f"{RESULTS}/bench_teleop_margin_k24/results.json", "catok-k24"),
-        "fast": (f"{RESULTS}/bench_teleop_margin_k24/results.json", "fast"),
-    },
-    "synthetic-small": {
-        "small": (f"{RESULTS}/suite_10min/small/results.json", "catok"),
-        "small-lin": (f"{RESULTS}/bench_small_margin_k30/results.json", "catok-k30"),
-        "fast": (f"{RESULTS}/bench_small_margin_k30/results.json", "fast"),
-    },
-    "synthetic-bimanual": {
-        "small": (f"{RESULTS}/suite_10min/bimanual/results.json", "catok"),
-        "small-lin": (f"{RESULTS}/bench_bimanual_margin_k44/results.json", "catok-k44"),
-        "fast": (f"{RESULTS}/bench_bimanual_margin_k44/results.json", "fast"),
+    **{
+        f"synthetic-{kind}": {
+            "default": (f"{RESULTS}/default/{kind}/results.json", "catok"),  # benchmarks/suite.py
+            "fast": (f"{RESULTS}/default/{kind}/results.json", "fast"),
+        }
+        for kind in ("joint", "teleop", "small", "bimanual")
     },
 }
 
 # TASKS -> TOKENIZER -> (policy_seeds.py JSON, row label inside it) ; None: not measured.
 CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
     "mt10": {
-        "small": None,
+        "default": None,
         "k8-v256": (f"{RESULTS}/policy_mt10_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt10_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt10_seeds.json", "bin"),
@@ -74,7 +61,7 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
         "fast-relaxed": (f"{RESULTS}/policy_mt10_seeds.json", "fast relaxed"),
     },
     "mt50-hard": {
-        "small": None,
+        "default": None,
         "k8-v256": (f"{RESULTS}/policy_mt50hard_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt50hard_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt50hard_seeds.json", "bin"),
@@ -84,10 +71,10 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
 }
 
 # The row that the default command (`bash scripts/main.sh`, `catok train --data X`) trains.
-DEFAULT_TOKENIZER = "small"
+DEFAULT_TOKENIZER = "default"
 
 # How a row is shown in the README (its key otherwise).
-SHOWN = {"fast": "FAST", "fast-relaxed": "FAST, relaxed", "oat": "OAT", "bin": "BIN"}
+SHOWN = {"default": "`small-lin`, K from the data", "fast": "FAST", "fast-relaxed": "FAST, relaxed", "oat": "OAT", "bin": "BIN"}
 
 JSON_PATH = ROOT / RESULTS / "headline.json"
 README_PATH = ROOT / "README.md"

@@ -114,3 +114,25 @@ def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):
     fixed = train(data, cfg, tcfg, tmp_path / "k6", progress=False, num_tokens=6)
     assert fixed.tokenizer.num_tokens == 6 and fixed.sizing is None
     assert not (tmp_path / "k6" / "sizing.json").exists()
+
+
+def test_bench_sizes_k_on_whole_training_episodes_never_the_held_out_ones():
+    """catok bench chooses the default's K as catok train does, on held-out whole episodes: the
+    sizing episodes are training episodes of the bench's split, disjoint from the rest, and their
+    chunks are exactly those episodes' chunks."""
+    from catok.bench.split import sizing_chunks, split_chunks
+    from catok.data import ChunkDataset, split_data
+    from catok.data.synthetic import generate
+
+    data = generate("joint", num_episodes=12, seed=0, mean_length=60)
+    train, _, record = split_chunks(data, 20, 0.1, 0)
+    sized_train, sized_val = sizing_chunks(data, 20, 0.1, 0)
+    assert len(sized_train) + len(sized_val) == len(train)
+    held_out = set(record["val_episode_ids"])
+    split = split_data(data, 0.1, 0)
+    ids = np.random.default_rng(1).permutation(split.train)
+    val_ids = np.sort(ids[:1])
+    assert not held_out & set(val_ids.tolist())
+    np.testing.assert_array_equal(sized_val, ChunkDataset(data, val_ids, 20).chunks())
+    one = generate("joint", num_episodes=2, seed=0, mean_length=60)  # one training episode: no split
+    assert sizing_chunks(one, 20, 0.5, 0) is None

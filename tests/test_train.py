@@ -169,7 +169,7 @@ def test_two_process_data_parallel(two_ranks):
 
 def test_capacity_warning_for_codebooks_not_for_grids():
     from catok import get_preset
-    from catok.train import check_capacity
+    from catok.sizing import check_capacity
 
     small = get_preset("small").model
     warning = check_capacity(small, 400)  # 20 chunks x 16 tokens: 320 vectors for 4096 codes

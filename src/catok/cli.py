@@ -64,11 +64,6 @@ def _positive_int(flag: str):
     return parse
 
 
-def _num_tokens(text: str) -> int | str:
-    """``--num-tokens``: 'auto' or a positive int, refused by argparse naming the value."""
-    return text if text == "auto" else _positive_int("--num-tokens")(text)
-
-
 def _set_threads(n: int | None) -> None:
     if n:
         import torch
@@ -145,7 +140,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_cfg = model_cfg.with_num_tokens(num_tokens)
     if args.codebook_size:
         from .data.episodes import split_data
-        from .train import suggested_codebook_size
+        from .sizing import suggested_codebook_size
 
         size = args.codebook_size
         if size == "auto" and model_cfg.quantizer.grid:  # a fixed grid has no entries for the data to fill
@@ -321,9 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
     t.add_argument("--horizon", type=_positive_int("--horizon"), help="override the preset's H")
-    t.add_argument("--num-tokens", type=_num_tokens, help="K tokens per chunk (a positive integer), or 'auto': the smallest K "
-                   "whose linear start reaches --target-vrr on the validation episodes (the default "
-                   "without --preset; with a preset its own K)")
+    t.add_argument("--num-tokens", type=lambda v: v if v == "auto" else _positive_int("--num-tokens")(v),
+                   help="K tokens per chunk (a positive integer), or 'auto': the smallest K whose linear "
+                   "start reaches --target-vrr on the validation episodes (the default without --preset; "
+                   "with a preset its own K)")
     t.add_argument("--target-vrr", type=float, metavar="V", help="with --num-tokens auto: the VRR@0.02 and "
                    "VRR@0.05 K must reach (default: FAST's on the same validation chunks)")
     t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "

@@ -11,14 +11,15 @@ VRR@0.05 reach the target is kept; the target is FAST's own figures on the same 
 range, for instance), the smallest K within ``PLATEAU`` of the best figure is kept, and the choice
 says so.
 
-Training moves these figures only slightly (the linear start is what the default's ids are), so the
-start's figures are a conservative estimate of the trained tokenizer's. The choice, with its
+The ids are the linear start's and training only adds the decoder network's correction to its
+decode, so the start's figures are a conservative estimate of the trained tokenizer's. The choice, with its
 candidates and reasons, is returned as a dict that ``catok train`` prints, saves as ``sizing.json``
 beside the weights and puts on the model card.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -246,3 +247,53 @@ def card_lines(choice: dict | None) -> list[str]:
     if not choice:
         return []
     return ["## How K was chosen", "", describe(choice) + f" The whole choice is in `{SIZING_NAME}`.", ""]
+
+
+def suggested_codebook_size(num_rows: int, horizon: int, num_tokens: int, floor: int = 64) -> int:
+    """The capacity rule: at most one code per token vector of the non-overlapping training chunks.
+
+    C_max = (rows / H) * K, rounded down to a power of two (at least ``floor``). A codebook far
+    larger than that cannot be filled by the data; most entries stay dead or are restarted forever.
+    """
+    budget = max(int(num_rows // max(horizon, 1)) * num_tokens, 1)
+    return max(floor, 2 ** int(math.floor(math.log2(budget))))
+
+
+def check_capacity(config, num_rows: int) -> str | None:
+    """A warning (or None) when the codebook is far too large for ``num_rows`` training steps.
+
+    None for the grid quantizers (``kind`` "fsq" and "rfsq"): their entries are fixed, nothing has
+    to fill them, and held-out chunks may use entries no training chunk did."""
+    if config.quantizer.grid:
+        return None
+    suggested = suggested_codebook_size(num_rows, config.horizon, config.num_tokens)
+    if config.quantizer.codebook_size > 2 * suggested:
+        return (
+            f"codebook_size {config.quantizer.codebook_size} is far too large for {num_rows} training steps "
+            f"(about {num_rows // config.horizon} non-overlapping chunks x K={config.num_tokens} token "
+            f"vectors); the capacity rule suggests at most {suggested} (catok train --codebook-size auto)"
+        )
+    return None
+
+
+def resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer,
+                        margin):
+    """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; ``catok.train.train``)."""
+    from .config import CATokConfig
+    from .loop import open_checkpoint
+
+    num_tokens = parse_num_tokens(num_tokens)
+    if num_tokens is None:
+        return model_config, None
+    if num_tokens != "auto":
+        return model_config.with_num_tokens(num_tokens), None
+    if resume:  # the checkpoint's K and choice
+        folder, _ = open_checkpoint(out)
+        saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
+        choice_file = folder / SIZING_NAME
+        choice = json.loads(choice_file.read_text()) if choice_file.is_file() else None
+        return model_config.with_num_tokens(saved.num_tokens), choice
+    config, choice = size_config(model_config, train_ds, val_ds, normalizer, margin=margin,
+                                        target_vrr=target_vrr)
+    logger.info("num_tokens auto: %s", describe(choice))
+    return config, choice

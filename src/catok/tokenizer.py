@@ -110,6 +110,8 @@ class CATokTokenizer(ActionTokenizer):
         self.fit_info: dict[str, Any] = {}
         self.sizing: dict | None = None  # how K was chosen (catok.sizing, ``sizing.json``), if it was
         self.action_transform = None  # catok.action_transform: dims, relative actions, normalization mode
+        # chunks encoded, and those the linear code clipped (beyond its grid); see encode
+        self.out_of_range = {"chunks": 0, "beyond_grid": 0}
 
     @classmethod
     def build(cls, horizon: int, action_dim: int, variant: str = "catok",
@@ -164,7 +166,8 @@ class CATokTokenizer(ActionTokenizer):
     def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
             budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
             progress: bool = False, num_tokens: int | str | None = None,
-            target_vrr: float | None = None) -> CATokTokenizer:
+            target_vrr: float | None = None,
+            sizing_chunks: tuple[np.ndarray, np.ndarray] | None = None) -> CATokTokenizer:
         """Train on raw chunks (N, H, D) in memory for ``steps`` or as many as fit in ``budget_seconds``.
 
         The package's training loop (``catok.train.train_on_chunks``) runs with ``train_config``;
@@ -176,9 +179,12 @@ class CATokTokenizer(ActionTokenizer):
         (``TrainConfig.schedule_seconds``) and training stops when the time is up (or at ``steps``,
         whichever comes first), so the schedule ends with the budget whatever the machine's load.
 
-        ``num_tokens``: K instead of the config's, or ``"auto"``: chosen before training
-        (``catok.sizing.size_on_chunks``, on the last tenth of ``train_chunks``, never on
-        ``val_chunks``); the choice is ``self.sizing`` and its seconds count against the budget.
+        ``num_tokens``: K instead of the config's, or ``"auto"``: chosen before training, never on
+        ``val_chunks``: on ``sizing_chunks`` = (raw training, raw validation chunks) of different
+        episodes where given (``catok bench`` gives them; ``catok.sizing.size_config``), else on the
+        last tenth of ``train_chunks`` (``size_on_chunks``: with few episodes that tenth shares
+        its episode with training chunks and K comes out too small). The choice is
+        ``self.sizing`` and its seconds count against the budget.
         """
         from . import sizing
         from .train import train_on_chunks  # the trainer builds tokenizers: imported when fitting
@@ -191,9 +197,15 @@ class CATokTokenizer(ActionTokenizer):
             if base.discrete_levels and not self.normalizer.levels:  # the dims the pattern token codes
                 self.normalizer = self.normalizer.with_levels(chunks.reshape(-1, chunks.shape[-1]),
                                                               base.discrete_levels)
-            self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,
-                                                             margin=base.linear_code_margin,
-                                                             target_vrr=target_vrr)
+            if sizing_chunks is not None:
+                self.config, self.sizing = sizing.size_config(
+                    self.config, *(np.asarray(c, np.float32) for c in sizing_chunks), self.normalizer,
+                    margin=base.linear_code_margin, target_vrr=target_vrr)
+                logger.info("num_tokens auto: %s", sizing.describe(self.sizing))
+            else:
+                self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,
+                                                                 margin=base.linear_code_margin,
+                                                                 target_vrr=target_vrr)
         elif num_tokens is not None:
             self.config = self.config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
         cfg = base.replace(val_fraction=0.0, seed=seed)
@@ -231,7 +243,21 @@ class CATokTokenizer(ActionTokenizer):
         """Normalized chunks (B, H, D) float tensor -> (B, K) int64, no checks."""
         model = self._require_model().eval()
         out = [model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
+        if model.linear:
+            self._count_beyond(model, x)
         return torch.cat(out).cpu()
+
+    def _count_beyond(self, model: CATokModel, x: torch.Tensor) -> None:
+        """Count the chunks the linear code clips (``out_of_range``) and warn when there are any."""
+        parts = x.split(self.batch_size)
+        beyond = sum(int(model.quantizer.beyond_grid(p.to(self.device)).sum()) for p in parts)
+        self.out_of_range["chunks"] += len(x)
+        self.out_of_range["beyond_grid"] += beyond
+        if beyond:
+            logger.warning(
+                "%d of %d chunks lie beyond the training range of the linear code (a principal component "
+                "outside its grid, margin included): they are coded clipped, so expect a larger error on "
+                "them; train on data that covers them (tok.out_of_range counts them)", beyond, len(x))
 
     @torch.inference_mode()
     def decode_normalized(
@@ -293,6 +319,9 @@ class CATokTokenizer(ActionTokenizer):
             sweeps: passes of that search over the K positions (None: ``encode_sweeps``).
             state: with an ``action_transform`` that has relative dims: the state (B, S) or (S,) at the
                 chunks' first step; the actions are absolute and made relative to it here.
+
+        A linear-code tokenizer counts the chunks beyond its training range, which it codes clipped,
+        in ``out_of_range`` and logs a warning when a call has any.
         """
         from .search import check_search
 

@@ -71,33 +71,6 @@ class ArrayChunks:
         return self.array[rng.integers(0, len(self.array), size=n)]
 
 
-def suggested_codebook_size(num_rows: int, horizon: int, num_tokens: int, floor: int = 64) -> int:
-    """The capacity rule: at most one code per token vector of the non-overlapping training chunks.
-
-    C_max = (rows / H) * K, rounded down to a power of two (at least ``floor``). A codebook far
-    larger than that cannot be filled by the data; most entries stay dead or are restarted forever.
-    """
-    budget = max(int(num_rows // max(horizon, 1)) * num_tokens, 1)
-    return max(floor, 2 ** int(math.floor(math.log2(budget))))
-
-
-def check_capacity(config: CATokConfig, num_rows: int) -> str | None:
-    """A warning (or None) when the codebook is far too large for ``num_rows`` training steps.
-
-    None for the grid quantizers (``kind`` "fsq" and "rfsq"): their entries are fixed, nothing has
-    to fill them, and held-out chunks may use entries no training chunk did."""
-    if config.quantizer.grid:
-        return None
-    suggested = suggested_codebook_size(num_rows, config.horizon, config.num_tokens)
-    if config.quantizer.codebook_size > 2 * suggested:
-        return (
-            f"codebook_size {config.quantizer.codebook_size} is far too large for {num_rows} training steps "
-            f"(about {num_rows // config.horizon} non-overlapping chunks x K={config.num_tokens} token "
-            f"vectors); the capacity rule suggests at most {suggested} (catok train --codebook-size auto)"
-        )
-    return None
-
-
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     """AdamW groups: weight decay on matrices, none on biases, norms and position/query embeddings."""
     groups: dict[bool, list] = {True: [], False: []}
@@ -181,7 +154,7 @@ def _run(
     world = acc.num_processes
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
-    warning = check_capacity(model_config, num_rows)
+    warning = sizing.check_capacity(model_config, num_rows)
     if warning and acc.is_main_process:
         logger.warning(warning)
     if normalizer.constant_dims and acc.is_main_process:
@@ -394,8 +367,8 @@ def train(
     if data.source_names:
         per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
         logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
-    model_config, choice = _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds,
-                                               val_ds, normalizer, cfg.linear_code_margin)
+    model_config, choice = sizing.resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume,
+                                                     train_ds, val_ds, normalizer, cfg.linear_code_margin)
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
@@ -406,26 +379,6 @@ def train(
         accelerator=accelerator, stop_after=stop_after, max_seconds=max_seconds, callback=callback,
         num_rows=num_rows, choice=choice,
     )
-
-
-def _resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer,
-                        margin):
-    """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; see ``train``)."""
-    num_tokens = sizing.parse_num_tokens(num_tokens)
-    if num_tokens is None:
-        return model_config, None
-    if num_tokens != "auto":
-        return model_config.with_num_tokens(num_tokens), None
-    if resume:  # the checkpoint's K and choice
-        folder, _ = open_checkpoint(out)
-        saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
-        choice_file = folder / sizing.SIZING_NAME
-        choice = json.loads(choice_file.read_text()) if choice_file.is_file() else None
-        return model_config.with_num_tokens(saved.num_tokens), choice
-    config, choice = sizing.size_config(model_config, train_ds, val_ds, normalizer, margin=margin,
-                                        target_vrr=target_vrr)
-    logger.info("num_tokens auto: %s", sizing.describe(choice))
-    return config, choice
 
 
 def train_on_chunks(

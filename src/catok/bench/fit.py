@@ -92,12 +92,13 @@ def _json_file(path: Path) -> dict | None:
 
 def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chunks: np.ndarray, *,
                   budget_seconds: float | None, steps: int | None, seed: int, preset: str | None,
-                  tokenizer_kwargs: dict[str, dict] | None = None, progress: bool = False
-                  ) -> tuple[ActionTokenizer, dict]:
+                  tokenizer_kwargs: dict[str, dict] | None = None, progress: bool = False,
+                  sizing: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[ActionTokenizer, dict]:
     """Load (``name=FOLDER``) or build and fit one tokenizer; -> (tokenizer, fit record).
 
     ``preset`` None: CATok entries use the default preset, and those that name no K (``catok``,
-    ``catok-b`` ...) have it chosen from the training chunks (``catok.sizing``)."""
+    ``catok-b`` ...) have it chosen from the training chunks (``catok.sizing``), on the whole
+    episodes ``sizing`` gives (``split.sizing_chunks``) where it is not None."""
     if spec.folder is not None:
         tok = load_tokenizer(spec.folder)
         if (tok.horizon, tok.action_dim) != (horizon, action_dim):
@@ -112,6 +113,8 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
         p = get_preset(preset or DEFAULT_PRESET)
         if preset is None and spec.num_tokens is None:
             fit_kwargs["num_tokens"] = "auto"
+            if sizing is not None:
+                fit_kwargs["sizing_chunks"] = sizing
         model = kwargs.pop("model_config", p.model)
         if spec.num_tokens is not None:
             model = model.with_num_tokens(spec.num_tokens)

@@ -26,6 +26,22 @@ def split_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, see
     return train, val, record
 
 
+def sizing_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, seed: int = 0,
+                  stride: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
+    """The default's K is chosen on whole episodes, as ``catok train`` chooses it: the training
+    episodes of :func:`split_chunks` split again, a seeded ``val_fraction`` of them (at least one)
+    held out -> (sizing-train (N, H, D), sizing-val (M, H, D)); None with fewer than 2 training
+    episodes. The benchmark's held-out episodes are never among them."""
+    train_ids = split_data(data, val_fraction, seed).train
+    if len(train_ids) < 2:
+        return None
+    ids = np.random.default_rng(seed + 1).permutation(train_ids)
+    n_val = min(len(ids) - 1, max(1, round(val_fraction * len(ids))))
+    train = ChunkDataset(data, np.sort(ids[n_val:]), horizon, stride).chunks()
+    val = ChunkDataset(data, np.sort(ids[:n_val]), horizon, stride).chunks()
+    return (train, val) if len(train) and len(val) else None
+
+
 def subsample(n: int, limit: int) -> np.ndarray:
     """Evenly spaced indices of at most ``limit`` of n items (all when limit <= 0)."""
     if limit <= 0 or n <= limit:

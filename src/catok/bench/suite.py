@@ -31,7 +31,7 @@ from .corruption import CORRUPTIONS, decodability
 from .fit import FIT_INFO_NAME, TokenizerSpec, build_and_fit, describe, parse_tokenizers, training_record
 from .report import bench_figures, results_markdown
 from .scoring import HEADLINE_SIGMA, Scorer, decode_all, encode_all, is_flow_decoder, prefix_curve
-from .split import split_chunks, subsample
+from .split import sizing_chunks, split_chunks, subsample
 from .throughput import measure_throughput
 
 logger = logging.getLogger(__name__)
@@ -187,10 +187,11 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         "normalizer": scorer.normalizer.to_dict(), "versions": versions(), "tokenizers": {},
     }
     budget = budget_minutes * 60
+    sizing = sizing_chunks(episodes, h, val_fraction, seed) if preset is None else None
     for spec in specs:
         tok, record = build_and_fit(spec, h, episodes.action_dim, train_chunks, budget_seconds=budget,
                                     steps=steps, seed=seed, preset=preset, tokenizer_kwargs=tokenizer_kwargs,
-                                    progress=progress)
+                                    progress=progress, sizing=sizing)
         if save_tokenizers is not None and record["fitted_here"]:
             folder = Path(save_tokenizers) / spec.name
             tok.save_pretrained(folder)

@@ -116,6 +116,12 @@ class LinearCode(nn.Module):
         z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
         return z.view(-1, self.num_tokens, self.per_token).clamp(-1.0, 1.0)
 
+    def beyond_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, H, D) -> (B,) bool: the chunks with a number outside its grid (a principal component
+        beyond its training range and the margin), which the code clips."""
+        z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
+        return (z.abs() > 1.0 + 1e-6).any(dim=1)
+
     def read(self, values: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
         """(B, K, d) cell midpoints, (B or 1, K) bool (None: all) -> (B, H, D) the linear decode."""
         if active is not None:
