@@ -74,7 +74,8 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
 DEFAULT_TOKENIZER = "default"
 
 # How a row is shown in the README (its key otherwise).
-SHOWN = {"default": "`small-lin`, K from the data", "fast": "FAST", "fast-relaxed": "FAST, relaxed", "oat": "OAT", "bin": "BIN"}
+SHOWN = {"default": "`small-lin`, K from the data", "fast": "FAST", "fast-relaxed": "FAST, relaxed",
+         "oat": "OAT", "bin": "BIN"}
 
 JSON_PATH = ROOT / RESULTS / "headline.json"
 README_PATH = ROOT / "README.md"

@@ -67,7 +67,7 @@ def check_targets(result: dict, name: str = "catok") -> list[dict]:
     worst = min(min(r["decodability"].values()), min(r["decodability_relaxed"].values()))
     out.append(_target(name, "decodes 100% of corrupted sequences", f"lowest fraction {worst:.3f}",
                        worst == 1.0))
-    sizing, budget = r.get("sizing"), r["fit"].get("budget_seconds")
+    sizing, budget = r["fit"].get("sizing"), r["fit"].get("budget_seconds")
     if sizing and budget:
         out.append(_target(name, f"choosing K costs <= {SIZING_SHARE:g} of the budget",
                            f"{sizing['seconds']:.0f} s of {budget:.0f} s",
@@ -91,6 +91,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "default"))
+    ap.add_argument("--summarize", action="store_true",
+                    help="rewrite the summary from the benches in OUT (their run's load and minutes kept)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -101,15 +103,16 @@ def main() -> None:
         cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", src, "--tokenizers", "fast,catok",
                "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
                "--seed", str(args.seed), "--out", str(dest), "--no-plots", "--no-progress"]
-        print("+", " ".join(cmd), flush=True)
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, env=env)
+        if not args.summarize:
+            print("+", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True, env=env)
         res = json.loads((dest / "results.json").read_text())
         fast, cat = res["tokenizers"]["fast"], res["tokenizers"]["catok"]
         rows.append({
             "name": name, "data": src, "generated": src.startswith("synthetic-"),
             "action_dim": res["action_dim"], "fast": _row(fast), "catok": _row(cat),
-            "sizing": cat.get("sizing"), "fit": cat["fit"], "targets": check_targets(res),
+            "sizing": cat["fit"].get("sizing"), "fit": cat["fit"], "targets": check_targets(res),
             "seconds": time.perf_counter() - t0,
         })
     gains = [r["catok"]["vrr_x_cr"] / r["fast"]["vrr_x_cr"] for r in rows if r["generated"]]
@@ -119,10 +122,14 @@ def main() -> None:
     summary = {"budget_minutes": args.budget_minutes, "threads": args.threads, "seed": args.seed,
                "command": " ".join(sys.argv), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "minutes": (time.perf_counter() - t_all) / 60, "rows": rows, "across_kinds": across}
+    if args.summarize:  # the figures of the run that made the benches
+        run = json.loads((out / "summary.json").read_text())
+        summary.update({k: run[k] for k in ("command", "loadavg_start", "loadavg_end", "minutes")})
+        load0 = run["loadavg_start"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lines = [f"# The default tokenizer and FAST ({args.budget_minutes:g}-minute budget, "
              f"{args.threads} threads, seed {args.seed})", "",
-             f"Load average {load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end. "
+             f"Load average {load0[0]:.2f} at the start, {summary['loadavg_end'][0]:.2f} at the end. "
              "Held-out episodes of each data set (the split `catok train` makes); full tables in each "
              "results.md. CATok is the default (`small-lin`, K chosen from the training chunks).", "",
              "| data | D | K (auto) | FAST tokens | VRR@0.02 CATok / FAST | VRR@0.05 CATok / FAST | "

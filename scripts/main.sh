@@ -4,7 +4,7 @@
 # of `metaworld-mt10-extra`) and evaluate it on the 20 held-out episodes of `metaworld-mt10`. The evaluation, with
 # the machine, threads, load average, steps, seed and versions, is written to
 # benchmarks/results/main_job.json (and .md).
-# Usage: bash scripts/main.sh [OUT_DIR]   (about 10 minutes on 2 quiet CPU cores)
+# Usage: bash scripts/main.sh [OUT_DIR]   (about 7 minutes on 2 quiet CPU cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${1:-runs/main}"
