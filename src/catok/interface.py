@@ -301,6 +301,18 @@ class ActionTokenizer(abc.ABC):
                 f"tokens={kind} {self.num_tokens}{fitted})")
 
 
+class ConfigSizes:
+    """``vocab_size`` and ``num_tokens`` read off ``self.config`` (the learned tokenizers)."""
+
+    @property
+    def vocab_size(self) -> int:
+        return self.config.vocab_size
+
+    @property
+    def num_tokens(self) -> int:
+        return self.config.num_tokens
+
+
 def check_mode(mode: str) -> str:
     if mode not in DECODE_MODES:
         raise ValueError(f"mode must be one of {DECODE_MODES}, got {mode!r}")

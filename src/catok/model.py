@@ -201,14 +201,8 @@ class CATokModel(nn.Module):
             return flow.euler(velocity, x0, num_steps)
         return flow.euler(lambda x, t: self.decoder(x, t, tokens), x0, num_steps)
 
-    def _decode_lean(
-        self,
-        tables: LeanTables,
-        indices: torch.Tensor,
-        num_steps: int,
-        x0: torch.Tensor | None,
-        keep: torch.Tensor | None,
-    ) -> torch.Tensor:
+    def _decode_lean(self, tables: LeanTables, indices: torch.Tensor, num_steps: int,
+                     x0: torch.Tensor | None, keep: torch.Tensor | None) -> torch.Tensor:
         return decode_lean(self, tables, indices, num_steps, x0, keep)
 
     def _direct(self, tokens: torch.Tensor, read=None) -> torch.Tensor:

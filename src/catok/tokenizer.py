@@ -30,6 +30,7 @@ from .interface import (
     NORMALIZER_NAME,
     WEIGHTS_NAME,
     ActionTokenizer,
+    ConfigSizes,
     DecodeOutput,
     UndecodableTokensError,
     check_layout,
@@ -64,7 +65,7 @@ def variant_of(config: CATokConfig) -> str:
     return "catok" if dec.conditional_annealing else "catok-b"
 
 
-class CATokTokenizer(ActionTokenizer):
+class CATokTokenizer(ConfigSizes, ActionTokenizer):
     """Causal action tokenizer.
 
     Args:
@@ -140,14 +141,6 @@ class CATokTokenizer(ActionTokenizer):
     def name(self) -> str:
         """Registry name of the variant (``catok``, ``catok-b``, ...), read off the config."""
         return variant_of(self.config)
-
-    @property
-    def vocab_size(self) -> int:
-        return self.config.vocab_size
-
-    @property
-    def num_tokens(self) -> int:
-        return self.config.num_tokens
 
     @property
     def device(self) -> torch.device:

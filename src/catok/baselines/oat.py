@@ -41,6 +41,7 @@ from ..interface import (
     CONFIG_NAME,
     NORMALIZER_NAME,
     ActionTokenizer,
+    ConfigSizes,
     DecodeOutput,
     check_mode,
     check_num_steps,
@@ -215,7 +216,7 @@ class OATModel(nn.Module):
         return F.mse_loss(self.decode_embeddings(codes, keep), x)
 
 
-class OATTokenizer(ActionTokenizer):
+class OATTokenizer(ConfigSizes, ActionTokenizer):
     """OAT behind the common interface.
 
     Args:
@@ -236,14 +237,6 @@ class OATTokenizer(ActionTokenizer):
         self.normalizer: QuantileNormalizer | None = None
         self.model = OATModel(self.config).eval()
         self.fit_info: dict[str, Any] = {}
-
-    @property
-    def vocab_size(self) -> int:
-        return self.config.vocab_size
-
-    @property
-    def num_tokens(self) -> int:
-        return self.config.num_tokens
 
     def fit(self, train_chunks: np.ndarray, *, val_chunks: np.ndarray | None = None,
             budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,

@@ -84,15 +84,8 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def generate_lm_ids(
-    backbone: nn.Module,
-    config: PolicyConfig,
-    embeds: torch.Tensor,
-    max_new_tokens: int,
-    *,
-    do_sample: bool = False,
-    temperature: float = 1.0,
-) -> Generated:
+def generate_lm_ids(backbone: nn.Module, config: PolicyConfig, embeds: torch.Tensor, max_new_tokens: int, *,
+                    do_sample: bool = False, temperature: float = 1.0) -> Generated:
     """The reference path: prefix embeddings (B, P, W) -> (B, T') new LM ids (T' <= max_new_tokens)
     by ``backbone.generate``, constrained to the action range (and EOS, then PAD, for variable length)."""
     from transformers import GenerationConfig, LogitsProcessorList
