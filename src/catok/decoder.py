@@ -24,7 +24,7 @@ from torch import nn
 
 from . import flow
 from .config import CATokConfig
-from .mmdit import JointBlock, TimestepEmbedding, modulate
+from .mmdit import TimestepEmbedding, joint_stack, modulate
 
 # A fixed read of the tokens: active tokens (B or 1, K) bool, or None when all are -> (B, H, D).
 ReadFn = Callable[[torch.Tensor | None], torch.Tensor]
@@ -52,16 +52,9 @@ class FlowDecoder(nn.Module):
         # Slot embeddings are added after masking, so a masked slot carries no token information.
         self.token_pos = nn.Parameter(torch.randn(1, config.num_tokens, config.width) * 0.02)
         self.t_embed = TimestepEmbedding(config.width)
-        self.blocks = nn.ModuleList(
-            JointBlock(
-                config.width,
-                dec.num_heads,
-                dec.mlp_ratio,
-                conditioned=True,
-                discard="c" if i == dec.depth - 1 else None,
-            )
-            for i in range(dec.depth)
-        )
+        # the last block's conditioning-stream output is never read
+        self.blocks = joint_stack(config.width, dec.num_heads, dec.mlp_ratio, dec.depth, conditioned=True,
+                                  discard_last="c")
         self.final_norm = nn.LayerNorm(config.width, elementwise_affine=False, eps=1e-6)
         self.final_mod = nn.Linear(config.width, 2 * config.width)
         self.out = nn.Linear(config.width, config.action_dim)

@@ -13,7 +13,7 @@ from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
 from .config import CATokConfig
-from .mmdit import JointBlock
+from .mmdit import joint_stack
 
 
 class ActionCNN(nn.Module):
@@ -51,16 +51,8 @@ class DualStreamEncoder(nn.Module):
             if enc.linear_queries
             else None
         )
-        self.blocks = nn.ModuleList(
-            JointBlock(
-                config.width,
-                enc.num_heads,
-                enc.mlp_ratio,
-                conditioned=False,
-                discard="x" if i == enc.depth - 1 else None,
-            )
-            for i in range(enc.depth)
-        )
+        self.blocks = joint_stack(config.width, enc.num_heads, enc.mlp_ratio, enc.depth, conditioned=False,
+                                  discard_last="x")
         self.out_norm = nn.LayerNorm(config.width)
 
     def forward(self, actions: torch.Tensor) -> torch.Tensor:

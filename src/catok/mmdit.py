@@ -154,3 +154,14 @@ class TimestepEmbedding(nn.Module):
         freqs = torch.exp(-math.log(self.max_period) * torch.arange(half, device=t.device) / half)
         args = 1000.0 * t.float()[:, None] * freqs[None]  # (B, half)
         return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
+
+
+def joint_stack(width: int, num_heads: int, mlp_ratio: float, depth: int, *, conditioned: bool,
+                discard_last: str) -> nn.ModuleList:
+    """``depth`` joint blocks; the last one drops the stream ``discard_last`` ("x" or "c"), whose
+    output nothing reads."""
+    return nn.ModuleList(
+        JointBlock(width, num_heads, mlp_ratio, conditioned=conditioned,
+                   discard=discard_last if i == depth - 1 else None)
+        for i in range(depth)
+    )
