@@ -166,3 +166,33 @@ def test_keep_best_publishes_the_best_validation_step(tmp_path):
     x_val = r.tokenizer.normalizer.normalize(torch.from_numpy(val.chunks(pick)))
     again = validation_metrics(r.tokenizer.model, x_val)["val_mse_steps1"]
     assert again == pytest.approx(evals[r.best_step], rel=1e-5)  # the published weights are the best
+
+
+def test_betas_and_grad_clip_reach_the_optimizer(tmp_path, monkeypatch):
+    """OptimConfig.betas go to AdamW and grad_clip to the gradient clipping of every step (None:
+    no clipping): the fields exist for the trainers that share the loop, and no preset changes them."""
+    import accelerate
+
+    seen = {"betas": [], "clip": []}
+    adamw = torch.optim.AdamW
+
+    def spy_adamw(params, **kw):
+        seen["betas"].append(kw["betas"])
+        return adamw(params, **kw)
+
+    clip = accelerate.Accelerator.clip_grad_norm_
+
+    def spy_clip(self, parameters, max_norm, *a, **kw):
+        seen["clip"].append(max_norm)
+        return clip(self, parameters, max_norm, *a, **kw)
+
+    monkeypatch.setattr(torch.optim, "AdamW", spy_adamw)
+    monkeypatch.setattr(accelerate.Accelerator, "clip_grad_norm_", spy_clip)
+    p = get_preset("tiny")
+    data = load_data("metaworld-mt10")
+    cfg = p.train.replace(steps=3, eval_every=3, save_every=3, log_every=1, betas=(0.8, 0.95), grad_clip=0.25)
+    train(data, p.model, cfg, tmp_path / "a", progress=False)
+    assert seen["betas"] == [(0.8, 0.95)] and seen["clip"] == [0.25] * 3
+    seen["clip"].clear()
+    train(data, p.model, cfg.replace(grad_clip=None), tmp_path / "b", progress=False)
+    assert seen["clip"] == []
