@@ -392,19 +392,21 @@ def test_more_euler_steps_keep_the_linear_decode():
 
 def test_chunks_beyond_the_training_range_are_counted_and_warned(caplog):
     """A chunk whose principal components leave their grid (the training range plus the margin) is
-    coded clipped: the tokenizer counts it and warns; chunks inside the range raise nothing."""
+    coded clipped: encode counts it and warns; chunks inside the range raise nothing."""
+    from catok.normalize import QuantileNormalizer
+
     x = 0.5 * _smooth_chunks(n=300)
     cfg = _lincode_config()
     _, model = _fitted(cfg, x, margin=0.1)
-    from catok.normalize import QuantileNormalizer
-
     tok = CATokTokenizer(cfg, QuantileNormalizer.fit(x.reshape(-1, 3)), model)
+    raw = tok.normalizer.unnormalize(torch.from_numpy(x[:64])).numpy()
     with caplog.at_level("WARNING", logger="catok.tokenizer"):
-        tok.encode_normalized(torch.from_numpy(x[:64]))
-    assert tok.out_of_range == {"chunks": 64, "beyond_grid": 0} and not caplog.records
+        tok.encode(raw)
+    assert tok.beyond_grid == {"chunks": 64, "beyond": 0} and not caplog.records
     far = torch.from_numpy(x[:8]).clone()
     far[:3] = 0.98  # every dim near the clip bound: far beyond where the training chunks go
+    assert tok.beyond_grid_count(far) == 3
     with caplog.at_level("WARNING", logger="catok.tokenizer"):
-        tok.encode_normalized(far)
-    assert tok.out_of_range == {"chunks": 72, "beyond_grid": 3}
+        tok.encode(tok.normalizer.unnormalize(far).numpy())
+    assert tok.beyond_grid == {"chunks": 72, "beyond": 3}
     assert "3 of 8 chunks lie beyond the training range of the linear code" in caplog.text

@@ -33,7 +33,6 @@ def evaluate_tokenizer(
     x = tok.normalizer.normalize(torch.as_tensor(chunks, dtype=torch.float32))
     gt_norm = x.numpy()
     t0 = time.perf_counter()
-    beyond0 = tok.out_of_range["beyond_grid"]
     ids = tok.search_normalized(x, search, sweeps) if search else tok.encode_normalized(x)
     encode_seconds = time.perf_counter() - t0
     report: dict = {
@@ -47,7 +46,7 @@ def evaluate_tokenizer(
         "encode_search": {"candidates": search, "sweeps": sweeps} if search else None,
         "encode_seconds": encode_seconds,
         # chunks the linear code clipped: beyond its training range (None for the learned bottlenecks)
-        "beyond_grid_chunks": tok.out_of_range["beyond_grid"] - beyond0 if tok.model.linear else None,
+        "beyond_grid_chunks": tok.beyond_grid_count(x),
     }
     for steps in decode_steps:
         pred_norm = tok.decode_normalized(ids, num_steps=steps)

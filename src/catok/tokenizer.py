@@ -111,8 +111,8 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
         self.fit_info: dict[str, Any] = {}
         self.sizing: dict | None = None  # how K was chosen (catok.sizing, ``sizing.json``), if it was
         self.action_transform = None  # catok.action_transform: dims, relative actions, normalization mode
-        # chunks encoded, and those the linear code clipped (beyond its grid); see encode
-        self.out_of_range = {"chunks": 0, "beyond_grid": 0}
+        # chunks ``encode`` was given, and those the linear code clipped (beyond its grid)
+        self.beyond_grid = {"chunks": 0, "beyond": 0}
 
     @classmethod
     def build(cls, horizon: int, action_dim: int, variant: str = "catok",
@@ -236,21 +236,17 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
         """Normalized chunks (B, H, D) float tensor -> (B, K) int64, no checks."""
         model = self._require_model().eval()
         out = [model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
-        if model.linear:
-            self._count_beyond(model, x)
         return torch.cat(out).cpu()
 
-    def _count_beyond(self, model: CATokModel, x: torch.Tensor) -> None:
-        """Count the chunks the linear code clips (``out_of_range``) and warn when there are any."""
+    @torch.inference_mode()
+    def beyond_grid_count(self, x: torch.Tensor) -> int | None:
+        """Normalized chunks (B, H, D) -> how many the linear code clips (a principal component
+        beyond its training range, margin included); None for the learned bottlenecks."""
+        model = self._require_model()
+        if not model.linear:
+            return None
         parts = x.split(self.batch_size)
-        beyond = sum(int(model.quantizer.beyond_grid(p.to(self.device)).sum()) for p in parts)
-        self.out_of_range["chunks"] += len(x)
-        self.out_of_range["beyond_grid"] += beyond
-        if beyond:
-            logger.warning(
-                "%d of %d chunks lie beyond the training range of the linear code (a principal component "
-                "outside its grid, margin included): they are coded clipped, so expect a larger error on "
-                "them; train on data that covers them (tok.out_of_range counts them)", beyond, len(x))
+        return sum(int(model.quantizer.beyond_grid(p.to(self.device)).sum()) for p in parts)
 
     @torch.inference_mode()
     def decode_normalized(
@@ -314,7 +310,7 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
                 chunks' first step; the actions are absolute and made relative to it here.
 
         A linear-code tokenizer counts the chunks beyond its training range, which it codes clipped,
-        in ``out_of_range`` and logs a warning when a call has any.
+        in ``beyond_grid`` and logs a warning when a call has any.
         """
         from .search import check_search
 
@@ -324,6 +320,15 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
             actions = self.action_transform.prepare(actions, state)
         x, was_numpy, batched = check_actions(actions, self.horizon, self.action_dim)
         x = self._require_fitted().normalize(x)
+        beyond = self.beyond_grid_count(x)
+        if beyond is not None:
+            self.beyond_grid["chunks"] += len(x)
+            self.beyond_grid["beyond"] += beyond
+        if beyond:
+            logger.warning(
+                "%d of %d chunks lie beyond the training range of the linear code (a principal component "
+                "outside its grid, margin included): they are coded clipped, so expect a larger error on "
+                "them; train on data that covers them (tok.beyond_grid counts them)", beyond, len(x))
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
         ids = ids if batched else ids[0]
         return ids.numpy() if was_numpy else ids
