@@ -122,7 +122,6 @@ def test_bench_sizes_k_on_whole_training_episodes_never_the_held_out_ones():
     chunks are exactly those episodes' chunks."""
     from catok.bench.split import sizing_chunks, split_chunks
     from catok.data import ChunkDataset, split_data
-    from catok.data.synthetic import generate
 
     data = generate("joint", num_episodes=12, seed=0, mean_length=60)
     train, _, record = split_chunks(data, 20, 0.1, 0)
@@ -132,7 +131,48 @@ def test_bench_sizes_k_on_whole_training_episodes_never_the_held_out_ones():
     split = split_data(data, 0.1, 0)
     ids = np.random.default_rng(1).permutation(split.train)
     val_ids = np.sort(ids[:1])
-    assert not held_out & set(val_ids.tolist())
-    np.testing.assert_array_equal(sized_val, ChunkDataset(data, val_ids, 20).chunks())
+    assert not held_out & (set(sized_train.episodes.tolist()) | set(sized_val.episodes.tolist()))
+    np.testing.assert_array_equal(sized_val.chunks(), ChunkDataset(data, val_ids, 20).chunks())
     one = generate("joint", num_episodes=2, seed=0, mean_length=60)  # one training episode: no split
     assert sizing_chunks(one, 20, 0.5, 0) is None
+
+
+def test_folds_cover_every_episode_once_and_never_train_on_their_own():
+    from catok.data import ChunkDataset
+
+    data = generate("teleop", num_episodes=7, seed=3, mean_length=50)
+    folds = sizing.episode_folds(data, np.arange(7), 20, seed=0)
+    assert len(folds) == sizing.MAX_FOLDS
+    everything = ChunkDataset(data, None, 20).chunks()
+    pooled = np.concatenate([v for _, v in folds])
+    assert len(pooled) == len(everything)  # every episode's chunks validate exactly once
+    assert {c.tobytes() for c in pooled} == {c.tobytes() for c in everything}
+    for tr, va in folds:  # no fold trains on a chunk it validates on
+        assert not {c.tobytes() for c in tr} & {c.tobytes() for c in va}
+        assert len(tr) + len(va) == len(everything)
+
+
+def test_few_held_out_episodes_are_sized_by_cross_validation_and_many_are_not():
+    """With one validation episode the choice pools the folds of all the episodes; the target is
+    FAST's figure on that pool, and describe() says so. With enough held-out episodes the single
+    split stands."""
+    from catok.data import ChunkDataset
+    from catok.train import fit_normalizer
+
+    data = generate("joint", num_episodes=8, seed=4, mean_length=60)
+    norm = fit_normalizer(data, np.arange(7), 0, max_levels=8)
+    cfg, _ = _tiny_default(data.action_dim)
+    train, val = ChunkDataset(data, np.arange(7), 20), ChunkDataset(data, np.array([7]), 20)
+    _, choice = sizing.size_config(cfg, train, val, norm, margin=0.1, max_tokens=12)
+    assert choice["folds"] == sizing.MAX_FOLDS
+    assert choice["val_chunks"] == len(ChunkDataset(data, None, 20))
+    assert "cross-validation folds" in sizing.describe(choice)
+    folds = sizing.episode_folds(data, np.arange(8), 20)
+    direct = sizing.choose_num_tokens(cfg, None, None, norm, folds=folds, discrete_dims=norm.discrete_dims,
+                                      margin=0.1, max_tokens=12)
+    assert direct["num_tokens"] == choice["num_tokens"] and direct["fast"] == choice["fast"]
+    many = generate("joint", num_episodes=12, seed=4, mean_length=40)
+    norm = fit_normalizer(many, np.arange(8), 0, max_levels=8)
+    _, single = sizing.size_config(cfg, ChunkDataset(many, np.arange(8), 20),
+                                   ChunkDataset(many, np.arange(8, 12), 20), norm, margin=0.1, max_tokens=12)
+    assert single["folds"] == 1 and single["val_chunks"] == len(ChunkDataset(many, np.arange(8, 12), 20))

@@ -11,6 +11,12 @@ VRR@0.05 reach the target is kept; the target is FAST's own figures on the same 
 range, for instance), the smallest K within ``PLATEAU`` of the best figure is kept, and the choice
 says so.
 
+With few demonstrations one held-out episode is too few to choose on: where the validation split
+has fewer than ``MIN_VAL_EPISODES`` episodes, the choice is cross-validated instead, over
+``MAX_FOLDS`` folds of all the episodes (each scored by FAST and the linear code fitted on the
+others, the predictions of every fold pooled), so that the target and the candidates are judged on
+every episode rather than on one that may be easier or harder than the rest.
+
 The ids are the linear start's and training only adds the decoder network's correction to its
 decode, so the start's figures are a conservative estimate of the trained tokenizer's. The choice, with its
 candidates and reasons, is returned as a dict that ``catok train`` prints, saves as ``sizing.json``
@@ -43,6 +49,9 @@ MAX_TOKENS = 128
 CAP_OVER_FAST = 2.0
 # At most this many validation chunks are scored per candidate (evenly spaced).
 MAX_VAL_CHUNKS = 4096
+# Fewer held-out episodes than this: K is chosen by cross-validation over up to MAX_FOLDS folds.
+MIN_VAL_EPISODES = 3
+MAX_FOLDS = 5
 
 
 def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
@@ -52,36 +61,41 @@ def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
             "mse": float(out["mse"]), "p99_chunk_error": float(np.quantile(errors, 0.99))}
 
 
-def fast_reference(train_raw: np.ndarray, val_raw: np.ndarray, normalize: Callable[[np.ndarray], np.ndarray],
-                   ) -> dict:
-    """FAST (default scale and vocabulary) fitted on the training chunks, scored on the validation
-    chunks: VRR@0.02, VRR@0.05, MSE and its mean tokens per chunk (relaxed decode, as lerobot)."""
+def fast_reference(folds, normalize: Callable[[np.ndarray], np.ndarray]) -> dict:
+    """FAST (default scale and vocabulary) fitted on the training chunks of each (train, val) fold,
+    scored on the validation chunks of all folds together: VRR@0.02, VRR@0.05, MSE, p99 chunk error
+    and its mean tokens per chunk (relaxed decode, as lerobot)."""
     from .baselines.fast import FASTTokenizer
 
-    horizon, dim = train_raw.shape[1:]
-    fast = FASTTokenizer(horizon, dim).fit(train_raw)
-    ids = fast.encode(val_raw)
-    pred = fast.decode_with_validity(ids, mode="relaxed").actions
-    gt = np.clip(normalize(val_raw), -1.0, 1.0)
-    return {**_score(normalize(np.asarray(pred, np.float32)), gt),
-            "tokens_per_chunk": float(np.mean([len(s) for s in ids]))}
+    preds, gts, lengths = [], [], []
+    for train_raw, val_raw in folds:
+        horizon, dim = train_raw.shape[1:]
+        fast = FASTTokenizer(horizon, dim).fit(train_raw)
+        ids = fast.encode(val_raw)
+        preds.append(normalize(np.asarray(fast.decode_with_validity(ids, mode="relaxed").actions, np.float32)))
+        gts.append(np.clip(normalize(val_raw), -1.0, 1.0))
+        lengths += [len(s) for s in ids]
+    return {**_score(np.concatenate(preds), np.concatenate(gts)), "tokens_per_chunk": float(np.mean(lengths))}
 
 
-def linear_start_score(model_config, num_tokens: int, x_train: torch.Tensor, x_val: torch.Tensor,
-                       discrete_dims, margin: float) -> dict:
+def linear_start_score(model_config, num_tokens: int, folds, discrete_dims, margin: float) -> dict:
     """The linear code (``catok.lincode``) of ``model_config`` with ``num_tokens`` tokens, fitted on
-    ``x_train`` and scored on ``x_val`` (normalized chunks): what the default decodes before its
-    first training step (the flow network's output starts at zero)."""
+    the training chunks of each (train, val) fold of normalized chunks and scored on the validation
+    chunks of all folds together: what the default decodes before its first training step (the flow
+    network's output starts at zero)."""
     from .lincode import LinearCode, fit_linear_code
 
     cfg = model_config.with_num_tokens(num_tokens)
     q = cfg.quantizer
-    state = fit_linear_code(x_train, num_tokens, q.code_dim, q.codebook_size, discrete_dims, margin)
-    code = LinearCode(cfg, state)
-    with torch.no_grad():
-        ids = code(x_val).indices
-        pred = code.write_patterns(code.read(code.values(ids), None), ids, None)
-    return _score(pred.numpy(), x_val.clamp(-1, 1).numpy())
+    preds, gts = [], []
+    for x_train, x_val in folds:
+        state = fit_linear_code(x_train, num_tokens, q.code_dim, q.codebook_size, discrete_dims, margin)
+        code = LinearCode(cfg, state)
+        with torch.no_grad():
+            ids = code(x_val).indices
+            preds.append(code.write_patterns(code.read(code.values(ids), None), ids, None).numpy())
+        gts.append(x_val.clamp(-1, 1).numpy())
+    return _score(np.concatenate(preds), np.concatenate(gts))
 
 
 def _meets(score: dict, target: dict) -> bool:
@@ -121,27 +135,31 @@ def search_smallest(evaluate: Callable[[int], dict], target: dict, low: int, hig
     return hi, dict(sorted(tried.items())), reason
 
 
-def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, normalizer, *,
+def _evenly(a: np.ndarray, n: int) -> np.ndarray:
+    return np.asarray(a, np.float32)[np.linspace(0, len(a) - 1, min(n, len(a))).astype(np.int64)]
+
+
+def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.ndarray | None, normalizer, *,
                       discrete_dims=(), margin: float = 0.0, target_vrr: float | None = None,
-                      max_tokens: int | None = None, train_chunks: int = 20_000) -> dict:
+                      max_tokens: int | None = None, train_chunks: int = 20_000, folds=None) -> dict:
     """Choose K for ``model_config`` (a linear-code config) from raw training and validation chunks
-    (N, H, D); see the module docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets;
-    ``max_tokens`` caps the candidates. Returns the choice as a JSON-ready dict."""
-    if len(val_raw) == 0:
+    (N, H, D), or from ``folds``, a list of (raw training, raw validation) pairs whose validation
+    chunks are pooled (cross-validation; ``train_raw`` and ``val_raw`` are then None); see the module
+    docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets; ``max_tokens`` caps the
+    candidates. Returns the choice as a JSON-ready dict."""
+    folds = [(train_raw, val_raw)] if folds is None else list(folds)
+    if not folds or any(v is None or len(v) == 0 for _, v in folds):
         raise ValueError("choosing K needs validation chunks: the split holds out no episode "
                          "(val_fraction 0 or too few episodes); give --num-tokens K instead")
     if target_vrr is not None and not (isinstance(target_vrr, int | float) and 0.0 < target_vrr <= 1.0):
         raise ValueError(f"target_vrr must be in (0, 1], got {target_vrr!r}")
     t0 = time.perf_counter()
-    pick = np.linspace(0, len(val_raw) - 1, min(MAX_VAL_CHUNKS, len(val_raw))).astype(np.int64)
-    val_raw = np.asarray(val_raw, np.float32)[pick]
-    tpick = np.linspace(0, len(train_raw) - 1, min(train_chunks, len(train_raw))).astype(np.int64)
-    train_raw = np.asarray(train_raw, np.float32)[tpick]
+    folds = [(_evenly(t, train_chunks), _evenly(v, MAX_VAL_CHUNKS // len(folds))) for t, v in folds]
 
     def normalize(a: np.ndarray) -> np.ndarray:
         return normalizer.normalize(torch.from_numpy(np.asarray(a, np.float32))).numpy()
 
-    fast = fast_reference(train_raw, val_raw, normalize)
+    fast = fast_reference(folds, normalize)
     if target_vrr is None:
         target, source = {f"vrr@{s}": fast[f"vrr@{s}"] for s in SIGMAS}, "FAST on the validation chunks"
     else:
@@ -152,12 +170,9 @@ def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, 
     high = min(cap, max(MIN_TOKENS + 1, math.ceil(CAP_OVER_FAST * fast["tokens_per_chunk"])))
     low = MIN_TOKENS + (1 if discrete_dims else 0)  # the pattern token takes one of them
     high = max(high, low)
-    x_train = torch.from_numpy(normalize(train_raw))
-    x_val = torch.from_numpy(normalize(val_raw))
+    x_folds = [(torch.from_numpy(normalize(t)), torch.from_numpy(normalize(v))) for t, v in folds]
     k, tried, reason = search_smallest(
-        lambda n: linear_start_score(model_config, n, x_train, x_val, discrete_dims, margin), target, low,
-        high
-    )
+        lambda n: linear_start_score(model_config, n, x_folds, discrete_dims, margin), target, low, high)
     chosen = tried[k]
     below_fast = k < fast["tokens_per_chunk"]
     choice = {
@@ -169,8 +184,9 @@ def choose_num_tokens(model_config, train_raw: np.ndarray, val_raw: np.ndarray, 
         "fewer_tokens_than_fast": bool(below_fast),
         "candidates": [{"num_tokens": n, **s} for n, s in tried.items()],
         "search_range": [low, high],
-        "val_chunks": len(val_raw),
-        "train_chunks": len(train_raw),
+        "val_chunks": sum(len(v) for _, v in folds),
+        "train_chunks": sum(len(t) for t, _ in folds) // len(folds),
+        "folds": len(folds),
         "seconds": time.perf_counter() - t0,
     }
     logger.info("sizing: K=%d (%s) in %.1f s", k, reason, choice["seconds"])
@@ -181,7 +197,9 @@ def describe(choice: dict) -> str:
     """One paragraph for the console and the model card."""
     f, s, t = choice["fast"], choice["linear_start"], choice["target"]
     return (
-        f"K={choice['num_tokens']} tokens per chunk, chosen on {choice['val_chunks']} validation chunks in "
+        f"K={choice['num_tokens']} tokens per chunk, chosen on {choice['val_chunks']} validation chunks"
+        + (f" ({choice['folds']} cross-validation folds of the episodes)" if choice.get("folds", 1) > 1 else "")
+        + " in "
         f"{choice['seconds']:.1f} s: {choice['reason']}. Target VRR@0.02 {t['vrr@0.02']:.3f} and VRR@0.05 "
         f"{t['vrr@0.05']:.3f} ({t['source']}); the linear start reaches {s['vrr@0.02']:.3f} / "
         f"{s['vrr@0.05']:.3f} (99th-percentile chunk error {s['p99_chunk_error']:.4f}), FAST "
@@ -205,10 +223,49 @@ def parse_num_tokens(value) -> int | str | None:
     return k
 
 
+def episode_folds(data, episodes, horizon: int, stride: int = 1, seed: int = 0, folds: int = MAX_FOLDS,
+                  sample: int = 20_000) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cross-validation folds of whole ``episodes`` of ``data``: a seeded permutation cut into
+    min(``folds``, episodes) groups, each fold (raw chunks of the other groups, raw chunks of the
+    group); at most ``sample`` training chunks per fold (evenly spaced)."""
+    from .data import ChunkDataset
+
+    ids = np.random.default_rng(seed).permutation(np.asarray(episodes, np.int64))
+    out = []
+    for group in np.array_split(ids, min(folds, len(ids))):
+        rest = np.sort(np.setdiff1d(ids, group))
+        tr = ChunkDataset(data, rest, horizon, stride)
+        va = ChunkDataset(data, np.sort(group), horizon, stride)
+        if len(tr) and len(va):
+            out.append((tr.chunks(np.linspace(0, len(tr) - 1, min(sample, len(tr))).astype(np.int64)),
+                        va.chunks()))
+    return out
+
+
+def _folds_for(train_chunks, val_chunks, sample: int):
+    """Cross-validation folds where ``train_chunks`` and ``val_chunks`` are chunk datasets of the
+    same episodes data and the validation split holds fewer than ``MIN_VAL_EPISODES`` episodes
+    (else None)."""
+    from .data import ChunkDataset
+
+    if not (isinstance(train_chunks, ChunkDataset) and isinstance(val_chunks, ChunkDataset)):
+        return None
+    if val_chunks.data is not train_chunks.data or len(val_chunks.episodes) >= MIN_VAL_EPISODES:
+        return None
+    episodes = np.concatenate([train_chunks.episodes, val_chunks.episodes])
+    if len(episodes) < 3:
+        return None
+    folds = episode_folds(train_chunks.data, episodes, train_chunks.horizon, train_chunks.stride,
+                          sample=sample)
+    return folds if len(folds) >= 2 else None
+
+
 def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: float,
                 target_vrr: float | None = None, max_tokens: int | None = None, sample: int = 20_000):
     """``model_config`` with K chosen by :func:`choose_num_tokens` on ``train_chunks`` and
-    ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice."""
+    ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice. Chunk
+    datasets whose validation split holds fewer than ``MIN_VAL_EPISODES`` episodes are sized by
+    cross-validation over all their episodes (:func:`episode_folds`)."""
     if model_config.quantizer.kind != "linear":
         raise ValueError("--num-tokens auto sizes the linear code path (the default, "
                          f"{DEFAULT_PRESET!r}); this config has "
@@ -223,9 +280,14 @@ def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: f
     if val_chunks is None or len(val_chunks) == 0:
         raise ValueError("--num-tokens auto chooses K on validation episodes, and this split holds none "
                          "out (val_fraction 0, or too few episodes); give --num-tokens K")
-    choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
-                               normalizer, discrete_dims=normalizer.discrete_dims, margin=margin,
-                               target_vrr=target_vrr, max_tokens=max_tokens)
+    kwargs = dict(discrete_dims=normalizer.discrete_dims, margin=margin, target_vrr=target_vrr,
+                  max_tokens=max_tokens)
+    folds = _folds_for(train_chunks, val_chunks, sample)
+    if folds is not None:
+        choice = choose_num_tokens(model_config, None, None, normalizer, folds=folds, **kwargs)
+    else:
+        choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
+                                   normalizer, **kwargs)
     return model_config.with_num_tokens(choice["num_tokens"]), choice
 
 

@@ -160,7 +160,7 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
             budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
             progress: bool = False, num_tokens: int | str | None = None,
             target_vrr: float | None = None,
-            sizing_chunks: tuple[np.ndarray, np.ndarray] | None = None) -> CATokTokenizer:
+            sizing_chunks: tuple | None = None) -> CATokTokenizer:
         """Train on raw chunks (N, H, D) in memory for ``steps`` or as many as fit in ``budget_seconds``.
 
         The package's training loop (``catok.train.train_on_chunks``) runs with ``train_config``;
@@ -173,8 +173,9 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
         whichever comes first), so the schedule ends with the budget whatever the machine's load.
 
         ``num_tokens``: K instead of the config's, or ``"auto"``: chosen before training, never on
-        ``val_chunks``: on ``sizing_chunks`` = (raw training, raw validation chunks) of different
-        episodes where given (``catok bench`` gives them; ``catok.sizing.size_config``), else on the
+        ``val_chunks``: on ``sizing_chunks`` = (training, validation) chunks of different episodes,
+        raw arrays or chunk datasets, where given (``catok bench`` gives them;
+        ``catok.sizing.size_config``, which cross-validates datasets with few episodes), else on the
         last tenth of ``train_chunks`` (``size_on_chunks``: with few episodes that tenth shares
         its episode with training chunks and K comes out too small). The choice is
         ``self.sizing`` and its seconds count against the budget.
@@ -192,8 +193,8 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
                                                               base.discrete_levels)
             if sizing_chunks is not None:
                 self.config, self.sizing = sizing.size_config(
-                    self.config, *(np.asarray(c, np.float32) for c in sizing_chunks), self.normalizer,
-                    margin=base.linear_code_margin, target_vrr=target_vrr)
+                    self.config, *sizing_chunks, self.normalizer, margin=base.linear_code_margin,
+                    target_vrr=target_vrr)
                 logger.info("num_tokens auto: %s", sizing.describe(self.sizing))
             else:
                 self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,

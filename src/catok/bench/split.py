@@ -27,18 +27,19 @@ def split_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, see
 
 
 def sizing_chunks(data: EpisodeData, horizon: int, val_fraction: float = 0.1, seed: int = 0,
-                  stride: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
+                  stride: int = 1) -> tuple[ChunkDataset, ChunkDataset] | None:
     """The default's K is chosen on whole episodes, as ``catok train`` chooses it: the training
     episodes of :func:`split_chunks` split again, a seeded ``val_fraction`` of them (at least one)
-    held out -> (sizing-train (N, H, D), sizing-val (M, H, D)); None with fewer than 2 training
-    episodes. The benchmark's held-out episodes are never among them."""
+    held out -> (sizing-train, sizing-val chunk datasets; with fewer than
+    ``catok.sizing.MIN_VAL_EPISODES`` held out, K is cross-validated over both); None with fewer
+    than 2 training episodes. The benchmark's held-out episodes are never among them."""
     train_ids = split_data(data, val_fraction, seed).train
     if len(train_ids) < 2:
         return None
     ids = np.random.default_rng(seed + 1).permutation(train_ids)
     n_val = min(len(ids) - 1, max(1, round(val_fraction * len(ids))))
-    train = ChunkDataset(data, np.sort(ids[n_val:]), horizon, stride).chunks()
-    val = ChunkDataset(data, np.sort(ids[:n_val]), horizon, stride).chunks()
+    train = ChunkDataset(data, np.sort(ids[n_val:]), horizon, stride)
+    val = ChunkDataset(data, np.sort(ids[:n_val]), horizon, stride)
     return (train, val) if len(train) and len(val) else None
 
 

@@ -21,9 +21,14 @@ def principal_components(
     side; components of a range below ``MIN_COMPONENT_RANGE`` are left out (n' <= n)."""
     x = chunks.double().flatten(1)  # (N, H*D)
     mean = x.mean(0)
-    _, _, vt = torch.linalg.svd(x - mean, full_matrices=False)  # (r, H*D), variance order
-    comps = vt[:n]
-    coef = (x - mean) @ comps.T  # (N, n)
+    centred = x - mean
+    # The eigenvectors of the scatter matrix, in order of variance (an SVD of the chunks gives the
+    # same, many times slower); each with its largest entry positive, so the fit is deterministic.
+    _, vecs = torch.linalg.eigh(centred.T @ centred)
+    comps = vecs.flip(1).T[:n]  # (n, H*D)
+    peak = comps.gather(1, comps.abs().argmax(1, keepdim=True))
+    comps = comps * torch.where(peak < 0, -1.0, 1.0).to(comps.dtype)
+    coef = centred @ comps.T  # (N, n)
     lo, hi = torch.quantile(coef, tail, dim=0), torch.quantile(coef, 1 - tail, dim=0)
     keep = (hi - lo) > MIN_COMPONENT_RANGE
     lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
