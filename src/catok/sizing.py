@@ -72,7 +72,8 @@ def fast_reference(folds, normalize: Callable[[np.ndarray], np.ndarray]) -> dict
         horizon, dim = train_raw.shape[1:]
         fast = FASTTokenizer(horizon, dim).fit(train_raw)
         ids = fast.encode(val_raw)
-        preds.append(normalize(np.asarray(fast.decode_with_validity(ids, mode="relaxed").actions, np.float32)))
+        decoded = fast.decode_with_validity(ids, mode="relaxed").actions
+        preds.append(normalize(np.asarray(decoded, np.float32)))
         gts.append(np.clip(normalize(val_raw), -1.0, 1.0))
         lengths += [len(s) for s in ids]
     return {**_score(np.concatenate(preds), np.concatenate(gts)), "tokens_per_chunk": float(np.mean(lengths))}
@@ -196,12 +197,12 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
 def describe(choice: dict) -> str:
     """One paragraph for the console and the model card."""
     f, s, t = choice["fast"], choice["linear_start"], choice["target"]
+    folds = choice.get("folds", 1)
     return (
         f"K={choice['num_tokens']} tokens per chunk, chosen on {choice['val_chunks']} validation chunks"
-        + (f" ({choice['folds']} cross-validation folds of the episodes)" if choice.get("folds", 1) > 1 else "")
-        + " in "
-        f"{choice['seconds']:.1f} s: {choice['reason']}. Target VRR@0.02 {t['vrr@0.02']:.3f} and VRR@0.05 "
-        f"{t['vrr@0.05']:.3f} ({t['source']}); the linear start reaches {s['vrr@0.02']:.3f} / "
+        + (f" ({folds} cross-validation folds of the episodes)" if folds > 1 else "")
+        + f" in {choice['seconds']:.1f} s: {choice['reason']}. Target VRR@0.02 {t['vrr@0.02']:.3f} and "
+        f"VRR@0.05 {t['vrr@0.05']:.3f} ({t['source']}); the linear start reaches {s['vrr@0.02']:.3f} / "
         f"{s['vrr@0.05']:.3f} (99th-percentile chunk error {s['p99_chunk_error']:.4f}), FAST "
         f"{f['vrr@0.02']:.3f} / {f['vrr@0.05']:.3f} ({f['p99_chunk_error']:.4f}) with "
         f"{f['tokens_per_chunk']:.1f} tokens per chunk. Candidates tried: "
