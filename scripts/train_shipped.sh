@@ -3,12 +3,13 @@
 #   CATokTokenizer.from_pretrained(NAME) / CATokProcessor.from_pretrained(NAME).
 #
 # Usage: bash scripts/train_shipped.sh [PRESET] [NAME]
-#   bash scripts/train_shipped.sh                          # preset small (K=16) on DATA alone -> metaworld-mt10
+#   bash scripts/train_shipped.sh                          # the default (no preset, K from the data) -> metaworld-mt10
 #   bash scripts/train_shipped.sh k8 metaworld-mt10-k8     # a K=8 preset      -> metaworld-mt10-k8
-#   EXTRA_TRAIN=metaworld-mt10-extra FROM_RUN=runs/main bash scripts/train_shipped.sh   # ships the main job's run
+#   EXTRA_TRAIN=metaworld-mt10-extra FROM_RUN=runs/main MADE_BY="bash scripts/main.sh" \
+#     bash scripts/train_shipped.sh default metaworld-mt10   # ships the main job's run (what ships now)
 #
-# Steps: 1. catok train --data DATA --extra-train EXTRA_TRAIN --preset PRESET --out RUNS/shipped-k<K> --threads THREADS
-#        2. catok eval on the held-out episodes of that run (its split.json) -> RUNS/shipped-k<K>/eval.json
+# Steps: 1. catok train --data DATA --extra-train EXTRA_TRAIN [--preset PRESET] --out RUNS/shipped-<PRESET> --threads THREADS
+#        2. catok eval on the held-out episodes of that run (its split.json) -> RUNS/shipped-<PRESET>/eval.json
 #        3. the tokenizer folder + eval.json + model card (README.md) + processor files
 #           -> DEST/NAME (written atomically by CATokProcessor.save_pretrained)
 # Environment (all optional): DATA (metaworld-mt10), EXTRA_TRAIN (more training episodes, the held-out ones
@@ -22,7 +23,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-PRESET=${1:-small}
+PRESET=${1:-default}
 NAME=${2:-metaworld-mt10}
 DATA=${DATA:-metaworld-mt10}
 EXTRA_TRAIN=${EXTRA_TRAIN:-}
@@ -35,11 +36,12 @@ PYTHON=${PYTHON:-python}
 CATOK=${CATOK:-catok}
 TRAIN_ARGS=${TRAIN_ARGS:-}
 
-K=$("$PYTHON" -c "import sys; from catok.presets import get_preset; print(get_preset(sys.argv[1]).model.num_tokens)" "$PRESET")
-RUN="${FROM_RUN:-$RUNS/shipped-k$K}"
+PRESET_ARGS=()
+if [ "$PRESET" != "default" ]; then PRESET_ARGS=(--preset "$PRESET"); fi
+RUN="${FROM_RUN:-$RUNS/shipped-$PRESET}"
 
 # shellcheck disable=SC2086  # TRAIN_ARGS is a list of words
-TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" --preset "$PRESET" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
+TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" "${PRESET_ARGS[@]}" --out "$RUN" --threads "$THREADS" --no-eval $TRAIN_ARGS)
 EVAL=("$CATOK" eval --tokenizer "$RUN" --data "$DATA" --episodes val --threads "$THREADS" --json "$RUN/eval.json")
 
 if [ -z "${FROM_RUN:-}" ]; then
@@ -49,7 +51,7 @@ else
   if [ -n "${MADE_BY:-}" ]; then
     TRAIN=("$MADE_BY")
   else
-    TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" --preset "$PRESET" --out "$RUN")
+    TRAIN=("$CATOK" train --data "$DATA" "${EXTRA[@]}" "${PRESET_ARGS[@]}" --out "$RUN")
   fi
   echo "shipping the existing run $RUN (made by: ${TRAIN[*]})"
 fi
