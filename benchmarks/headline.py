@@ -53,7 +53,7 @@ RECONSTRUCTION: dict[str, dict[str, tuple[str, str | None] | None]] = {
 # TASKS -> TOKENIZER -> (policy_seeds.py JSON, row label inside it) ; None: not measured.
 CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
     "mt10": {
-        "default": None,
+        "default": (f"{RESULTS}/policy_mt10_seeds.json", "default"),  # the shipped metaworld-mt10
         "k8-v256": (f"{RESULTS}/policy_mt10_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt10_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt10_seeds.json", "bin"),
