@@ -25,10 +25,11 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from catok import CATokTokenizer
+from catok import CATokTokenizer, get_preset
 from catok.bench.split import split_chunks
 from catok.data import load_data
 from catok.metrics import machine_info
+from catok.sizing import DEFAULT_PRESET
 
 
 def gemm_rate(m: int, k: int, n: int, seconds: float = 1.0) -> float:
@@ -61,7 +62,9 @@ def main() -> None:
         tok = CATokTokenizer.from_pretrained(args.folder)
     else:
         train, _, _ = split_chunks(load_data(args.data), 20)
-        tok = CATokTokenizer.build(20, train.shape[2]).fit(train, steps=1, num_tokens="auto", progress=False)
+        preset = get_preset(DEFAULT_PRESET)
+        tok = CATokTokenizer.build(20, train.shape[2], model_config=preset.model, train_config=preset.train)
+        tok.fit(train, steps=1, num_tokens="auto", progress=False)
     model = tok.model.eval()
     _, val, _ = split_chunks(load_data(args.data), tok.horizon)
     pick = np.linspace(0, len(val) - 1, args.batch).astype(np.int64)
