@@ -94,7 +94,7 @@ def test_shipped_tokenizer_lean_equals_plain(name):
         )
         for row in ids[:2]:  # batch 1, as a policy decodes
             plain_one = tok.decode(row, num_steps=num_steps, lean=False)
-            np.testing.assert_allclose(tok.decode(row, num_steps=num_steps), plain_one, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(tok.decode(row, num_steps=num_steps), plain_one, rtol=0, atol=TOL)
         for k in (1, 5, tok.num_tokens - 1):  # anytime decoding, the tail masked
             lean = tok.prefix_decode(ids, k, num_steps=num_steps)
             tok.model.lean_decode = False

@@ -410,3 +410,20 @@ def test_chunks_beyond_the_training_range_are_counted_and_warned(caplog):
         tok.encode(tok.normalizer.unnormalize(far).numpy())
     assert tok.beyond_grid == {"chunks": 72, "beyond": 3}
     assert "3 of 8 chunks lie beyond the training range of the linear code" in caplog.text
+
+
+def test_a_decoder_that_does_not_beat_the_linear_start_is_not_published(mt10, tmp_path):
+    """keep_best counts step 0, the linear start: a destructive learning rate makes every trained
+    step worse on the validation chunks, so the start is published and decodes as a fresh model's
+    linear read."""
+    from catok.data.episodes import ChunkDataset
+    from catok.train import train
+
+    cfg, tcfg = _tiny_small_lin(mt10.action_dim, 12, steps=4)
+    broken = tcfg.replace(eval_every=2, lr=30.0, warmup_steps=0)
+    res = train(mt10, cfg, broken, tmp_path / "broken", progress=False)
+    assert res.best_step == 0
+    fresh = CATokModel(cfg, res.tokenizer.model.lincode).eval()
+    ids = torch.from_numpy(res.tokenizer.encode(ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]))
+    with torch.no_grad():
+        np.testing.assert_allclose(res.tokenizer.model.decode(ids).numpy(), fresh.decode(ids).numpy(), atol=1e-6)

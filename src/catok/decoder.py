@@ -7,8 +7,10 @@ With ``DecoderConfig.linear_read`` a linear map of that masked stream is added t
 Decoding evaluates the network at a few fixed times (the Euler grid), so everything that depends on
 t alone -- the annealing mask, the timestep embedding and every adaLN modulation -- can be computed
 once per time (``step_constants``), and with x_0 = 0 so can the first block's action-stream
-queries, keys and values (``zero_start``); ``forward_step`` is ``forward`` reusing them, in eval
-mode. ``CATokModel`` keeps these per weight version.
+queries, keys and values (``zero_start``). Because one time serves the whole batch, each adaLN
+shift/scale/gate is folded into the linear layer next to it (``FoldedStream``), so a step is a plain
+pre-norm transformer pass; ``forward_step`` is ``forward`` reusing all of this, in eval mode, equal
+up to float rounding. ``CATokModel`` keeps these per weight version.
 
 Axes: B batch, H horizon, D action dims, K tokens, W width.
 """
@@ -30,6 +32,20 @@ from .mmdit import TimestepEmbedding, joint_stack, modulate
 ReadFn = Callable[[torch.Tensor | None], torch.Tensor]
 
 
+Affine = tuple[torch.Tensor, torch.Tensor]  # a linear layer's (weight, bias)
+
+
+class FoldedStream(NamedTuple):
+    """One stream of one block at a fixed time, with its adaLN modulation folded into its linear
+    layers: shift/scale after a norm into the layer that reads the norm, a gate into the layer whose
+    output it gates. ``qkv`` of a stream whose output is discarded holds only the key/value rows."""
+
+    qkv: Affine
+    proj: Affine | None
+    fc1: Affine | None
+    fc2: Affine | None
+
+
 class StepConstants(NamedTuple):
     """What an evaluation at one time t computes from t alone (eval mode)."""
 
@@ -37,6 +53,31 @@ class StepConstants(NamedTuple):
     active: torch.Tensor | None  # (1, K) bool; None when every token is active
     mods: tuple  # per block: (x-stream, c-stream) adaLN chunks, each (1, W)
     final: tuple[torch.Tensor, torch.Tensor]  # shift, scale of the final layer, (1, W)
+    folded: tuple  # per block: (x-stream, c-stream) FoldedStream
+    out: Affine  # the output layer with the final shift/scale folded in
+
+
+def _fold_in(layer: nn.Linear, shift: torch.Tensor, scale: torch.Tensor, rows: slice = slice(None)) -> Affine:
+    """layer(y * (1 + scale) + shift) = y W'^T + b' for shift, scale (1, W)."""
+    w, b = layer.weight[rows], layer.bias[rows]
+    return w * (1 + scale), b + w @ shift[0]
+
+
+def _fold_out(layer: nn.Linear, gate: torch.Tensor) -> Affine:
+    """gate * layer(y) = y W'^T + b' for gate (1, W)."""
+    return layer.weight * gate[0, :, None], layer.bias * gate[0]
+
+
+def _fold_stream(stream, mod: list[torch.Tensor], width: int) -> FoldedStream:
+    if stream.pre_only:  # only keys and values are read
+        return FoldedStream(_fold_in(stream.qkv, mod[0], mod[1], slice(width, None)), None, None, None)
+    mlp = stream.mlp
+    return FoldedStream(
+        _fold_in(stream.qkv, mod[0], mod[1]),
+        _fold_out(stream.proj, mod[2]),
+        _fold_in(mlp[0], mod[3], mod[4]),
+        _fold_out(mlp[2], mod[5]),
+    )
 
 
 class FlowDecoder(nn.Module):
@@ -152,7 +193,13 @@ class FlowDecoder(nn.Module):
                 pair.append(None if stream.modulation is None else list(stream.modulation(temb).chunk(n, -1)))
             mods.append(tuple(pair))
         shift, scale = self.final_mod(temb).chunk(2, dim=-1)
-        return StepConstants(t, None if bool(active.all()) else active, tuple(mods), (shift, scale))
+        width = self.x_pos.shape[-1]
+        folded = tuple(
+            tuple(_fold_stream(s, m, width) for s, m in zip((block.x_stream, block.c_stream), pair))
+            for block, pair in zip(self.blocks, mods)
+        )
+        return StepConstants(t, None if bool(active.all()) else active, tuple(mods), (shift, scale), folded,
+                             _fold_in(self.out, shift, scale))
 
     def zero_start(self, step: StepConstants) -> tuple[torch.Tensor, tuple]:
         """The embedded input x_in(0) + x_pos (1, H, W) and the first block's action-stream
@@ -184,8 +231,7 @@ class FlowDecoder(nn.Module):
         else:
             x, qkv = start  # (1, H, W)
         for i, block in enumerate(self.blocks):
-            x, cond = block.modulated(x, cond, *step.mods[i], qkv if i == 0 else None)
-        shift, scale = step.final
-        out = self.out(modulate(self.final_norm(x), shift, scale))  # (B, H, D)
+            x, cond = block.folded(x, cond, *step.folded[i], qkv if i == 0 else None)
+        out = F.linear(self.final_norm(x), *step.out)  # (B, H, D)
         out = out if own is None else out + own
         return out if read is None else out + read(step.active)

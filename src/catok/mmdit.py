@@ -36,6 +36,18 @@ def joint_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.
     return torch.matmul(weights, v)
 
 
+_GELU_2C = 2 * math.sqrt(2 / math.pi)
+
+
+def gelu_tanh_(x: torch.Tensor) -> torch.Tensor:
+    """``F.gelu(x, approximate="tanh")`` for inference, computing in the storage of x (no autograd):
+    0.5 x (1 + tanh u) = x sigmoid(2u) with u = sqrt(2/pi) (x + 0.044715 x^3). The same function up to
+    float rounding (tests/test_lean_decode.py); on a CPU PyTorch's tanh is several times slower than
+    its sigmoid, and GELU was the largest op of a lean decode (benchmarks/results/decode_bound.md)."""
+    u = x * x
+    return u.mul_(0.044715).add_(1.0).mul_(x).mul_(_GELU_2C).sigmoid_().mul_(x)
+
+
 class Mlp(nn.Sequential):
     def __init__(self, width: int, mlp_ratio: float) -> None:
         hidden = int(width * mlp_ratio)
@@ -138,6 +150,37 @@ class JointBlock(nn.Module):
             self._post_attention(self.x_stream, x, x_attn, x_mod),
             self._post_attention(self.c_stream, c, c_attn, c_mod),
         )
+
+    def folded(self, x: torch.Tensor, c: torch.Tensor, xf, cf, x_qkv=None):
+        """``modulated`` with each stream's adaLN modulation, shared by the whole batch, folded into
+        its linear layers (``decoder.FoldedStream`` xf, cf: lean decoding at a fixed time). Equal to
+        ``modulated`` up to float rounding; a discarded stream's queries are not computed."""
+        if x_qkv is None:
+            xq, xk, xv = self._folded_pre(self.x_stream, x, xf)
+        else:
+            xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
+        cq, ck, cv = self._folded_pre(self.c_stream, c, cf)
+        k, v = torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
+        if self.c_stream.pre_only:
+            return self._folded_post(self.x_stream, x, joint_attention(xq, k, v), xf), c
+        if self.x_stream.pre_only:
+            return x, self._folded_post(self.c_stream, c, joint_attention(cq, k, v), cf)
+        x_attn, c_attn = joint_attention(torch.cat([xq, cq], dim=2), k, v).split([x.shape[1], c.shape[1]], dim=2)
+        return (self._folded_post(self.x_stream, x, x_attn, xf),
+                self._folded_post(self.c_stream, c, c_attn, cf))
+
+    def _folded_pre(self, s: StreamParams, h: torch.Tensor, f):
+        y = F.linear(s.norm1(h), *f.qkv)
+        if s.pre_only:  # keys and values only
+            k, v = rearrange(y, "b n (two h d) -> two b h n d", two=2, h=self.num_heads)
+            return None, s.k_norm(k), v
+        q, k, v = rearrange(y, "b n (three h d) -> three b h n d", three=3, h=self.num_heads)
+        return s.q_norm(q), s.k_norm(k), v
+
+    @staticmethod
+    def _folded_post(s: StreamParams, h: torch.Tensor, attn: torch.Tensor, f) -> torch.Tensor:
+        h = h + F.linear(rearrange(attn, "b h n d -> b n (h d)"), *f.proj)
+        return h + F.linear(gelu_tanh_(F.linear(s.norm2(h), *f.fc1)), *f.fc2)
 
 
 class TimestepEmbedding(nn.Module):

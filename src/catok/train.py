@@ -181,6 +181,16 @@ def _run(
         if state.get("best") and (folder / BEST_NAME).is_file():
             best.update(step=state["best"]["step"], mse=state["best"]["mse"],
                         state=load_file(str(folder / BEST_NAME)))
+    elif lincode is not None and cfg.keep_best and x_val is not None:
+        # The linear start (the model before any step: the decoder's output layer is zero) is a
+        # candidate of keep_best, so a decoder that does not beat it on the validation chunks is not
+        # kept (docs/training.md, "The published weights").
+        start = validation_metrics(model, x_val.to(acc.device))
+        best.update(step=0, mse=start["val_mse_steps1"], state=_state_dict(model))
+        ckpt_state["best"] = {"step": 0, "mse": best["mse"]}
+        if acc.is_main_process:
+            logger.info("step 0 (the linear start): val mse %.5f (1 step) VRR@0.02 %.3f",
+                        start["val_mse_steps1"], start["val_vrr_steps1"]["0.02"])
     local_batch = cfg.batch_size // world
     x_fit = None
     if x_val is not None:  # as many training chunks as held-out ones, to compare the two errors
