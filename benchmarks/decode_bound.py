@@ -131,7 +131,8 @@ def format_report(r: dict) -> str:
         f"Matmul rates measured (GFLOP/s): {rates}.\n\nWhere the time goes (share of the decode's own op "
         "time, `torch.profiler`): " + ", ".join(f"`{k}` {v:.0%}" for k, v in r["op_time_shares"].items())
         + ". The matrix products (`addmm`, `bmm`) are the FLOPs; the rest are the elementwise ops of a "
-        "width-64 network (activations, softmax, norms, modulation, copies).\n\n"
+        "width-64 network (activations, softmax, norms, copies; the adaLN modulations are folded into the "
+        "linear layers, `catok.decoder.FoldedStream`).\n\n"
         "Raw numbers: `decode_bound.json` next to this file.\n"
     )
 
