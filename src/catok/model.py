@@ -113,6 +113,8 @@ class CATokModel(nn.Module):
 
     def encode(self, x1: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
+        if self.linear and not self.training:  # usage statistics are tracked in training only
+            return self.quantizer.ids(x1)
         return self.quantize(x1).indices
 
     def fixed_read(self, indices: torch.Tensor, keep: torch.Tensor | None = None,

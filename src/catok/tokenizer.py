@@ -235,7 +235,9 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
     @torch.inference_mode()
     def encode_normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) float tensor -> (B, K) int64, no checks."""
-        model = self._require_model().eval()
+        model = self._require_model()
+        if model.training:
+            model.eval()  # the walk over every submodule costs more than a linear code's encode
         out = [model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
         return torch.cat(out).cpu()
 

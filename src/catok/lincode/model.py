@@ -142,6 +142,10 @@ class LinearCode(nn.Module):
         x[:, :, self.discrete_index] = torch.where(write, sub.to(x.dtype), x[:, :, self.discrete_index])
         return x
 
+    def ids(self, x1: torch.Tensor) -> torch.Tensor:
+        """(B, H, D) -> (B, K) the token ids alone (``forward`` without the embeddings)."""
+        return grid_ids(self.numbers(x1), self.levels, self.place)
+
     def forward(self, x1: torch.Tensor) -> VQOutput:
         z = self.numbers(x1)  # (B, K, d)
         indices = grid_ids(z.detach(), self.levels, self.place)  # (B, K)
