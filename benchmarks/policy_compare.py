@@ -158,7 +158,7 @@ def main() -> int:
         "--catok-prefix",
         default="",
         help="with --latency-only: also evaluate and time every finished CATok policy (labels "
-        "starting with 'catok') generating only its first k tokens (anytime decoding), e.g. 8,12",
+        "starting with 'catok', and 'default') generating only its first k tokens (anytime decoding), e.g. 8,12",
     )
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -167,13 +167,13 @@ def main() -> int:
     if args.latency_only:
         results = json.loads((Path(args.out) / "results.json").read_text())
         folders = {k: work / "policies" / k for k in results["tokenizers"]}
-        # Every CATok policy of the run (labels starting with "catok") with more than k tokens.
+        # Every CATok policy of the run (labels starting with "catok", and "default") with more than k tokens.
         prefix = {
             f"{base}@{k}": (base, int(k))
             for k in args.catok_prefix.split(",")
             if k
             for base, r in results["tokenizers"].items()
-            if base.startswith("catok") and int(k) < r["tokens_per_chunk_train"]
+            if (base.startswith("catok") or base == "default") and int(k) < r["tokens_per_chunk_train"]
         }
         add_interleaved_latency(
             results, folders, load_data(results["setup"]["data"]), args.latency_chunks, prefix

@@ -427,3 +427,17 @@ def test_a_decoder_that_does_not_beat_the_linear_start_is_not_published(mt10, tm
     ids = torch.from_numpy(res.tokenizer.encode(ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]))
     with torch.no_grad():
         np.testing.assert_allclose(res.tokenizer.model.decode(ids).numpy(), fresh.decode(ids).numpy(), atol=1e-6)
+
+
+def test_encode_in_eval_mode_gives_the_bottleneck_ids_and_tracks_no_usage():
+    """The eval-mode encode skips the embeddings and the usage statistics: the same ids as the
+    bottleneck's forward; training-mode encodes still count code usage."""
+    cfg, _ = _tiny_small_lin(4, 8, steps=1)
+    x = torch.rand(64, cfg.horizon, 4) * 2 - 1
+    state = fit_linear_code(x, 8, cfg.quantizer.code_dim, cfg.quantizer.codebook_size, (), 0.1)
+    model = CATokModel(cfg, state).eval()
+    ids = model.encode(x)
+    assert torch.equal(ids, model.quantizer(x).indices)
+    assert float(model.quantizer.ema_count.sum()) == 0.0
+    model.train()
+    assert torch.equal(model.encode(x), ids) and float(model.quantizer.ema_count.sum()) > 0
