@@ -14,8 +14,10 @@ Files read:
   1 flow step unless the column says 10.
 - closed loop: a ``benchmarks/policy_seeds.py`` JSON (the row names its label). ``latency_ms`` is
   the mean over the seeds' runs of each run's median end-to-end time per chunk at batch 1
-  (generation and decoding), read from the run folders the seeds file names; the runs were timed
-  on different machines, so latencies compare roughly, not to the millisecond.
+  (generation and decoding), read from the run folders the seeds file names: the round-robin
+  figure on the same data states (``policy_compare.py --latency-only``, run alone) where a run has
+  one, else its final evaluation's. The runs were timed on different machines, so latencies
+  compare roughly, not to the millisecond.
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
         "fast-relaxed": (f"{RESULTS}/policy_mt10_seeds.json", "fast relaxed"),
     },
     "mt50-hard": {
-        "default": None,
+        "default": (f"{RESULTS}/policy_mt50hard_default_seeds.json", "default"),  # trained on the tasks' data
         "k8-v256": (f"{RESULTS}/policy_mt50hard_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt50hard_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt50hard_seeds.json", "bin"),
@@ -123,12 +125,18 @@ def reconstruction_entry(path: str, name: str | None) -> dict:
 
 
 def _run_latency(folder: str, spec: str | None, success: float) -> float | None:
-    """The median end-to-end ms per chunk of the policy in ``folder`` that is this row's seed."""
+    """The median end-to-end ms per chunk of the policy in ``folder`` that is this row's seed: its
+    round-robin figure on the same states (``policy_compare.py --latency-only``, run alone) where the
+    run has one, else the one its final evaluation measured."""
     run = _load(f"{folder}/results.json")
-    entries = [t["final"] for t in run["tokenizers"].values() if t.get("spec") == spec and t.get("final")]
-    entries += list(run.get("variants", {}).values())
-    for final in entries:
+    interleaved = run.get("latency_interleaved", {})
+    entries = [(label, t["final"]) for label, t in run["tokenizers"].items()
+               if t.get("spec") == spec and t.get("final")]
+    entries += [(v.get("latency_key"), v) for v in run.get("variants", {}).values()]
+    for label, final in entries:
         if abs(final["success"]["mean"] - success) < 1e-9 and isinstance(final.get("latency_ms"), dict):
+            if label in interleaved and not final.get("label", "").endswith("relaxed"):
+                return interleaved[label]["total"]
             return final["latency_ms"]["total"]
     return None
 
@@ -211,7 +219,7 @@ def render(headline: dict) -> str:
     lines += [
         "",
         "Closed loop (a tiny Llama trained from scratch on each tokenizer's ids, mean success over seeds;",
-        "latency per chunk at batch 1, mean of the seeds' runs):",
+        "latency per chunk at batch 1 on the same states where measured, mean of the seeds' runs):",
         "",
         "| tasks | tokenizer | success | seeds | latency ms | file |",
         "|---|---|---|---|---|---|",

@@ -68,11 +68,18 @@ def test_format_and_sources():
 
 
 def test_unmeasured_rows_read_not_measured():
+    """A row without a result file renders as "not measured", never as a number."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        import headline as script
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
     headline = json.loads(JSON.read_text())
-    table = (ROOT / "README.md").read_text()
-    missing = [tok for rows in headline["closed_loop"].values() for tok, e in rows.items() if e is None]
-    assert missing, "the table has no unmeasured row to check"
-    assert "not measured" in table
+    tasks = next(iter(headline["closed_loop"]))
+    headline["closed_loop"][tasks]["fast"] = None
+    row = next(line for line in script.render(headline).splitlines()
+               if line.startswith("|  | FAST |") and "not measured" in line)
+    assert row.split(" | ")[2] == "not measured"
 
 
 def test_copied_readme_passes_unchanged(tmp_path):
