@@ -28,7 +28,7 @@ from catok.data.episodes import ChunkDataset
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tokenizers", default="default=metaworld-mt10,learned=metaworld-mt10-2h",
-                    help="LABEL=NAME_OR_FOLDER, comma separated")
+                    help="LABEL=NAME_OR_FOLDER or NAME_OR_FOLDER, comma separated")
     ap.add_argument("--data", default="metaworld-mt10")
     ap.add_argument("--chunks", type=int, default=64, help="single-chunk calls per pass")
     ap.add_argument("--batch", type=int, default=256)
@@ -38,10 +38,11 @@ def main() -> None:
     args = ap.parse_args()
     load_start = os.getloadavg()
     torch.set_num_threads(args.threads)
-    toks = {}
+    toks, sources = {}, {}
     for item in args.tokenizers.split(","):
         label, _, name = item.partition("=")
-        toks[label] = CATokTokenizer.from_pretrained(name)
+        sources[label] = name or label
+        toks[label] = CATokTokenizer.from_pretrained(sources[label])
     horizon = {t.horizon for t in toks.values()}
     if len(horizon) != 1:
         raise ValueError(f"the tokenizers have different horizons {sorted(horizon)}; compare like with like")
@@ -53,9 +54,8 @@ def main() -> None:
     single = time_calls(fns, ones, args.repeats)
     batched = time_calls(fns, batches, args.repeats)
     report = {
-        "tokenizers": {label: {"source": item.partition("=")[2], "num_tokens": t.num_tokens,
-                               "encoder": t.config.quantizer.kind != "linear"}
-                       for (label, t), item in zip(toks.items(), args.tokenizers.split(","))},
+        "tokenizers": {label: {"source": sources[label], "num_tokens": t.num_tokens,
+                               "encoder": t.config.quantizer.kind != "linear"} for label, t in toks.items()},
         "data": args.data, "batch": args.batch, "repeats": args.repeats,
         "statistic": "per-call ms, the tokenizers alternating call by call",
         "batch1_ms": {k: stats(v) for k, v in single.items()},

@@ -135,7 +135,7 @@ def _run_latency(folder: str, spec: str | None, success: float) -> float | None:
     entries += [(v.get("latency_key"), v) for v in run.get("variants", {}).values()]
     for label, final in entries:
         if abs(final["success"]["mean"] - success) < 1e-9 and isinstance(final.get("latency_ms"), dict):
-            if label in interleaved and not final.get("label", "").endswith("relaxed"):
+            if label in interleaved:
                 return interleaved[label]["total"]
             return final["latency_ms"]["total"]
     return None

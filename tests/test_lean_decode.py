@@ -184,6 +184,14 @@ def _edit_in_place(model: CATokModel) -> None:
         model.quantizer.proj_out.bias.add_(0.5)
 
 
+def _edit_folded_layers(model: CATokModel) -> None:
+    """Layers only the folded step constants read: the MLP, attention output and the output layer."""
+    with torch.no_grad():
+        model.decoder.blocks[-1].x_stream.mlp[2].weight.mul_(-2.0)
+        model.decoder.blocks[0].x_stream.proj.bias.add_(0.5)
+        model.decoder.out.bias.add_(0.3)
+
+
 def _new_parameter_then_eval(model: CATokModel) -> None:
     mod = model.decoder.blocks[0].x_stream.modulation
     mod.bias = torch.nn.Parameter(mod.bias.detach() + 0.5)
@@ -203,6 +211,7 @@ def _edit_data_then_clear(model: CATokModel) -> None:
         _load_other,
         _ema_update,
         _edit_in_place,
+        _edit_folded_layers,
         _new_parameter_then_eval,
         _edit_data_then_clear,
     ],

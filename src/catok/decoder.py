@@ -51,9 +51,7 @@ class StepConstants(NamedTuple):
 
     t: torch.Tensor  # (1,)
     active: torch.Tensor | None  # (1, K) bool; None when every token is active
-    mods: tuple  # per block: (x-stream, c-stream) adaLN chunks, each (1, W)
-    final: tuple[torch.Tensor, torch.Tensor]  # shift, scale of the final layer, (1, W)
-    folded: tuple  # per block: (x-stream, c-stream) FoldedStream
+    folded: tuple  # per block: (x-stream, c-stream) FoldedStream, the adaLN modulations folded in
     out: Affine  # the output layer with the final shift/scale folded in
 
 
@@ -169,19 +167,22 @@ class FlowDecoder(nn.Module):
     # ---- decoding at fixed times (eval mode) -------------------------------------------------------
     def cached_tensors(self) -> list[torch.Tensor]:
         """The tensors ``step_constants`` and ``zero_start`` read (a cache of theirs is valid while
-        none of these changes)."""
+        none of these changes): every layer folded with a modulation, as well as the modulations."""
         first = self.blocks[0].x_stream
-        out = [self.x_in.bias, self.x_pos, first.qkv.weight, first.qkv.bias, first.q_norm.weight]
-        out += [first.k_norm.weight, *self.t_embed.parameters(), *self.final_mod.parameters()]
+        out = [self.x_in.bias, self.x_pos, first.q_norm.weight, first.k_norm.weight]
+        out += [*self.t_embed.parameters(), *self.final_mod.parameters(), *self.out.parameters()]
         for block in self.blocks:
             for stream in (block.x_stream, block.c_stream):
-                if stream.modulation is not None:
-                    out += [stream.modulation.weight, stream.modulation.bias]
+                layers = [stream.modulation, stream.qkv]
+                if not stream.pre_only:
+                    layers += [stream.proj, stream.mlp[0], stream.mlp[2]]
+                out += [p for layer in layers if layer is not None for p in layer.parameters()]
         return [p for p in out if p is not None]
 
     def step_constants(self, t: torch.Tensor) -> StepConstants:
-        """Everything ``forward`` computes from the time t (1,) alone: the annealing mask, the
-        timestep embedding's adaLN modulations of every block and of the final layer."""
+        """Everything ``forward`` computes from the time t (1,) alone: the annealing mask, and the
+        timestep embedding's adaLN modulations of every block and of the final layer, folded into
+        the linear layers they modulate."""
         assert not self.training, "step constants are for decoding (eval mode)"
         active = self.active_tokens(t)  # (1, K)
         temb = F.silu(self.t_embed(t))  # (1, W)
@@ -198,15 +199,14 @@ class FlowDecoder(nn.Module):
             tuple(_fold_stream(s, m, width) for s, m in zip((block.x_stream, block.c_stream), pair))
             for block, pair in zip(self.blocks, mods)
         )
-        return StepConstants(t, None if bool(active.all()) else active, tuple(mods), (shift, scale), folded,
-                             _fold_in(self.out, shift, scale))
+        return StepConstants(t, None if bool(active.all()) else active, folded, _fold_in(self.out, shift, scale))
 
     def zero_start(self, step: StepConstants) -> tuple[torch.Tensor, tuple]:
         """The embedded input x_in(0) + x_pos (1, H, W) and the first block's action-stream
         queries, keys and values for x_t = 0 at the time of ``step``."""
         x = self.x_in.bias + self.x_pos  # (1, H, W); x_in(0) is its bias, exactly
         first = self.blocks[0]
-        return x, first._pre_attention(first.x_stream, x, step.mods[0][0])
+        return x, first._folded_pre(first.x_stream, x, step.folded[0][0])
 
     def forward_step(
         self,

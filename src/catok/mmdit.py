@@ -133,14 +133,10 @@ class JointBlock(nn.Module):
             )
         return self.modulated(x, c, x_mod, c_mod)
 
-    def modulated(self, x: torch.Tensor, c: torch.Tensor, x_mod, c_mod, x_qkv=None):
-        """The block with its adaLN modulations given (None: unconditioned), and optionally the
-        x stream's queries/keys/values (1, heads, Nx, W / heads) precomputed (lean decoding):
-        x (B or 1, Nx, W), c (B, Nc, W) -> (x, c)."""
-        if x_qkv is None:
-            xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
-        else:
-            xq, xk, xv = (a.expand(c.shape[0], -1, -1, -1) for a in x_qkv)
+    def modulated(self, x: torch.Tensor, c: torch.Tensor, x_mod, c_mod):
+        """The block with its adaLN modulations given (None: unconditioned):
+        x (B, Nx, W), c (B, Nc, W) -> (x, c)."""
+        xq, xk, xv = self._pre_attention(self.x_stream, x, x_mod)
         cq, ck, cv = self._pre_attention(self.c_stream, c, c_mod)
         attn = joint_attention(
             torch.cat([xq, cq], dim=2), torch.cat([xk, ck], dim=2), torch.cat([xv, cv], dim=2)
@@ -153,8 +149,10 @@ class JointBlock(nn.Module):
 
     def folded(self, x: torch.Tensor, c: torch.Tensor, xf, cf, x_qkv=None):
         """``modulated`` with each stream's adaLN modulation, shared by the whole batch, folded into
-        its linear layers (``decoder.FoldedStream`` xf, cf: lean decoding at a fixed time). Equal to
-        ``modulated`` up to float rounding; a discarded stream's queries are not computed."""
+        its linear layers (``decoder.FoldedStream`` xf, cf: lean decoding at a fixed time), and
+        optionally the x stream's queries/keys/values (1, heads, Nx, W / heads) precomputed:
+        x (B or 1, Nx, W), c (B, Nc, W) -> (x, c). Equal to ``modulated`` up to float rounding; a
+        discarded stream's queries are not computed."""
         if x_qkv is None:
             xq, xk, xv = self._folded_pre(self.x_stream, x, xf)
         else:

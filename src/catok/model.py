@@ -113,7 +113,7 @@ class CATokModel(nn.Module):
 
     def encode(self, x1: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) -> token ids (B, K)."""
-        if self.linear and not self.training:  # usage statistics are tracked in training only
+        if self.linear and not self.quantizer.training:  # its usage statistics count in training only
             return self.quantizer.ids(x1)
         return self.quantize(x1).indices
 

@@ -236,7 +236,7 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
     def encode_normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Normalized chunks (B, H, D) float tensor -> (B, K) int64, no checks."""
         model = self._require_model()
-        if model.training:
+        if model.training or model.quantizer.training:  # a training-mode bottleneck counts usage
             model.eval()  # the walk over every submodule costs more than a linear code's encode
         out = [model.encode(part.to(self.device)) for part in x.split(self.batch_size)]
         return torch.cat(out).cpu()
