@@ -90,6 +90,8 @@ def main() -> None:
     ap.add_argument("--budget-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--codebook-size", help="passed to catok bench: an integer, or 'auto' (the vocabulary "
+                    "chosen with K)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "default"))
     ap.add_argument("--summarize", action="store_true",
                     help="rewrite the summary from the benches in OUT (their run's load and minutes kept)")
@@ -103,6 +105,8 @@ def main() -> None:
         cmd = [sys.executable, "-m", "catok.cli", "bench", "--data", src, "--tokenizers", "fast,catok",
                "--budget-minutes", str(args.budget_minutes), "--threads", str(args.threads),
                "--seed", str(args.seed), "--out", str(dest), "--no-plots", "--no-progress"]
+        if args.codebook_size:
+            cmd += ["--codebook-size", args.codebook_size]
         t0 = time.perf_counter()
         if not args.summarize:
             print("+", " ".join(cmd), flush=True)
@@ -131,13 +135,16 @@ def main() -> None:
              f"{args.threads} threads, seed {args.seed})", "",
              f"Load average {load0[0]:.2f} at the start, {summary['loadavg_end'][0]:.2f} at the end. "
              "Held-out episodes of each data set (the split `catok train` makes); full tables in each "
-             "results.md. CATok is the default (`small-lin`, K chosen from the training chunks).", "",
-             "| data | D | K (auto) | FAST tokens | VRR@0.02 CATok / FAST | VRR@0.05 CATok / FAST | "
+             "results.md. CATok is the default (`small-lin`, K chosen from the training chunks"
+             + (", the vocabulary with it: `--codebook-size auto`" if args.codebook_size == "auto" else "")
+             + ").", "",
+             "| data | D | K (auto) | codes | FAST tokens | VRR@0.02 CATok / FAST | VRR@0.05 CATok / FAST | "
              "10-step VRR@0.02 | p99 error CATok / FAST | MSE CATok / FAST | VRR x CR CATok / FAST |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c, f = r["catok"], r["fast"]
-        lines.append(f"| [{r['name']}]({r['name']}/results.md) | {r['action_dim']} | {c['tokens']:.0f} | "
+        codes = r["catok"]["codes"]
+        lines.append(f"| [{r['name']}]({r['name']}/results.md) | {r['action_dim']} | {c['tokens']:.0f} | {codes} | "
                      f"{f['tokens']:.1f} | {c['vrr@0.02']:.3f} / {f['vrr@0.02']:.3f} | {c['vrr@0.05']:.3f} / "
                      f"{f['vrr@0.05']:.3f} | {c['vrr@0.02_10steps']:.3f} | {c['p99']:.4f} / {f['p99']:.4f} | "
                      f"{c['mse']:.2e} / {f['mse']:.2e} | {c['vrr_x_cr']:.2f} / {f['vrr_x_cr']:.2f} |")
@@ -154,7 +161,8 @@ def _row(t: dict) -> dict:
     ten = t.get("by_decode_steps", {}).get("10")
     return {"tokens": t["tokens_per_chunk_mean"], "vrr@0.02": t["vrr"]["0.02"], "vrr@0.05": t["vrr"]["0.05"],
             "vrr@0.02_10steps": ten["vrr"]["0.02"] if ten else float("nan"), "mse": t["mse"],
-            "p99": t["error_breakdown"]["error_quantiles"]["0.99"], "vrr_x_cr": t["vrr_x_cr"]}
+            "p99": t["error_breakdown"]["error_quantiles"]["0.99"], "vrr_x_cr": t["vrr_x_cr"],
+            "codes": t.get("vocab_size")}
 
 
 if __name__ == "__main__":

@@ -237,3 +237,23 @@ def test_bench_report_of_loaded_tokenizers_names_no_training_budget(bench):
     only_loaded = {**result, "tokenizers": {k: v for k, v in result["tokenizers"].items()
                                             if k in ("fast", "catok-2")}}
     assert "no learned tokenizer was trained in this run" in results_markdown(only_loaded)
+
+
+def test_bench_codebook_size_auto_sizes_the_vocabulary_and_a_bad_one_is_refused():
+    """`catok bench --codebook-size auto` fits the default with its vocabulary chosen with K (as
+    `catok train --codebook-size auto`); an integer sets it; anything else is refused, named."""
+    from catok import sizing
+    from catok.bench.fit import build_and_fit
+    from catok.bench.split import sizing_chunks
+    from catok.data import ChunkDataset
+    from catok.data.synthetic import generate
+
+    data = generate("joint", num_episodes=16, seed=5, mean_length=60)
+    chunks = ChunkDataset(data, None, 20).chunks()
+    spec = TokenizerSpec("catok", "catok")
+    tok, record = build_and_fit(spec, 20, data.action_dim, chunks, budget_seconds=None, steps=2, seed=0,
+                                preset=None, sizing=sizing_chunks(data, 20, 0.1, 0), codebook_size="auto")
+    assert record["sizing"]["codebook_size"] == tok.vocab_size in sizing.VOCAB_SIZES
+    with pytest.raises(ValueError, match=r"codebook_size must be an integer >= 2 or 'auto', got 'many'"):
+        build_and_fit(spec, 20, data.action_dim, chunks, budget_seconds=None, steps=2, seed=0, preset=None,
+                      codebook_size="many")

@@ -286,3 +286,20 @@ def test_train_refuses_a_bad_num_tokens_naming_it(tmp_path, capsys, value):
     shown = value if value.lstrip("-").isdigit() else repr(value)
     assert f"--num-tokens must be a positive integer, got {shown}" in err
     assert not (tmp_path / "t").exists()
+
+
+def test_train_codebook_size_auto_chooses_the_vocabulary_with_k(tmp_path, capsys):
+    """The default with --codebook-size auto: the vocabulary is one of sizing.VOCAB_SIZES, chosen
+    with K on the validation episodes; config.json, sizing.json and the console agree."""
+    from catok import sizing
+
+    out = tmp_path / "t"
+    assert main(["train", "--data", "synthetic-joint", "--codebook-size", "auto", "--out", str(out),
+                 "--steps", "2", "--no-progress", "--no-eval"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    choice = json.loads((out / "sizing.json").read_text())
+    assert config["quantizer"]["codebook_size"] == choice["codebook_size"] in sizing.VOCAB_SIZES
+    assert config["num_tokens"] == choice["num_tokens"]
+    assert [c["codebook_size"] for c in choice["vocabulary_candidates"]] == \
+        [v for v in sizing.VOCAB_SIZES[:-1] if v <= choice["codebook_size"]]  # the largest has no cap test
+    assert f"of {choice['codebook_size']} codes" in capsys.readouterr().out

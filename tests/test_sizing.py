@@ -85,6 +85,44 @@ def test_choose_num_tokens_meets_fasts_precision_and_a_lower_target_needs_fewer_
         sizing.choose_num_tokens(cfg, tr, va, norm, target_vrr=1.5)
 
 
+def test_the_vocabulary_is_the_smallest_that_comes_near_the_target_and_a_given_one_is_kept():
+    """With vocab_sizes the choice tries the smaller vocabularies at the cap first and keeps the
+    first whose linear start comes within PLATEAU of the target; with the cap too low for them the
+    largest is kept; with none given the config's stands."""
+    from catok.data.episodes import ChunkDataset, split_data
+    from catok.train import fit_normalizer
+
+    data = generate("joint", num_episodes=30, seed=1)
+    split = split_data(data, 0.2, 0)
+    norm = fit_normalizer(data, split.train, 0, max_levels=8)
+    cfg, _ = _tiny_default(data.action_dim)
+    tr, va = ChunkDataset(data, split.train, 20).chunks(), ChunkDataset(data, split.val, 20).chunks()
+    kw = dict(discrete_dims=norm.discrete_dims, margin=0.1)
+    chosen = sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=(4096, 256), **kw)
+    small = chosen["vocabulary_candidates"][0]
+    assert small["codebook_size"] == 256 and small["at_cap"]["num_tokens"] == chosen["search_range"][1]
+    near = all(small["at_cap"][f"vrr@{s}"] >= chosen["target"][f"vrr@{s}"] - sizing.PLATEAU
+               for s in sizing.SIGMAS)
+    assert small["near_target"] == near
+    assert chosen["codebook_size"] == (256 if near else 4096)
+    if near:  # the K kept is the smallest within PLATEAU of the target, with 256 codes
+        cand = {c["num_tokens"]: c for c in chosen["candidates"]}
+        assert cand[chosen["num_tokens"]]["vrr@0.02"] >= chosen["target"]["vrr@0.02"] - sizing.PLATEAU
+        assert "256 codes: the smallest of [256, 4096]" in sizing.describe(chosen)
+    # Two tokens of 8 bits cannot reach FAST: the smaller vocabulary is passed over for the larger.
+    capped = sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=(256, 4096), max_tokens=3, **kw)
+    assert capped["vocabulary_candidates"][0]["near_target"] is False
+    assert capped["codebook_size"] == 4096 and "(256 do not)" in capped["vocabulary_reason"] or \
+        "the largest" in capped["vocabulary_reason"]
+    given = sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=None, **kw)
+    assert given["codebook_size"] == cfg.quantizer.codebook_size and given["vocabulary_candidates"] == []
+    assert given["vocabulary_reason"].endswith("as given")
+    sized, _ = sizing.size_config(cfg, tr, va, norm, margin=0.1, vocab_sizes=(256,))
+    assert sized.quantizer.codebook_size == 256
+    with pytest.raises(ValueError, match=r"vocab_sizes must be codebook sizes >= 2, got \(1,\)"):
+        sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=(1,), **kw)
+
+
 def test_auto_needs_the_linear_code_path():
     cfg = get_preset("small").model
     with pytest.raises(ValueError, match="quantizer.kind='vq'"):
@@ -169,7 +207,7 @@ def test_few_held_out_episodes_are_sized_by_cross_validation_and_many_are_not():
     assert "cross-validation folds" in sizing.describe(choice)
     folds = sizing.episode_folds(data, np.arange(8), 20)
     direct = sizing.choose_num_tokens(cfg, None, None, norm, folds=folds, discrete_dims=norm.discrete_dims,
-                                      margin=0.1, max_tokens=12)
+                                      margin=0.1, max_tokens=12, vocab_sizes=sizing.VOCAB_SIZES)
     assert direct["num_tokens"] == choice["num_tokens"] and direct["fast"] == choice["fast"]
     many = generate("joint", num_episodes=12, seed=4, mean_length=40)
     norm = fit_normalizer(many, np.arange(8), 0, max_levels=8)

@@ -101,7 +101,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from .evaluate import evaluate_tokenizer, format_report
     from .presets import get_preset
-    from .sizing import DEFAULT_PRESET, parse_num_tokens
+    from .sizing import DEFAULT_PRESET, VOCAB_SIZES, parse_num_tokens
     from .train import train
 
     _set_threads(args.threads)
@@ -138,7 +138,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         model_cfg = model_cfg.replace(horizon=args.horizon)
     if isinstance(num_tokens, int):
         model_cfg = model_cfg.with_num_tokens(num_tokens)
-    if args.codebook_size:
+    vocab_sizes = None
+    if args.codebook_size == "auto" and model_cfg.quantizer.kind == "linear" and num_tokens == "auto":
+        vocab_sizes = VOCAB_SIZES  # chosen with K, on the validation episodes (catok.sizing)
+        print(f"--codebook-size auto: the vocabulary chosen from {list(VOCAB_SIZES)} with K")
+    elif args.codebook_size:
         from .data.episodes import split_data
         from .sizing import suggested_codebook_size
 
@@ -167,7 +171,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     train_cfg = _overrides(args, preset.train)
     result = train(data, model_cfg, train_cfg, args.out, resume=args.resume, progress=not args.no_progress,
                    split=split, num_tokens="auto" if num_tokens == "auto" else None,
-                   target_vrr=args.target_vrr)
+                   target_vrr=args.target_vrr,
+                   vocab_sizes=vocab_sizes)
     if result.sizing is not None:
         from .sizing import describe
 
@@ -322,8 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "with a preset its own K)")
     t.add_argument("--target-vrr", type=float, metavar="V", help="with --num-tokens auto: the VRR@0.02 and "
                    "VRR@0.05 K must reach (default: FAST's on the same validation chunks)")
-    t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (the capacity "
-                   "rule: at most (training steps / H) x K codes, a power of two)")
+    t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (with the "
+                   "default's K auto: the smallest of 256, 1024, 4096 codes with which K reaches the target; "
+                   "for a learned codebook the capacity rule: at most (training steps / H) x K codes, a power "
+                   "of two)")
     t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")
     t.add_argument("--ablation", choices=("a", "b", "c", "d"), type=str.lower,
                    help="the paper's Table 3 variant of the preset: a (CATok, the default), b (no "

@@ -11,6 +11,14 @@ VRR@0.05 reach the target is kept; the target is FAST's own figures on the same 
 range, for instance), the smallest K within ``PLATEAU`` of the best figure is kept, and the choice
 says so.
 
+With ``--codebook-size auto`` (``vocab_sizes=VOCAB_SIZES``) the vocabulary is chosen too: the
+smallest of ``VOCAB_SIZES`` with which some K up to the cap comes within ``PLATEAU`` of the target,
+else the largest, held to the target itself. A small policy learns a small vocabulary best (its embedding and output layers are most
+of its parameters, and every id needs examples): on MT10 the default with 256 codes succeeds in
+closed loop in more episodes than with 4096 in every seed, at the same precision
+(docs/recipe.md, "The vocabulary"). A smaller vocabulary that does not reach the target within
+the cap costs one fit.
+
 With few demonstrations one held-out episode is too few to choose on: where the validation split
 has fewer than ``MIN_VAL_EPISODES`` episodes, the choice is cross-validated instead, over
 ``MAX_FOLDS`` folds of all the episodes (each scored by FAST and the linear code fitted on the
@@ -25,6 +33,7 @@ beside the weights and puts on the model card.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -52,6 +61,8 @@ MAX_VAL_CHUNKS = 4096
 # Fewer held-out episodes than this: K is chosen by cross-validation over up to MAX_FOLDS folds.
 MIN_VAL_EPISODES = 3
 MAX_FOLDS = 5
+# The vocabularies ``--codebook-size auto`` chooses from, smallest first.
+VOCAB_SIZES = (256, 1024, 4096)
 
 
 def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
@@ -142,12 +153,15 @@ def _evenly(a: np.ndarray, n: int) -> np.ndarray:
 
 def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.ndarray | None, normalizer, *,
                       discrete_dims=(), margin: float = 0.0, target_vrr: float | None = None,
-                      max_tokens: int | None = None, train_chunks: int = 20_000, folds=None) -> dict:
+                      max_tokens: int | None = None, train_chunks: int = 20_000, folds=None,
+                      vocab_sizes=None) -> dict:
     """Choose K for ``model_config`` (a linear-code config) from raw training and validation chunks
     (N, H, D), or from ``folds``, a list of (raw training, raw validation) pairs whose validation
     chunks are pooled (cross-validation; ``train_raw`` and ``val_raw`` are then None); see the module
     docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets; ``max_tokens`` caps the
-    candidates. Returns the choice as a JSON-ready dict."""
+    candidates; ``vocab_sizes`` (codebook sizes, e.g. ``VOCAB_SIZES``) chooses the vocabulary too,
+    None keeps the config's. Returns the choice as a JSON-ready dict (``codebook_size`` the
+    vocabulary chosen or kept)."""
     folds = [(train_raw, val_raw)] if folds is None else list(folds)
     if not folds or any(v is None or len(v) == 0 for _, v in folds):
         raise ValueError("choosing K needs validation chunks: the split holds out no episode "
@@ -172,12 +186,44 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     low = MIN_TOKENS + (1 if discrete_dims else 0)  # the pattern token takes one of them
     high = max(high, low)
     x_folds = [(torch.from_numpy(normalize(t)), torch.from_numpy(normalize(v))) for t, v in folds]
-    k, tried, reason = search_smallest(
-        lambda n: linear_start_score(model_config, n, x_folds, discrete_dims, margin), target, low, high)
+    sizes = _vocab_candidates(vocab_sizes, model_config.quantizer.codebook_size)
+    # A smaller vocabulary is kept where some K up to the cap comes within PLATEAU of the target
+    # (one chunk in 500); the largest is held to the target itself.
+    near = {key: (value - PLATEAU if key.startswith("vrr@") else value) for key, value in target.items()}
+    vocabulary, rejected = [], []
+    for i, size in enumerate(sizes):
+        cfg = model_config.replace(quantizer=dataclasses.replace(model_config.quantizer, codebook_size=size))
+
+        def evaluate(n, cfg=cfg):
+            return linear_start_score(cfg, n, x_folds, discrete_dims, margin)
+
+        if i == len(sizes) - 1:
+            k, tried, reason = search_smallest(evaluate, target, low, high)
+            break
+        at_cap = evaluate(high)
+        vocabulary.append({"codebook_size": size, "near_target": _meets(at_cap, near),
+                           "at_cap": {"num_tokens": high, **at_cap}})
+        if _meets(at_cap, near):
+            k, tried, _ = search_smallest(evaluate, near, low, high)
+            reason = f"the smallest K within {PLATEAU} of the target"
+            break
+        rejected.append(size)
+    if vocab_sizes is None:
+        vocab_reason = f"{size} codes, as given"
+    else:
+        vocab_reason = (f"{size} codes: the smallest of {list(sizes)} with which a K up to {high} comes "
+                        f"within {PLATEAU} of the target")
+        if rejected:
+            vocab_reason += f" ({', '.join(map(str, rejected))} do not)"
+        if not _meets(tried[k], near):
+            vocab_reason = f"{size} codes: the largest of {list(sizes)}; with none does a K up to {high} reach the target"
     chosen = tried[k]
     below_fast = k < fast["tokens_per_chunk"]
     choice = {
         "num_tokens": k,
+        "codebook_size": size,
+        "vocabulary_reason": vocab_reason,
+        "vocabulary_candidates": vocabulary,
         "reason": reason,
         "target": {**target, "source": source},
         "fast": fast,
@@ -190,16 +236,27 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
         "folds": len(folds),
         "seconds": time.perf_counter() - t0,
     }
-    logger.info("sizing: K=%d (%s) in %.1f s", k, reason, choice["seconds"])
+    logger.info("sizing: K=%d, %s (%s) in %.1f s", k, vocab_reason, reason, choice["seconds"])
     return choice
+
+
+def _vocab_candidates(vocab_sizes, given: int) -> tuple[int, ...]:
+    """The codebook sizes to try, smallest first (``(given,)`` where ``vocab_sizes`` is None)."""
+    if vocab_sizes is None:
+        return (int(given),)
+    sizes = tuple(sorted({int(v) for v in vocab_sizes}))
+    if not sizes or any(v < 2 for v in sizes):
+        raise ValueError(f"vocab_sizes must be codebook sizes >= 2, got {vocab_sizes!r}")
+    return sizes
 
 
 def describe(choice: dict) -> str:
     """One paragraph for the console and the model card."""
     f, s, t = choice["fast"], choice["linear_start"], choice["target"]
     folds = choice.get("folds", 1)
+    vocab = f" of {choice['codebook_size']} codes ({choice['vocabulary_reason']})" if "codebook_size" in choice else ""
     return (
-        f"K={choice['num_tokens']} tokens per chunk, chosen on {choice['val_chunks']} validation chunks"
+        f"K={choice['num_tokens']} tokens per chunk{vocab}, chosen on {choice['val_chunks']} validation chunks"
         + (f" ({folds} cross-validation folds of the episodes)" if folds > 1 else "")
         + f" in {choice['seconds']:.1f} s: {choice['reason']}. Target VRR@0.02 {t['vrr@0.02']:.3f} and "
         f"VRR@0.05 {t['vrr@0.05']:.3f} ({t['source']}); the linear start reaches {s['vrr@0.02']:.3f} / "
@@ -262,8 +319,10 @@ def _folds_for(train_chunks, val_chunks, sample: int):
 
 
 def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: float,
-                target_vrr: float | None = None, max_tokens: int | None = None, sample: int = 20_000):
-    """``model_config`` with K chosen by :func:`choose_num_tokens` on ``train_chunks`` and
+                target_vrr: float | None = None, max_tokens: int | None = None, sample: int = 20_000,
+                vocab_sizes=None):
+    """``model_config`` with K, and the vocabulary unless ``vocab_sizes`` is None (a codebook size
+    the user gave), chosen by :func:`choose_num_tokens` on ``train_chunks`` and
     ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice. Chunk
     datasets whose validation split holds fewer than ``MIN_VAL_EPISODES`` episodes are sized by
     cross-validation over all their episodes (:func:`episode_folds`)."""
@@ -282,25 +341,26 @@ def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: f
         raise ValueError("--num-tokens auto chooses K on validation episodes, and this split holds none "
                          "out (val_fraction 0, or too few episodes); give --num-tokens K")
     kwargs = dict(discrete_dims=normalizer.discrete_dims, margin=margin, target_vrr=target_vrr,
-                  max_tokens=max_tokens)
+                  max_tokens=max_tokens, vocab_sizes=vocab_sizes)
     folds = _folds_for(train_chunks, val_chunks, sample)
     if folds is not None:
         choice = choose_num_tokens(model_config, None, None, normalizer, folds=folds, **kwargs)
     else:
         choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
                                    normalizer, **kwargs)
-    return model_config.with_num_tokens(choice["num_tokens"]), choice
+    quantizer = dataclasses.replace(model_config.quantizer, codebook_size=choice["codebook_size"])
+    return model_config.replace(quantizer=quantizer).with_num_tokens(choice["num_tokens"]), choice
 
 
 def size_on_chunks(model_config, chunks: np.ndarray, normalizer, *, margin: float,
-                   val_fraction: float = 0.1, target_vrr: float | None = None):
+                   val_fraction: float = 0.1, target_vrr: float | None = None, vocab_sizes=None):
     """:func:`size_config` on in-memory raw chunks (N, H, D) with no episode split: K is chosen on
     their last ``val_fraction`` (consecutive chunks, so mostly other episodes than the rest)."""
     cut = len(chunks) - max(1, int(round(val_fraction * len(chunks))))
     if cut < 2:
         raise ValueError(f"choosing K needs more than {len(chunks)} training chunks; give num_tokens=K")
     config, choice = size_config(model_config, chunks[:cut], chunks[cut:], normalizer, margin=margin,
-                                 target_vrr=target_vrr)
+                                 target_vrr=target_vrr, vocab_sizes=vocab_sizes)
     logger.info("num_tokens auto: %s", describe(choice))
     return config, choice
 
@@ -340,8 +400,9 @@ def check_capacity(config, num_rows: int) -> str | None:
 
 
 def resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_ds, val_ds, normalizer,
-                        margin):
-    """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; ``catok.train.train``)."""
+                       margin, vocab_sizes=None):
+    """(config, sizing choice or None) for ``num_tokens`` (None, K or "auto"; ``catok.train.train``);
+    with "auto" the vocabulary is chosen too, from ``vocab_sizes`` (None: the config's)."""
     from .config import CATokConfig
     from .loop import open_checkpoint
 
@@ -355,8 +416,9 @@ def resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume, train_
         saved = CATokConfig.from_dict(json.loads((folder / "config.json").read_text()))
         choice_file = folder / SIZING_NAME
         choice = json.loads(choice_file.read_text()) if choice_file.is_file() else None
-        return model_config.with_num_tokens(saved.num_tokens), choice
+        quantizer = dataclasses.replace(model_config.quantizer, codebook_size=saved.quantizer.codebook_size)
+        return model_config.replace(quantizer=quantizer).with_num_tokens(saved.num_tokens), choice
     config, choice = size_config(model_config, train_ds, val_ds, normalizer, margin=margin,
-                                        target_vrr=target_vrr)
+                                 target_vrr=target_vrr, vocab_sizes=vocab_sizes)
     logger.info("num_tokens auto: %s", describe(choice))
     return config, choice

@@ -160,7 +160,7 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
             budget_seconds: float | None = None, steps: int | None = None, seed: int = 0,
             progress: bool = False, num_tokens: int | str | None = None,
             target_vrr: float | None = None,
-            sizing_chunks: tuple | None = None) -> CATokTokenizer:
+            sizing_chunks: tuple | None = None, vocab_sizes=None) -> CATokTokenizer:
         """Train on raw chunks (N, H, D) in memory for ``steps`` or as many as fit in ``budget_seconds``.
 
         The package's training loop (``catok.train.train_on_chunks``) runs with ``train_config``;
@@ -178,7 +178,8 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
         ``catok.sizing.size_config``, which cross-validates datasets with few episodes), else on the
         last tenth of ``train_chunks`` (``size_on_chunks``: with few episodes that tenth shares
         its episode with training chunks and K comes out too small). The choice is
-        ``self.sizing`` and its seconds count against the budget.
+        ``self.sizing`` and its seconds count against the budget. ``vocab_sizes`` (with "auto"):
+        codebook sizes to choose the vocabulary from as K is chosen (``catok.sizing.VOCAB_SIZES``).
         """
         from . import sizing
         from .train import train_on_chunks  # the trainer builds tokenizers: imported when fitting
@@ -194,12 +195,12 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
             if sizing_chunks is not None:
                 self.config, self.sizing = sizing.size_config(
                     self.config, *sizing_chunks, self.normalizer, margin=base.linear_code_margin,
-                    target_vrr=target_vrr)
+                    target_vrr=target_vrr, vocab_sizes=vocab_sizes)
                 logger.info("num_tokens auto: %s", sizing.describe(self.sizing))
             else:
                 self.config, self.sizing = sizing.size_on_chunks(self.config, chunks, self.normalizer,
                                                                  margin=base.linear_code_margin,
-                                                                 target_vrr=target_vrr)
+                                                                 target_vrr=target_vrr, vocab_sizes=vocab_sizes)
         elif num_tokens is not None:
             self.config = self.config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
         cfg = base.replace(val_fraction=0.0, seed=seed)

@@ -311,6 +311,7 @@ def train(
     split: EpisodeSplit | None = None,
     num_tokens: int | str | None = None,
     target_vrr: float | None = None,
+    vocab_sizes=None,
 ) -> TrainResult:
     """Train on ``data`` and write the tokenizer folder to ``out_dir``.
 
@@ -335,6 +336,9 @@ def train(
             validation episodes (``catok.sizing``: the smallest K whose linear start reaches
             ``target_vrr``, by default FAST's VRR@0.02 and VRR@0.05 on the same chunks). On resume
             the checkpoint's K is kept.
+        vocab_sizes: with ``num_tokens="auto"``, codebook sizes to choose the vocabulary from as K
+            is chosen (``catok.sizing.VOCAB_SIZES``, ``--codebook-size auto``); None keeps
+            ``model_config``'s.
     """
     cfg = train_config
     if model_config.action_dim != data.action_dim:
@@ -378,7 +382,8 @@ def train(
         per_source = np.bincount(data.episode_source[val_eps], minlength=len(data.source_names)).tolist()
         logger.info("val episodes per source: %s", dict(zip(data.source_names, per_source, strict=True)))
     model_config, choice = sizing.resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume,
-                                                     train_ds, val_ds, normalizer, cfg.linear_code_margin)
+                                                     train_ds, val_ds, normalizer, cfg.linear_code_margin,
+                                                     vocab_sizes)
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)

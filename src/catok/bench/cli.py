@@ -27,7 +27,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         seed=args.seed, decode_steps=_ints(args.decode_steps), max_eval_chunks=args.max_eval_chunks,
         max_corrupt_chunks=args.max_corrupt_chunks, max_prefix_chunks=args.max_prefix_chunks,
         save_tokenizers=args.save_tokenizers, plots=not args.no_plots, progress=not args.no_progress,
-        encode_search=_ints(args.encode_search))
+        encode_search=_ints(args.encode_search), codebook_size=args.codebook_size)
     print(f"{'tokenizer':16s} {'tokens':>7s} {'CR':>6s} {'MSE':>9s} {'VRR@.02':>8s} {'VRRxCR':>7s} "
           f"{'dec256/s':>9s}  decodability (strict: drop_last, replace_one, random)")
     for name, r in result["tokenizers"].items():
@@ -62,6 +62,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     b.add_argument("--preset", help="CATok preset of the CATok variants (default: small-lin with K chosen "
                    "from the training chunks for every CATok entry that names no K)")
     b.add_argument("--horizon", type=int, help="H (default: the preset's)")
+    b.add_argument("--codebook-size", help="|C| of the CATok entries: an integer, or 'auto' (with the "
+                   "default's K auto: the vocabulary chosen with K, as catok train --codebook-size auto)")
     b.add_argument("--val-fraction", type=float, default=0.1)
     b.add_argument("--seed", type=int, default=0, help="split, training and corruption seed")
     b.add_argument("--decode-steps", default="1,10", help="flow steps; the first is the headline decode")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -14,7 +15,7 @@ import numpy as np
 
 from ..baselines import ActionTokenizer, load_tokenizer, make_tokenizer, tokenizer_class
 from ..presets import get_preset
-from ..sizing import DEFAULT_PRESET
+from ..sizing import DEFAULT_PRESET, VOCAB_SIZES
 
 logger = logging.getLogger(__name__)
 
@@ -93,12 +94,14 @@ def _json_file(path: Path) -> dict | None:
 def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chunks: np.ndarray, *,
                   budget_seconds: float | None, steps: int | None, seed: int, preset: str | None,
                   tokenizer_kwargs: dict[str, dict] | None = None, progress: bool = False,
-                  sizing: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[ActionTokenizer, dict]:
+                  sizing: tuple[np.ndarray, np.ndarray] | None = None,
+                  codebook_size: int | str | None = None) -> tuple[ActionTokenizer, dict]:
     """Load (``name=FOLDER``) or build and fit one tokenizer; -> (tokenizer, fit record).
 
     ``preset`` None: CATok entries use the default preset, and those that name no K (``catok``,
     ``catok-b`` ...) have it chosen from the training chunks (``catok.sizing``), on the whole
-    episodes ``sizing`` gives (``split.sizing_chunks``) where it is not None."""
+    episodes ``sizing`` gives (``split.sizing_chunks``) where it is not None. ``codebook_size``: |C|
+    of the CATok entries, or ``"auto"``: chosen with K where K is (``catok.sizing.VOCAB_SIZES``)."""
     if spec.folder is not None:
         tok = load_tokenizer(spec.folder)
         if (tok.horizon, tok.action_dim) != (horizon, action_dim):
@@ -118,6 +121,12 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
         model = kwargs.pop("model_config", p.model)
         if spec.num_tokens is not None:
             model = model.with_num_tokens(spec.num_tokens)
+        if codebook_size == "auto" and fit_kwargs.get("num_tokens") == "auto":
+            fit_kwargs["vocab_sizes"] = VOCAB_SIZES
+        elif codebook_size not in (None, "auto"):
+            if not str(codebook_size).isdigit() or int(codebook_size) < 2:
+                raise ValueError(f"codebook_size must be an integer >= 2 or 'auto', got {codebook_size!r}")
+            model = model.replace(quantizer=dataclasses.replace(model.quantizer, codebook_size=int(codebook_size)))
         kwargs.update(model_config=model, train_config=kwargs.get("train_config", p.train))
     tok = make_tokenizer(spec.kind, horizon, action_dim, **kwargs)
     logger.info("fitting %s on %d training chunks%s", spec.name, len(train_chunks),

@@ -132,7 +132,8 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
               max_eval_chunks: int = 0, max_corrupt_chunks: int = 1024, max_prefix_chunks: int = 1024,
               throughput_batches: Sequence[int] = (1, 256), min_seconds: float = 0.5,
               tokenizer_kwargs: dict[str, dict] | None = None, save_tokenizers: str | Path | None = None,
-              plots: bool = True, progress: bool = False, encode_search: Sequence[int] = ()) -> dict:
+              plots: bool = True, progress: bool = False, encode_search: Sequence[int] = (),
+              codebook_size: int | str | None = None) -> dict:
     """Fit (or load) every tokenizer, measure everything, write ``results.json``, ``results.md``, PNGs.
 
     Args:
@@ -153,6 +154,8 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         save_tokenizers: a folder to save every fitted tokenizer in (``DIR/NAME``, with its fit record).
         encode_search: for every CATok entry, also score the same trained tokenizer with encode-time
             search over M candidates per token (``catok.search``), once per M, as ``NAME+searchM``.
+        codebook_size: |C| of the CATok entries, or ``"auto"``: chosen with K where K is
+            (``catok.sizing.VOCAB_SIZES``); None: the preset's.
     """
     start = time.perf_counter()
     load_at_start = _load_average()
@@ -181,6 +184,7 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
         "data": _data_info(episodes, spec_str), "split": split, "horizon": h,
         "action_dim": episodes.action_dim,
         "budget_minutes": budget_minutes, "step_cap": steps, "preset": preset or f"{DEFAULT_PRESET}, K auto",
+        "codebook_size": codebook_size,
         "seed": seed,
         "sigmas": [metrics.sigma_key(s) for s in sigmas], "headline_sigma": metrics.sigma_key(HEADLINE_SIGMA),
         "decode_steps": decode_steps, "throughput_batches": list(throughput_batches),
@@ -191,7 +195,7 @@ def run_bench(data: str | EpisodeData, tokenizers: str | Sequence[str], out_dir:
     for spec in specs:
         tok, record = build_and_fit(spec, h, episodes.action_dim, train_chunks, budget_seconds=budget,
                                     steps=steps, seed=seed, preset=preset, tokenizer_kwargs=tokenizer_kwargs,
-                                    progress=progress, sizing=sizing)
+                                    progress=progress, sizing=sizing, codebook_size=codebook_size)
         if save_tokenizers is not None and record["fitted_here"]:
             folder = Path(save_tokenizers) / spec.name
             tok.save_pretrained(folder)
