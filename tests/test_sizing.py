@@ -207,7 +207,7 @@ def test_few_held_out_episodes_are_sized_by_cross_validation_and_many_are_not():
     assert "cross-validation folds" in sizing.describe(choice)
     folds = sizing.episode_folds(data, np.arange(8), 20)
     direct = sizing.choose_num_tokens(cfg, None, None, norm, folds=folds, discrete_dims=norm.discrete_dims,
-                                      margin=0.1, max_tokens=12, vocab_sizes=sizing.VOCAB_SIZES)
+                                      margin=0.1, max_tokens=12)
     assert direct["num_tokens"] == choice["num_tokens"] and direct["fast"] == choice["fast"]
     many = generate("joint", num_episodes=12, seed=4, mean_length=40)
     norm = fit_normalizer(many, np.arange(8), 0, max_levels=8)
