@@ -55,7 +55,7 @@ RECONSTRUCTION: dict[str, dict[str, tuple[str, str | None] | None]] = {
 # TASKS -> TOKENIZER -> (policy_seeds.py JSON, row label inside it) ; None: not measured.
 CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
     "mt10": {
-        "default": (f"{RESULTS}/policy_mt10_seeds.json", "default"),  # the shipped metaworld-mt10
+        "default": (f"{RESULTS}/policy_mt10_default_v256_seeds.json", "default256"),  # the default's choice
         "k8-v256": (f"{RESULTS}/policy_mt10_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt10_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt10_seeds.json", "bin"),
@@ -63,7 +63,7 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
         "fast-relaxed": (f"{RESULTS}/policy_mt10_seeds.json", "fast relaxed"),
     },
     "mt50-hard": {
-        "default": (f"{RESULTS}/policy_mt50hard_default_seeds.json", "default"),  # trained on the tasks' data
+        "default": (f"{RESULTS}/policy_mt50hard_default_v256_seeds.json", "default256"),  # on the tasks' data
         "k8-v256": (f"{RESULTS}/policy_mt50hard_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt50hard_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt50hard_seeds.json", "bin"),

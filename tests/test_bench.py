@@ -240,8 +240,8 @@ def test_bench_report_of_loaded_tokenizers_names_no_training_budget(bench):
 
 
 def test_bench_codebook_size_auto_sizes_the_vocabulary_and_a_bad_one_is_refused():
-    """`catok bench --codebook-size auto` fits the default with its vocabulary chosen with K (as
-    `catok train --codebook-size auto`); an integer sets it; anything else is refused, named."""
+    """`catok bench` fits the default with its vocabulary chosen with K (as `catok train`); an
+    integer sets it; anything else is refused, named."""
     from catok import sizing
     from catok.bench.fit import build_and_fit
     from catok.bench.split import sizing_chunks
@@ -252,8 +252,12 @@ def test_bench_codebook_size_auto_sizes_the_vocabulary_and_a_bad_one_is_refused(
     chunks = ChunkDataset(data, None, 20).chunks()
     spec = TokenizerSpec("catok", "catok")
     tok, record = build_and_fit(spec, 20, data.action_dim, chunks, budget_seconds=None, steps=2, seed=0,
-                                preset=None, sizing=sizing_chunks(data, 20, 0.1, 0), codebook_size="auto")
+                                preset=None, sizing=sizing_chunks(data, 20, 0.1, 0))  # the default
     assert record["sizing"]["codebook_size"] == tok.vocab_size in sizing.VOCAB_SIZES
+    assert len(record["sizing"]["vocabulary_candidates"]) >= 1  # 256 was tried at the cap
+    tok, record = build_and_fit(spec, 20, data.action_dim, chunks, budget_seconds=None, steps=2, seed=0,
+                                preset=None, sizing=sizing_chunks(data, 20, 0.1, 0), codebook_size=512)
+    assert tok.vocab_size == record["sizing"]["codebook_size"] == 512
     with pytest.raises(ValueError, match=r"codebook_size must be an integer >= 2 or 'auto', got 'many'"):
         build_and_fit(spec, 20, data.action_dim, chunks, budget_seconds=None, steps=2, seed=0, preset=None,
                       codebook_size="many")

@@ -288,13 +288,20 @@ def test_train_refuses_a_bad_num_tokens_naming_it(tmp_path, capsys, value):
     assert not (tmp_path / "t").exists()
 
 
-def test_train_codebook_size_auto_chooses_the_vocabulary_with_k(tmp_path, capsys):
-    """The default with --codebook-size auto: the vocabulary is one of sizing.VOCAB_SIZES, chosen
-    with K on the validation episodes; config.json, sizing.json and the console agree."""
+def test_train_default_chooses_the_vocabulary_with_k_and_a_given_one_is_kept(tmp_path, capsys):
+    """The default (no preset, no K, no codebook size): the vocabulary is one of sizing.VOCAB_SIZES,
+    chosen with K on the validation episodes; config.json, sizing.json and the console agree. A
+    codebook size given is kept, and K is chosen for it."""
     from catok import sizing
 
+    given = tmp_path / "given"
+    assert main(["train", "--data", "synthetic-joint", "--codebook-size", "1024", "--out", str(given),
+                 "--steps", "2", "--no-progress", "--no-eval"]) == 0
+    choice = json.loads((given / "sizing.json").read_text())
+    assert json.loads((given / "config.json").read_text())["quantizer"]["codebook_size"] == 1024
+    assert choice["codebook_size"] == 1024 and choice["vocabulary_reason"] == "1024 codes, as given"
     out = tmp_path / "t"
-    assert main(["train", "--data", "synthetic-joint", "--codebook-size", "auto", "--out", str(out),
+    assert main(["train", "--data", "synthetic-joint", "--out", str(out),
                  "--steps", "2", "--no-progress", "--no-eval"]) == 0
     config = json.loads((out / "config.json").read_text())
     choice = json.loads((out / "sizing.json").read_text())

@@ -87,7 +87,7 @@ def test_choose_num_tokens_meets_fasts_precision_and_a_lower_target_needs_fewer_
 
 def test_the_vocabulary_is_the_smallest_that_comes_near_the_target_and_a_given_one_is_kept():
     """With vocab_sizes the choice tries the smaller vocabularies at the cap first and keeps the
-    first whose linear start comes within PLATEAU of the target; with the cap too low for them the
+    first whose linear start comes within VOCAB_PLATEAU of the target; with the cap too low for them the
     largest is kept; with none given the config's stands."""
     from catok.data.episodes import ChunkDataset, split_data
     from catok.train import fit_normalizer
@@ -101,13 +101,14 @@ def test_the_vocabulary_is_the_smallest_that_comes_near_the_target_and_a_given_o
     chosen = sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=(4096, 256), **kw)
     small = chosen["vocabulary_candidates"][0]
     assert small["codebook_size"] == 256 and small["at_cap"]["num_tokens"] == chosen["search_range"][1]
-    near = all(small["at_cap"][f"vrr@{s}"] >= chosen["target"][f"vrr@{s}"] - sizing.PLATEAU
+    near = all(small["at_cap"][f"vrr@{s}"] >= chosen["target"][f"vrr@{s}"] - sizing.VOCAB_PLATEAU
                for s in sizing.SIGMAS)
     assert small["near_target"] == near
     assert chosen["codebook_size"] == (256 if near else 4096)
-    if near:  # the K kept is the smallest within PLATEAU of the target, with 256 codes
+    if near:  # K is then chosen for 256 codes: the target, else the plateau at the cap
         cand = {c["num_tokens"]: c for c in chosen["candidates"]}
-        assert cand[chosen["num_tokens"]]["vrr@0.02"] >= chosen["target"]["vrr@0.02"] - sizing.PLATEAU
+        goal = min(chosen["target"]["vrr@0.02"], small["at_cap"]["vrr@0.02"]) - sizing.PLATEAU
+        assert cand[chosen["num_tokens"]]["vrr@0.02"] >= goal
         assert "256 codes: the smallest of [256, 4096]" in sizing.describe(chosen)
     # Two tokens of 8 bits cannot reach FAST: the smaller vocabulary is passed over for the larger.
     capped = sizing.choose_num_tokens(cfg, tr, va, norm, vocab_sizes=(256, 4096), max_tokens=3, **kw)

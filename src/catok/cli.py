@@ -139,6 +139,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if isinstance(num_tokens, int):
         model_cfg = model_cfg.with_num_tokens(num_tokens)
     vocab_sizes = None
+    if args.codebook_size is None and args.preset is None and num_tokens == "auto":
+        args.codebook_size = "auto"  # the default: the vocabulary chosen with K
     if args.codebook_size == "auto" and model_cfg.quantizer.kind == "linear" and num_tokens == "auto":
         vocab_sizes = VOCAB_SIZES  # chosen with K, on the validation episodes (catok.sizing)
         print(f"--codebook-size auto: the vocabulary chosen from {list(VOCAB_SIZES)} with K")
@@ -328,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--target-vrr", type=float, metavar="V", help="with --num-tokens auto: the VRR@0.02 and "
                    "VRR@0.05 K must reach (default: FAST's on the same validation chunks)")
     t.add_argument("--codebook-size", help="override the preset's |C|: an integer, or 'auto' (with the "
-                   "default's K auto: the smallest of 256, 1024, 4096 codes with which K reaches the target; "
+                   "default's K auto, and the default with no preset and no K: the smallest of 256, 1024, "
+                   "4096 codes that comes near the target; "
                    "for a learned codebook the capacity rule: at most (training steps / H) x K codes, a power "
                    "of two)")
     t.add_argument("--ema-decay", type=float, help="weight EMA for validation and publishing (0 = off)")

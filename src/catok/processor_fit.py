@@ -62,7 +62,7 @@ def fit_processor(
     from .evaluate import evaluate_tokenizer
     from .normalize import QuantileNormalizer
     from .presets import get_preset
-    from .sizing import DEFAULT_PRESET, parse_num_tokens, size_config
+    from .sizing import DEFAULT_PRESET, VOCAB_SIZES, parse_num_tokens, size_config
     from .train import train_on_chunks
 
     chunks = _as_chunks(action_data, time_horizon, action_dim)
@@ -91,8 +91,10 @@ def fit_processor(
         normalizer = normalizer.with_levels(tr.reshape(-1, action_dim), train_cfg.discrete_levels)
     choice = None
     if num_tokens == "auto":
+        # The default chooses the vocabulary with K unless vocab_size is given.
         model_cfg, choice = size_config(model_cfg, tr, val, normalizer, margin=train_cfg.linear_code_margin,
-                                        target_vrr=target_vrr)
+                                        target_vrr=target_vrr,
+                                        vocab_sizes=VOCAB_SIZES if vocab_size is None and preset is None else None)
         logger.info("fit: K=%d chosen from the data", choice["num_tokens"])
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="catok-fit-"))
     result = train_on_chunks(

@@ -11,13 +11,13 @@ VRR@0.05 reach the target is kept; the target is FAST's own figures on the same 
 range, for instance), the smallest K within ``PLATEAU`` of the best figure is kept, and the choice
 says so.
 
-With ``--codebook-size auto`` (``vocab_sizes=VOCAB_SIZES``) the vocabulary is chosen too: the
-smallest of ``VOCAB_SIZES`` with which some K up to the cap comes within ``PLATEAU`` of the target,
-else the largest, held to the target itself. A small policy learns a small vocabulary best (its embedding and output layers are most
-of its parameters, and every id needs examples): on MT10 the default with 256 codes succeeds in
-closed loop in more episodes than with 4096 in every seed, at the same precision
-(docs/recipe.md, "The vocabulary"). A smaller vocabulary that does not reach the target within
-the cap costs one fit.
+The default chooses the vocabulary too (``vocab_sizes=VOCAB_SIZES``; ``--codebook-size auto``,
+the default where no preset, K or codebook size is given): the smallest of ``VOCAB_SIZES`` whose
+linear start with the cap's K comes within ``VOCAB_PLATEAU`` of the target, else the largest; K is
+then chosen for it as above. A small policy learns a small vocabulary best (its embedding and
+output layers are most of its parameters, and every id needs examples): on MT10 the default with
+256 codes succeeds in closed loop in more episodes than with 1024 or 4096 (docs/recipe.md, "The
+vocabulary"). A smaller vocabulary that does not come near the target costs one fit.
 
 With few demonstrations one held-out episode is too few to choose on: where the validation split
 has fewer than ``MIN_VAL_EPISODES`` episodes, the choice is cross-validated instead, over
@@ -63,6 +63,10 @@ MIN_VAL_EPISODES = 3
 MAX_FOLDS = 5
 # The vocabularies ``--codebook-size auto`` chooses from, smallest first.
 VOCAB_SIZES = (256, 1024, 4096)
+# A smaller vocabulary is kept where its linear start with the cap's K comes within this of the
+# target VRRs (one chunk in 200): on MT10 the 256-code default, 0.004 short at the cap, succeeds in
+# closed loop in more episodes than with 1024 or 4096 codes (docs/recipe.md, "The vocabulary").
+VOCAB_PLATEAU = 0.005
 
 
 def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
@@ -187,9 +191,9 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     high = max(high, low)
     x_folds = [(torch.from_numpy(normalize(t)), torch.from_numpy(normalize(v))) for t, v in folds]
     sizes = _vocab_candidates(vocab_sizes, model_config.quantizer.codebook_size)
-    # A smaller vocabulary is kept where some K up to the cap comes within PLATEAU of the target
-    # (one chunk in 500); the largest is held to the target itself.
-    near = {key: (value - PLATEAU if key.startswith("vrr@") else value) for key, value in target.items()}
+    # A smaller vocabulary is kept where its linear start at the cap comes within VOCAB_PLATEAU of
+    # the target (one chunk in 200); K is then chosen for it as for a given vocabulary.
+    near = {key: (value - VOCAB_PLATEAU if key.startswith("vrr@") else value) for key, value in target.items()}
     vocabulary, rejected = [], []
     for i, size in enumerate(sizes):
         cfg = model_config.replace(quantizer=dataclasses.replace(model_config.quantizer, codebook_size=size))
@@ -197,26 +201,24 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
         def evaluate(n, cfg=cfg):
             return linear_start_score(cfg, n, x_folds, discrete_dims, margin)
 
-        if i == len(sizes) - 1:
-            k, tried, reason = search_smallest(evaluate, target, low, high)
-            break
-        at_cap = evaluate(high)
-        vocabulary.append({"codebook_size": size, "near_target": _meets(at_cap, near),
-                           "at_cap": {"num_tokens": high, **at_cap}})
-        if _meets(at_cap, near):
-            k, tried, _ = search_smallest(evaluate, near, low, high)
-            reason = f"the smallest K within {PLATEAU} of the target"
-            break
-        rejected.append(size)
+        if i < len(sizes) - 1:
+            at_cap = evaluate(high)
+            vocabulary.append({"codebook_size": size, "near_target": _meets(at_cap, near),
+                               "at_cap": {"num_tokens": high, **at_cap}})
+            if not _meets(at_cap, near):
+                rejected.append(size)
+                continue
+        k, tried, reason = search_smallest(evaluate, target, low, high)
+        break
     if vocab_sizes is None:
         vocab_reason = f"{size} codes, as given"
+    elif rejected and size == sizes[-1] and not _meets(tried[high], near):
+        vocab_reason = f"{size} codes: the largest of {list(sizes)}; with none does a K up to {high} reach the target"
     else:
-        vocab_reason = (f"{size} codes: the smallest of {list(sizes)} with which a K up to {high} comes "
-                        f"within {PLATEAU} of the target")
+        vocab_reason = (f"{size} codes: the smallest of {list(sizes)} with which K={high} comes "
+                        f"within {VOCAB_PLATEAU} of the target")
         if rejected:
             vocab_reason += f" ({', '.join(map(str, rejected))} do not)"
-        if not _meets(tried[k], near):
-            vocab_reason = f"{size} codes: the largest of {list(sizes)}; with none does a K up to {high} reach the target"
     chosen = tried[k]
     below_fast = k < fast["tokens_per_chunk"]
     choice = {

@@ -63,7 +63,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
                    "from the training chunks for every CATok entry that names no K)")
     b.add_argument("--horizon", type=int, help="H (default: the preset's)")
     b.add_argument("--codebook-size", help="|C| of the CATok entries: an integer, or 'auto' (with the "
-                   "default's K auto: the vocabulary chosen with K, as catok train --codebook-size auto)")
+                   "default's K auto, and the default of every CATok entry that names no K: the vocabulary chosen "
+                   "with K, as catok train)")
     b.add_argument("--val-fraction", type=float, default=0.1)
     b.add_argument("--seed", type=int, default=0, help="split, training and corruption seed")
     b.add_argument("--decode-steps", default="1,10", help="flow steps; the first is the headline decode")
