@@ -293,15 +293,19 @@ def test_train_default_chooses_the_vocabulary_with_k_and_a_given_one_is_kept(tmp
     chosen with K on the validation episodes; config.json, sizing.json and the console agree. A
     codebook size given is kept, and K is chosen for it."""
     from catok import sizing
+    from catok.data.npz import write_npz
+    from catok.data.synthetic import generate
 
+    data = tmp_path / "joint.npz"
+    write_npz(data, generate("joint", num_episodes=30, seed=1))
     given = tmp_path / "given"
-    assert main(["train", "--data", "synthetic-joint", "--codebook-size", "1024", "--out", str(given),
+    assert main(["train", "--data", str(data), "--codebook-size", "1024", "--out", str(given),
                  "--steps", "2", "--no-progress", "--no-eval"]) == 0
     choice = json.loads((given / "sizing.json").read_text())
     assert json.loads((given / "config.json").read_text())["quantizer"]["codebook_size"] == 1024
     assert choice["codebook_size"] == 1024 and choice["vocabulary_reason"] == "1024 codes, as given"
     out = tmp_path / "t"
-    assert main(["train", "--data", "synthetic-joint", "--out", str(out),
+    assert main(["train", "--data", str(data), "--out", str(out),
                  "--steps", "2", "--no-progress", "--no-eval"]) == 0
     config = json.loads((out / "config.json").read_text())
     choice = json.loads((out / "sizing.json").read_text())
