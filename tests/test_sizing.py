@@ -146,6 +146,7 @@ def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):
     assert tok.num_tokens == saved["num_tokens"] and tok.sizing == saved
     card = model_card(tok)
     assert "## How K was chosen" in card and f"K={saved['num_tokens']} tokens per chunk" in card
+    assert "a linear code" in card and "MMDiT encoder" not in card  # the default runs no encoder
     again = tmp_path / "copy"
     tok.save_pretrained(again)
     assert json.loads((again / "sizing.json").read_text()) == saved

@@ -23,6 +23,15 @@ EVAL_NAME = "eval.json"
 TAGS = ("robotics", "action-tokenizer", "vla", "catok")
 
 
+def _coder(config) -> str:
+    """What turns a chunk into ids, in a few words."""
+    if config.quantizer.kind == "linear":
+        return "a linear code: principal components of the training chunks on an allocated grid, no encoder"
+    if config.quantizer.kind == "rfsq":
+        return "MMDiT encoder, residual scalar quantization"
+    return "MMDiT encoder, factorized VQ"
+
+
 def load_metrics(source: str | Path | dict | None) -> dict | None:
     """An evaluation report: a dict as given, or read from a JSON file or a folder's ``eval.json``.
 
@@ -113,7 +122,7 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
         ]
         what = (
             f"A CATok causal action tokenizer: a chunk of H={h} actions with D={d} dims becomes K={k} "
-            f"ordered tokens from a codebook of \\|C\\|={c} codes (MMDiT encoder, factorized VQ), and a "
+            f"ordered tokens from a codebook of \\|C\\|={c} codes ({_coder(config)}), and a "
             f"flow-matching decoder turns any K tokens back into a chunk."
         )
     else:
