@@ -139,11 +139,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if isinstance(num_tokens, int):
         model_cfg = model_cfg.with_num_tokens(num_tokens)
     vocab_sizes = None
-    if args.codebook_size is None and args.preset is None and num_tokens == "auto":
-        args.codebook_size = "auto"  # the default: the vocabulary chosen with K
-    if args.codebook_size == "auto" and model_cfg.quantizer.kind == "linear" and num_tokens == "auto":
+    chosen_vocab = args.codebook_size == "auto" or (args.codebook_size is None and args.preset is None)
+    if chosen_vocab and model_cfg.quantizer.kind == "linear" and num_tokens == "auto":
         vocab_sizes = VOCAB_SIZES  # chosen with K, on the validation episodes (catok.sizing)
-        print(f"--codebook-size auto: the vocabulary chosen from {list(VOCAB_SIZES)} with K")
+        print(f"the vocabulary chosen from {list(VOCAB_SIZES)} codes with K (--codebook-size N keeps N)")
     elif args.codebook_size:
         from .data.episodes import split_data
         from .sizing import suggested_codebook_size

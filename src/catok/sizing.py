@@ -61,7 +61,7 @@ MAX_VAL_CHUNKS = 4096
 # Fewer held-out episodes than this: K is chosen by cross-validation over up to MAX_FOLDS folds.
 MIN_VAL_EPISODES = 3
 MAX_FOLDS = 5
-# The vocabularies ``--codebook-size auto`` chooses from, smallest first.
+# The vocabularies the default (and ``--codebook-size auto``) chooses from, smallest first.
 VOCAB_SIZES = (256, 1024, 4096)
 # A smaller vocabulary is kept where its linear start with the cap's K comes within this of the
 # target VRRs (one chunk in 200): on MT10 the 256-code default, 0.004 short at the cap, succeeds in
@@ -198,8 +198,12 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     for i, size in enumerate(sizes):
         cfg = model_config.replace(quantizer=dataclasses.replace(model_config.quantizer, codebook_size=size))
 
-        def evaluate(n, cfg=cfg):
-            return linear_start_score(cfg, n, x_folds, discrete_dims, margin)
+        scores: dict[int, dict] = {}  # the cap's score is not fitted again by the search
+
+        def evaluate(n, cfg=cfg, scores=scores):
+            if n not in scores:
+                scores[n] = linear_start_score(cfg, n, x_folds, discrete_dims, margin)
+            return scores[n]
 
         if i < len(sizes) - 1:
             at_cap = evaluate(high)
@@ -212,7 +216,7 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
         break
     if vocab_sizes is None:
         vocab_reason = f"{size} codes, as given"
-    elif rejected and size == sizes[-1] and not _meets(tried[high], near):
+    elif size == sizes[-1] and not _meets(tried[high], near):
         vocab_reason = f"{size} codes: the largest of {list(sizes)}; with none does a K up to {high} reach the target"
     else:
         vocab_reason = (f"{size} codes: the smallest of {list(sizes)} with which K={high} comes "

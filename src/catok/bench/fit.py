@@ -121,9 +121,7 @@ def build_and_fit(spec: TokenizerSpec, horizon: int, action_dim: int, train_chun
         model = kwargs.pop("model_config", p.model)
         if spec.num_tokens is not None:
             model = model.with_num_tokens(spec.num_tokens)
-        if codebook_size is None and fit_kwargs.get("num_tokens") == "auto":
-            codebook_size = "auto"  # the default: the vocabulary chosen with K
-        if codebook_size == "auto" and fit_kwargs.get("num_tokens") == "auto":
+        if codebook_size in (None, "auto") and fit_kwargs.get("num_tokens") == "auto":  # the default
             fit_kwargs["vocab_sizes"] = VOCAB_SIZES
         elif codebook_size not in (None, "auto"):
             if not str(codebook_size).isdigit() or int(codebook_size) < 2:
