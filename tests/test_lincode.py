@@ -307,7 +307,9 @@ def test_small_lin_trains_saves_the_state_beside_the_normalizer_and_round_trips(
     assert res.history[-1]["val_mse_steps1"] < 0.25 * learned.history[-1]["val_mse_steps1"]
     tok = CATokTokenizer.from_pretrained(res.out_dir)
     a, b = tok.model.lincode, res.tokenizer.model.lincode
-    assert (a.token_levels, a.discrete_dims, a.slots) == (b.token_levels, b.discrete_dims, b.slots)
+    assert (a.token_levels, a.discrete_dims, a.slots, a.refine) == (b.token_levels, b.discrete_dims, b.slots,
+                                                                    b.refine)
+    assert a.refine and a.info["coarse_tokens"] == 8  # the preset's first 8 tokens are a code of their own
     assert all(torch.equal(getattr(a, n), getattr(b, n)) for n in ("mean", "components", "lo", "hi"))
     chunks = ChunkDataset(mt10, np.arange(3), 20).chunks()[:16]
     ids = tok.encode(chunks)
@@ -441,3 +443,102 @@ def test_encode_in_eval_mode_gives_the_bottleneck_ids_and_tracks_no_usage():
     assert float(model.quantizer.ema_count.sum()) == 0.0
     model.train()
     assert torch.equal(model.encode(x), ids) and float(model.quantizer.ema_count.sum()) > 0
+
+
+def _read_error(model, x, k=None):
+    """Mean squared error of the linear read of the first k tokens (all: None) of chunks x."""
+    ids = model.encode(x)
+    keep = None if k is None else (torch.arange(ids.shape[1])[None] < k).expand_as(ids)
+    return float((model.quantizer.read(model.quantizer.values(ids), keep) - x).pow(2).mean())
+
+
+def test_a_refined_code_starts_with_a_code_of_its_own_and_each_token_refines_it():
+    """coarse_tokens = 3 of K = 8: the first 3 tokens read as well as a code of 3 tokens alone, the
+    whole as well as a code of 8 in one allocation, and the error falls with every token kept."""
+    x = torch.from_numpy(_smooth_chunks(n=800, dims=4))
+    train, held = x[:600], x[600:]
+
+    def model(k, coarse):
+        cfg = _lincode_config(num_tokens=k, numbers=3, codebook_size=256, action_dim=4)
+        state = fit_linear_code(train, k, 3, 256, coarse_tokens=coarse)
+        return state, CATokModel(cfg, state).eval()
+
+    state, refined = model(8, 3)
+    assert state.refine and state.info["coarse_tokens"] == 3
+    errors = [_read_error(refined, held, k) for k in range(1, 9)]
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert errors[2] <= 1.05 * _read_error(model(3, 0)[1], held)
+    assert errors[-1] <= 1.05 * _read_error(model(8, 0)[1], held)
+    with pytest.raises(ValueError, match="coarse_tokens must be an int >= 0"):
+        fit_linear_code(train, 8, 3, 256, coarse_tokens=-1)
+    with pytest.raises(ValueError, match="coarse_tokens=4 needs kind='linear'"):
+        QuantizerConfig(coarse_tokens=4)
+
+
+def test_the_digits_of_a_refined_component_are_one_nested_grid():
+    """A component coded by a coarse digit of L1 levels and a further one of L2 reads as the
+    midpoint of its cell on one grid of L1 x L2 levels; without the further digit, as the middle
+    of its coarse cell."""
+    x = torch.from_numpy(_smooth_chunks(n=600, dims=4))
+    cfg = _lincode_config(num_tokens=8, numbers=3, codebook_size=256, action_dim=4)
+    state = fit_linear_code(x, 8, 3, 256, coarse_tokens=3)
+    code = CATokModel(cfg, state).eval().quantizer
+    j, fine = state.refine[0]
+    coarse = state.slots[j]
+    l1, l2 = (state.token_levels[s // 3][s % 3] for s in (coarse, fine))
+    half, mid = (state.hi[j] - state.lo[j]) / 2, (state.hi[j] + state.lo[j]) / 2
+    u = (((x.double().flatten(1) - state.mean) @ state.components[j] - mid) / half).clamp(-1, 1)
+    with torch.no_grad():
+        values = code.values(code.ids(x)).flatten(1).double()
+    both = values[:, coarse] + values[:, fine] / l1
+    cells = l1 * l2
+    want = 2 * (torch.minimum(((u + 1) / 2 * cells).floor(), torch.tensor(cells - 1.0)) + 0.5) / cells - 1
+    torch.testing.assert_close(both, want, atol=1e-5, rtol=0)
+    want1 = 2 * (torch.minimum(((u + 1) / 2 * l1).floor(), torch.tensor(l1 - 1.0)) + 0.5) / l1 - 1
+    torch.testing.assert_close(values[:, coarse], want1, atol=1e-5, rtol=0)
+
+
+def test_more_euler_steps_keep_the_linear_decode_of_a_refined_code():
+    """The fixed read with refinement: an annealed digit carries what the kept digits of its
+    component leave of the estimate, so 10 Euler steps still return what 1 step does."""
+    x = _smooth_chunks(n=300)
+    cfg = _lincode_config(num_tokens=8)
+    q = cfg.quantizer
+    state = fit_linear_code(torch.from_numpy(x), 8, q.code_dim, q.codebook_size, coarse_tokens=3)
+    assert state.refine
+    torch.manual_seed(0)
+    model = CATokModel(cfg, state).eval()
+    ids = model.encode(torch.from_numpy(x[:16]))
+    with torch.no_grad():
+        one = model.decode(ids, 1, lean=False)
+        for lean in (False, True):
+            torch.testing.assert_close(model.decode(ids, 10, lean=lean), one, atol=1e-5, rtol=0)
+
+
+def test_the_prefix_view_is_a_tokenizer_of_the_first_tokens(tmp_path):
+    """CATokTokenizer.prefix(k): k ids per chunk, decoded as prefix_decode decodes them, saved as the
+    folder plus prefix.json and loaded back as the view by load_tokenizer."""
+    from catok.baselines import load_tokenizer
+    from catok.normalize import QuantileNormalizer
+
+    x = _smooth_chunks(n=300)
+    cfg = _lincode_config(num_tokens=8)
+    q = cfg.quantizer
+    norm = QuantileNormalizer.fit(x.reshape(-1, 3))
+    state = fit_linear_code(norm.normalize(torch.from_numpy(x)), 8, q.code_dim, q.codebook_size, coarse_tokens=3)
+    tok = CATokTokenizer(cfg.replace(quantizer=dataclasses.replace(q, coarse_tokens=3)), norm,
+                         CATokModel(cfg, state).eval())
+    assert tok.coarse_tokens == 3
+    view = tok.prefix()
+    ids = view.encode(x[:6])
+    assert ids.shape == (6, 3) and view.num_tokens == 3 and view.vocab_size == tok.vocab_size
+    np.testing.assert_array_equal(ids, tok.encode(x[:6])[:, :3])
+    np.testing.assert_allclose(view.decode(ids), tok.prefix_decode(tok.encode(x[:6]), 3), atol=1e-6)
+    loaded = load_tokenizer(view.save_pretrained(tmp_path / "view"))
+    assert loaded.num_tokens == 3
+    np.testing.assert_allclose(loaded.decode(ids), view.decode(ids), atol=1e-6)
+    assert CATokTokenizer.from_pretrained(tmp_path / "view").num_tokens == 8
+    with pytest.raises(ValueError, match="expected 3 tokens per chunk, got 8"):
+        view.decode(tok.encode(x[:2]))
+    with pytest.raises(ValueError, match=r"k in \[1, 8\] tokens, got 9"):
+        tok.prefix(9)

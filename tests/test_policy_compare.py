@@ -162,8 +162,12 @@ def test_a_catok_folder_with_encode_time_search(tmp_path):
     assert isinstance(tok, CATokTokenizer) and tok.encode_search == 3 and info["encode_search"] == 3
     plain, _ = get_tokenizer(str(tmp_path / "tok"), 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
     assert plain.encode_search == 0
-    with pytest.raises(ValueError, match="expected FOLDER@searchM with M >= 2, got @search1"):
+    with pytest.raises(ValueError, match="expected FOLDER@searchM with M >= 2 or FOLDER@prefixK, got @search1"):
         get_tokenizer(f"{tmp_path / 'tok'}@search1", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
+    view, info = get_tokenizer(f"{tmp_path / 'tok'}@prefix3", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
+    assert view.num_tokens == 3 and info["prefix_tokens"] == 3
+    with pytest.raises(ValueError, match="expected FOLDER@prefixK with K >= 1, got @prefix0"):
+        get_tokenizer(f"{tmp_path / 'tok'}@prefix0", 20, 4, np.zeros((1, 20, 4)), tmp_path, 1.0, 0)
 
 
 def test_ablations_are_not_baselines_and_no_baseline_gives_no_verdict(benchmark_script):

@@ -75,6 +75,10 @@ class QuantizerConfig:
     # "rfsq" only: G latents of code_dim numbers per chunk, each quantized in K / G residual stages;
     # tokens 1..G are the first stage of every latent, G+1..2G the second, and so on.
     rvq_groups: int = 1
+    # "linear" only: with 0 < coarse_tokens < K, the code refines successively
+    # (``catok.lincode.allocation.allocate_refined``): its first coarse_tokens tokens are a code of
+    # that many tokens of their own, the others add digits to it; 0: one allocation over all K.
+    coarse_tokens: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in ("vq", "rfsq", "linear"):
@@ -86,6 +90,11 @@ class QuantizerConfig:
             )
         if not isinstance(self.rvq_groups, int) or isinstance(self.rvq_groups, bool) or self.rvq_groups < 1:
             raise ValueError(f"QuantizerConfig.rvq_groups must be a positive int, got {self.rvq_groups!r}")
+        c = self.coarse_tokens
+        if isinstance(c, bool) or not isinstance(c, int) or c < 0:
+            raise ValueError(f"QuantizerConfig.coarse_tokens must be an int >= 0, got {c!r}")
+        if c and self.kind != "linear":
+            raise ValueError(f"coarse_tokens={c} needs kind='linear', got kind={self.kind!r}")
         if self.rvq_groups > 1 and self.kind != "rfsq":
             raise ValueError(f"rvq_groups={self.rvq_groups} needs kind='rfsq', got kind={self.kind!r}")
         levels = tuple(self.fsq_levels)  # a JSON list when loaded from config.json

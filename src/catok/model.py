@@ -138,7 +138,7 @@ class CATokModel(nn.Module):
             if active is None or estimate is None:
                 return self.quantizer.read(values, shown)
             annealed = ~active if keep is None else ~active & keep  # (B or 1, K)
-            v = torch.where(annealed[..., None], self.quantizer.linear_numbers(estimate), values)
+            v = self.quantizer.annealed_values(values, estimate, annealed)
             return self.quantizer.read(v, shown | annealed)
 
         return read

@@ -129,9 +129,11 @@ PRESETS: dict[str, Preset] = {
             # normalizer. The flow decoder (x-prediction) learns what the linear read of the tokens
             # leaves. Linear start, held-out VRR@0.02, fixed levels -> allocated: joint targets 0.734
             # -> 0.985 (K = 12), teleop 0.779 -> 1.000 (24), 8 episodes 0.954 -> 1.000 (30), bimanual
-            # 0.707 -> 0.952 (44) (benchmarks/results/linear_start.md).
+            # 0.707 -> 0.952 (44) (benchmarks/results/linear_start.md). Its first 8 tokens are a code
+            # of 8 tokens of their own, the rest refine it ("Coarse tokens first").
             _SMALL_RVQ_MODEL.replace(
-                quantizer=QuantizerConfig(kind="linear", codebook_size=4096, code_dim=5, l2_normalize=False),
+                quantizer=QuantizerConfig(kind="linear", codebook_size=4096, code_dim=5, l2_normalize=False,
+                                          coarse_tokens=8),
                 decoder=dataclasses.replace(_SMALL_RVQ_MODEL.decoder, linear_read=False, prediction="data"),
             ),
             _CPU_TRAIN.replace(steps=8000, discrete_levels=8, linear_code_margin=0.1),

@@ -105,7 +105,8 @@ def linear_start_score(model_config, num_tokens: int, folds, discrete_dims, marg
     q = cfg.quantizer
     preds, gts = [], []
     for x_train, x_val in folds:
-        state = fit_linear_code(x_train, num_tokens, q.code_dim, q.codebook_size, discrete_dims, margin)
+        state = fit_linear_code(x_train, num_tokens, q.code_dim, q.codebook_size, discrete_dims, margin,
+                                coarse_tokens=q.coarse_tokens)
         code = LinearCode(cfg, state)
         with torch.no_grad():
             ids = code(x_val).indices

@@ -395,19 +395,39 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
     # ---- persistence ---------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the tokenizer folder atomically (a crash never leaves a half-written one)."""
+        return atomic_write_dir(path, self._write_files)
+
+    def _write_files(self, tmp: Path) -> None:
+        """The files of the tokenizer folder, written into ``tmp``."""
         norm, model = self._require_fitted(), self._require_model()
+        (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
+        save_weights(model, tmp / WEIGHTS_NAME)
+        norm.save(tmp / NORMALIZER_NAME)
+        model.save_fitted(tmp)  # the linear code's fitted state, beside the normalizer
+        if self.sizing is not None:
+            (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
+        if self.action_transform is not None:
+            self.action_transform.save(tmp)
 
-        def write(tmp: Path) -> None:
-            (tmp / CONFIG_NAME).write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
-            save_weights(model, tmp / WEIGHTS_NAME)
-            norm.save(tmp / NORMALIZER_NAME)
-            model.save_fitted(tmp)  # the linear code's fitted state, beside the normalizer
-            if self.sizing is not None:
-                (tmp / SIZING_NAME).write_text(json.dumps(self.sizing, indent=2) + "\n")
-            if self.action_transform is not None:
-                self.action_transform.save(tmp)
+    @property
+    def coarse_tokens(self) -> int | None:
+        """How many of the first tokens are a code of their own (a successive-refinement linear
+        code, ``QuantizerConfig.coarse_tokens``); None where the tokens do not split so."""
+        q = self.config.quantizer
+        return q.coarse_tokens if q.kind == "linear" and 0 < q.coarse_tokens < self.num_tokens else None
 
-        return atomic_write_dir(path, write)
+    def prefix(self, k: int | None = None):
+        """The first ``k`` tokens as a tokenizer of their own (``catok.coarse.PrefixTokenizer``):
+        it encodes to k ids and decodes them as ``prefix_decode`` does; by default k is
+        ``coarse_tokens``, the code the first tokens make alone."""
+        from .coarse import PrefixTokenizer
+
+        if k is None:
+            if self.coarse_tokens is None:
+                raise ValueError(f"this tokenizer's {self.num_tokens} tokens have no coarse code of their own "
+                                 f"(QuantizerConfig.coarse_tokens); give k")
+            k = self.coarse_tokens
+        return PrefixTokenizer(self, k)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> CATokTokenizer:

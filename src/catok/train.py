@@ -115,7 +115,7 @@ def _fit_lincode(train_ds, normalizer: QuantileNormalizer, config: CATokConfig, 
     chunks = normalizer.normalize(torch.from_numpy(train_ds.chunks(pick)))
     q = config.quantizer
     state = fit_linear_code(chunks, config.num_tokens, q.code_dim, q.codebook_size, normalizer.discrete_dims,
-                            cfg.linear_code_margin)
+                            cfg.linear_code_margin, coarse_tokens=q.coarse_tokens)
     if log:
         info, rows = state.info, state.component_token_levels
         if state.discrete_dims:

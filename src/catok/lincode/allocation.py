@@ -161,3 +161,99 @@ def allocate_token_levels(
             row = [2]
         out.append(tuple(row + [1] * (slots - len(row))))
     return tuple(out)
+
+
+def _greedy_from(err: np.ndarray, start: np.ndarray, total: int, max_bits: int, step_cap: int) -> np.ndarray:
+    """``_greedy`` from ``start`` bits: (n,) further bits, at most ``step_cap`` per component and
+    ``max_bits`` in all."""
+    rows = np.arange(err.shape[0])
+    extra, left = np.zeros_like(start), total
+    while left > 0:
+        best, arg = 0.0, None
+        for j in range(1, min(4, left) + 1):
+            ok = (extra + j <= step_cap) & (start + extra + j <= max_bits)
+            if not ok.any():
+                continue
+            now = start + extra
+            gain = np.where(ok, (err[rows, now] - err[rows, np.minimum(now + j, max_bits)]) / j, -np.inf)
+            i = int(gain.argmax())
+            if gain[i] > best:
+                best, arg = float(gain[i]), (i, j)
+        if arg is None:
+            break
+        extra[arg[0]] += arg[1]
+        left -= arg[1]
+    return extra
+
+
+def _stage(err: np.ndarray, start: np.ndarray, num_tokens: int, slots: int, capacity: int,
+           max_bits: int) -> list[list[tuple[int, int]]]:
+    """One stage of ``allocate_refined``: ``num_tokens`` tokens of the further bits from ``start``
+    (steps 2-4 of the module docstring), each the list of its (component, bits) numbers."""
+    total = capacity * num_tokens
+    while True:
+        extra = _greedy_from(err, start, total, max_bits, capacity)
+        tokens = _pack(extra, capacity, slots)
+        if len(tokens) <= num_tokens:
+            break
+        total -= 1
+    assigned = {c for members in tokens for c in members}
+    tokens += [[] for _ in range(num_tokens - len(tokens))]
+    for members in tokens:
+        while True:
+            free = capacity - sum(int(extra[c]) for c in members)
+            candidates = [c for c in members if extra[c] < capacity]
+            if len(members) < slots:
+                candidates += [c for c in range(len(extra)) if c not in assigned]
+            best, arg = 0.0, None
+            for c in candidates:
+                now = int(start[c] + extra[c])
+                for j in range(1, min(free, capacity - int(extra[c]), max_bits - now) + 1):
+                    gain = (err[c, now] - err[c, now + j]) / j
+                    if gain > best:
+                        best, arg = gain, (c, j)
+            if arg is None:
+                break
+            c, j = arg
+            if c not in assigned:
+                members.append(c)
+                assigned.add(c)
+            extra[c] += j
+        if not members:  # nothing worth a bit: one binary digit still decodes
+            c = int(np.argmax(np.where(start + extra < max_bits, err[np.arange(len(extra)), start + extra], -1)))
+            members.append(c)
+            assigned.add(c)
+            extra[c] += 1
+    start += extra
+    return [sorted(((c, int(extra[c])) for c in members), key=lambda m: (-m[1], m[0])) for members in tokens]
+
+
+def allocate_refined(
+    coef: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    num_tokens: int,
+    coarse_tokens: int,
+    slots: int,
+    codebook_size: int,
+) -> list[list[tuple[int, int]]]:
+    """A successive-refinement allocation: the first ``coarse_tokens`` tokens get the bits that
+    ``allocate_token_levels`` would give ``coarse_tokens`` tokens (a code of their own, the coarse
+    chunk), the other tokens the further bits, by the same rule, starting from them: each either
+    refines a component of the coarse tokens (the next digits of its cell, on a grid nested in its
+    coarse one) or codes a component they left out.
+
+    Returns, per token, the (component, bits) of its numbers (at most ``slots``, the most bits
+    first); a component has at most one number in each stage, the coarse digit first."""
+    coef = np.asarray(coef, np.float64)
+    if not (isinstance(coarse_tokens, int) and 1 <= coarse_tokens < num_tokens):
+        raise ValueError(f"coarse_tokens must be an int in [1, num_tokens - 1 = {num_tokens - 1}], got "
+                         f"{coarse_tokens!r}")
+    capacity = int(math.floor(math.log2(codebook_size))) if codebook_size >= 2 else 0
+    if capacity < 1:
+        raise ValueError(f"codebook_size must be >= 2 (a token of at least 1 bit), got {codebook_size!r}")
+    max_bits = 2 * capacity
+    err = grid_errors(coef, np.asarray(lo, np.float64), np.asarray(hi, np.float64), max_bits)
+    bits = np.zeros(coef.shape[1], dtype=np.int64)
+    return (_stage(err, bits, coarse_tokens, slots, capacity, max_bits)
+            + _stage(err, bits, num_tokens - coarse_tokens, slots, capacity, max_bits))

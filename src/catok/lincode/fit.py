@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from .allocation import levels_for_chunks
+from .allocation import allocate_refined, levels_for_chunks
 from .components import principal_components
 from .patterns import discrete_pattern_table
 
@@ -35,7 +35,10 @@ class LinearCodeState:
     ``token_levels``: K tuples of d levels (1 = a number that is not used); with ``discrete_dims``
     token 0 is the pattern token, ``(C, 1, ..., 1)``. Component j (``components[j]``, in order of
     variance) is coded on number ``slots[j]`` (token ``slots[j] // d``, number ``slots[j] % d``) as
-    2 (c - lo_j) / (hi_j - lo_j) - 1, clipped to [-1, 1]. ``patterns``: (C, H, len(discrete_dims)).
+    2 (c - lo_j) / (hi_j - lo_j) - 1, clipped to [-1, 1]. ``refine``: the further digits of a
+    successive-refinement code (``coarse_tokens``), each (j, number): that number codes, on its own
+    levels, where in the cell of component j's previous digit the value lies (``LinearCode``).
+    ``patterns``: (C, H, len(discrete_dims)).
     """
 
     token_levels: tuple[tuple[int, ...], ...]
@@ -47,12 +50,17 @@ class LinearCodeState:
     hi: torch.Tensor  # (n,)
     patterns: torch.Tensor | None = None  # (C, H, n_discrete)
     info: dict = field(default_factory=dict, compare=False)
+    refine: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self) -> None:
         n = self.components.shape[0]
         if not (len(self.slots) == n == self.lo.shape[0] == self.hi.shape[0]):
             raise ValueError(f"linear code state: {n} components but {len(self.slots)} slots and "
                              f"{self.lo.shape[0]} / {self.hi.shape[0]} range ends")
+        used = list(self.slots) + [s for _, s in self.refine]
+        if len(set(used)) != len(used) or any(not 0 <= j < n for j, _ in self.refine):
+            raise ValueError(f"linear code state: numbers {used} are used twice, or a refinement names a "
+                             f"component beyond the {n}")
         if bool(self.discrete_dims) != (self.patterns is not None):
             raise ValueError("linear code state: discrete_dims and the pattern table come together")
 
@@ -70,6 +78,8 @@ class LinearCodeState:
         folder = Path(folder)
         meta = {"format": FORMAT, "token_levels": [list(r) for r in self.token_levels],
                 "discrete_dims": list(self.discrete_dims), "slots": list(self.slots), "info": self.info}
+        if self.refine:
+            meta["refine"] = [list(r) for r in self.refine]
         (folder / STATE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         tensors = {"mean": self.mean, "components": self.components, "lo": self.lo, "hi": self.hi}
         if self.patterns is not None:
@@ -89,7 +99,7 @@ class LinearCodeState:
         t = load_file(str(folder / STATE_TENSORS))
         return cls(tuple(tuple(r) for r in meta["token_levels"]), tuple(meta["discrete_dims"]),
                    tuple(meta["slots"]), t["mean"], t["components"], t["lo"], t["hi"], t.get("patterns"),
-                   meta.get("info", {}))
+                   meta.get("info", {}), tuple(tuple(r) for r in meta.get("refine", ())))
 
 
 def pattern_row(codebook_size: int, numbers: int) -> tuple[int, ...]:
@@ -105,6 +115,7 @@ def fit_linear_code(
     discrete_dims: Sequence[int] = (),
     margin: float = 0.0,
     tail: float = 1e-3,
+    coarse_tokens: int = 0,
 ) -> LinearCodeState:
     """The linear code of (N, H, D) normalized training chunks in ``num_tokens`` tokens of
     ``numbers`` numbers and ``codebook_size`` ids each.
@@ -116,6 +127,11 @@ def fit_linear_code(
     3. The components, in order of variance, go to the numbers in order of their levels (more levels
        first, then token by token), each on the grid spanning its ``tail`` .. 1 - ``tail`` quantiles
        widened by ``margin`` x that range on each side.
+
+    With 0 < ``coarse_tokens`` < ``num_tokens``, the code refines successively
+    (``allocate_refined``): its first ``coarse_tokens`` tokens (the pattern token among them) are
+    a code of that many tokens, and the others add digits to it, so that a prefix of that length
+    decodes as well as a code of its own length.
     """
     if chunks.ndim != 3 or len(chunks) < 2:
         raise ValueError(f"fit_linear_code expects normalized chunks (N >= 2, H, D), got shape "
@@ -135,6 +151,11 @@ def fit_linear_code(
         head = (pattern_row(codebook_size, numbers),)
         chunks = chunks.clone()
         chunks[:, :, list(dims)] = 0.0  # the components of the other dims
+    if isinstance(coarse_tokens, bool) or not isinstance(coarse_tokens, int) or coarse_tokens < 0:
+        raise ValueError(f"coarse_tokens must be an int >= 0 (0: no refinement), got {coarse_tokens!r}")
+    if len(head or ()) < coarse_tokens < num_tokens:
+        return _fit_refined(chunks, num_tokens - len(head or ()), coarse_tokens - len(head or ()), numbers,
+                            codebook_size, dims, head, patterns, info, margin, tail)
     levels = (head or ()) + levels_for_chunks(chunks, num_tokens - len(head or ()), numbers, codebook_size,
                                               tail=tail, margin=margin)
     per_number = [n for i, row in enumerate(levels) for n in row if not (dims and i == 0)]
@@ -148,3 +169,33 @@ def fit_linear_code(
     info["explained_variance"] = float(coef.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
     info["bits_per_token"] = [round(math.log2(math.prod(r))) for r in levels]
     return LinearCodeState(levels, dims, tuple(slots), mean, comps, lo, hi, patterns, info)
+
+
+def _fit_refined(chunks, num_tokens, coarse_tokens, numbers, codebook_size, dims, head, patterns, info,
+                 margin, tail) -> LinearCodeState:
+    """``fit_linear_code`` with refinement, for the tokens after the pattern token (if any)."""
+    mean, comps, coef, lo, hi = principal_components(chunks, chunks.shape[1] * chunks.shape[2], tail, margin)
+    plan = allocate_refined(coef.numpy(), lo.numpy(), hi.numpy(), num_tokens, coarse_tokens, numbers,
+                            codebook_size)
+    used = sorted({c for token in plan for c, _ in token})  # in order of variance
+    index = {c: j for j, c in enumerate(used)}
+    offset = numbers if dims else 0
+    levels, first, refine = list(head or ()), {}, []
+    for t, token in enumerate(plan):
+        levels.append(tuple(2**b for _, b in token) + (1,) * (numbers - len(token)))
+        for i, (c, _) in enumerate(token):
+            slot = offset + t * numbers + i
+            if index[c] in first:
+                refine.append((index[c], slot))
+            else:
+                first[index[c]] = slot
+    pick = torch.tensor(used)
+    x = chunks.double().flatten(1)
+    kept = coef[:, pick]
+    info["components"] = len(used)
+    info["explained_variance"] = float(kept.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
+    info["bits_per_token"] = [round(math.log2(math.prod(r))) for r in levels]
+    info["coarse_tokens"] = coarse_tokens + len(head or ())
+    slots = tuple(first[j] for j in range(len(used)))
+    return LinearCodeState(tuple(levels), dims, slots, mean, comps[pick], lo[pick], hi[pick], patterns, info,
+                           tuple(refine))

@@ -6,6 +6,11 @@ chunks (``fit_linear_code``). Every fitted layer is a buffer built from the fitt
 
 - the encoding map, chunk -> numbers: number ``slots[j]`` reads component j as
   2 (c_j - lo_j) / (hi_j - lo_j) - 1, clipped to [-1, 1];
+- a successive-refinement code (``LinearCodeState.refine``): a further digit of component j reads
+  where in the cell of j's previous digit (L levels) the value lies, as a number in [-1, 1] of
+  its own: r' = L (r - midpoint of r's cell); in the read it weighs 1 / L of the previous digit,
+  so the digits together are one grid with the product of their levels, and a prefix without the
+  further digits reads the coarse cell's middle;
 - the read, numbers -> chunk: mean + sum_j component_j (half_j v_j + mid_j), the linear decode the
   flow network's output is added to (x-prediction). A token left out of a prefix reads as the
   middle of its grid (v = 0); a token that conditional annealing masks at flow time t reads the
@@ -58,12 +63,33 @@ class LinearCode(nn.Module):
         enc_b = torch.zeros(k * d, dtype=torch.float64)
         read_w = torch.zeros(hd, k * d, dtype=torch.float64)
         const = state.mean.double().clone()
+        flat_levels = torch.tensor([v for row in state.token_levels for v in row], dtype=torch.float64)
+        scale = torch.ones(k * d, dtype=torch.float64)  # each number's weight in its component's value
+        comp_of = torch.full((k * d,), -1, dtype=torch.long)
         for j, slot in enumerate(state.slots):
             comp = state.components[j].double()
             enc_w[slot] = comp / half[j]
             enc_b[slot] = -(state.mean.double() @ comp + mid[j]) / half[j]
             read_w[:, slot] = comp * half[j]
             const += comp * mid[j]
+            comp_of[slot] = j
+        last = dict(enumerate(state.slots))  # component -> its latest digit
+        depth_of = {s: 0 for s in state.slots}
+        self.refine_steps: list[tuple[list[int], list[int]]] = []  # per depth: (numbers, parents)
+        for j, slot in state.refine:
+            parent = last[j]
+            scale[slot] = scale[parent] / flat_levels[parent]
+            read_w[:, slot] = state.components[j].double() * half[j] * scale[slot]
+            comp_of[slot], last[j] = j, slot
+            depth_of[slot] = depth_of[parent] + 1
+            while len(self.refine_steps) < depth_of[slot]:
+                self.refine_steps.append(([], []))
+            self.refine_steps[depth_of[slot] - 1][0].append(slot)
+            self.refine_steps[depth_of[slot] - 1][1].append(parent)
+        self.register_buffer("flat_levels", flat_levels.float(), persistent=False)
+        self.register_buffer("scale", scale.float(), persistent=False)
+        self.register_buffer("comp_of", comp_of, persistent=False)
+        self.register_buffer("first_slots", torch.tensor(state.slots, dtype=torch.long), persistent=False)
         values, token_book, levels, place = value_tables(state.token_levels, q.codebook_size)
         for name, tensor in (("enc_w", enc_w), ("enc_b", enc_b), ("read_w", read_w), ("read_b", const),
                              ("codebook", values), ("levels", levels)):
@@ -89,14 +115,51 @@ class LinearCode(nn.Module):
 
     def numbers(self, x1: torch.Tensor) -> torch.Tensor:
         """(B, H, D) -> (B, K, d) the numbers the ids are the grid cells of, in [-1, 1]."""
-        z = F.linear(x1.flatten(1), self.enc_w, self.enc_b).view(-1, self.num_tokens, self.per_token)
-        z = z.clamp(-1.0, 1.0)
+        z = self._refined(F.linear(x1.flatten(1), self.enc_w, self.enc_b).clamp(-1.0, 1.0))
+        z = z.view(-1, self.num_tokens, self.per_token)
         if not self.state.discrete_dims:
             return z
         first = torch.zeros_like(z[:, :1])
         pid = self.pattern_ids(x1).to(z.dtype)
         first[:, 0, 0] = 2 * (pid + 0.5) / self.codebook_size - 1  # the midpoint of the pattern's cell
         return torch.cat([first, z[:, 1:]], dim=1)
+
+    def _refined(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, K*d) numbers with the first digits set -> with every further digit set: the place
+        of the previous digit's value in its cell, r' = L (r - midpoint), in [-1, 1]."""
+        for numbers, parents in self.refine_steps:
+            r, lv = z[:, parents], self.flat_levels[parents]
+            j = torch.minimum((((r + 1) / 2) * lv).floor(), lv - 1)
+            z = z.clone()
+            z[:, numbers] = (lv * (r - (2 * (j + 0.5) / lv - 1))).clamp(-1.0, 1.0)
+        return z
+
+    def annealed_values(self, values: torch.Tensor, estimate: torch.Tensor, annealed: torch.Tensor
+                        ) -> torch.Tensor:
+        """(B, K, d) cell midpoints, (B, H, D) estimate, (B or 1, K) bool -> the numbers the read of
+        ``CATokModel.fixed_read`` takes: the annealed tokens' numbers from the estimate, so that each
+        component with an annealed digit reads the estimate's value (clipped to its grid) whatever
+        the digits kept: its first annealed digit carries what the kept ones leave, the others 0."""
+        mask = annealed[..., None].expand_as(values) if annealed.dim() == 2 else annealed
+        u = self.linear_numbers(estimate)  # (B, K, d): a component's value at its first digit
+        if not self.refine_steps:
+            return torch.where(mask, u, values)
+        b = values.shape[0] if values.shape[0] > 1 else estimate.shape[0]
+        v = values.expand(b, -1, -1).flatten(1)
+        a = mask.expand(b, -1, -1).flatten(1)
+        target = u.flatten(1)[:, self.first_slots]  # (B, n)
+        used = self.comp_of >= 0
+        kept = torch.where(a | ~used, 0.0, v * self.scale)
+        known = torch.zeros_like(target).index_add_(1, self.comp_of[used], kept[:, used])
+        rest = target - known
+        out = torch.where(a, 0.0, v)
+        placed = torch.zeros_like(target, dtype=torch.bool)
+        for numbers in [self.first_slots.tolist()] + [n for n, _ in self.refine_steps]:
+            comp = self.comp_of[numbers]
+            put = a[:, numbers] & ~placed[:, comp]
+            out[:, numbers] = torch.where(put, rest[:, comp] / self.scale[numbers], out[:, numbers])
+            placed[:, comp] |= put
+        return out.view_as(values.expand(b, -1, -1))
 
     def values(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, d) each token's cell midpoints."""

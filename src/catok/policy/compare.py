@@ -41,13 +41,22 @@ def get_tokenizer(
     A learned registry tokenizer (``oat``, ``catok``) is fitted for ``steps`` optimizer steps when
     given, else for ``budget_s`` seconds of wall clock (which buys fewer steps on a loaded machine).
 
-    ``FOLDER@searchM`` loads a CATok folder whose encoder uses encode-time search over M candidate
+    ``FOLDER@prefixK`` loads a CATok folder's first K tokens as a tokenizer of their own
+    (``CATokTokenizer.prefix``). ``FOLDER@searchM`` loads a CATok folder whose encoder uses encode-time search over M candidate
     codes per token (``catok.search``) when the policy's training set is tokenized.
     """
     folder, sep, option = spec.rpartition("@")
+    if sep and Path(folder).is_dir() and option.startswith("prefix"):
+        if not (option[6:].isdigit() and int(option[6:]) >= 1):
+            raise ValueError(f"tokenizer {spec!r}: expected FOLDER@prefixK with K >= 1, got @{option}")
+        tok = load_tokenizer(folder)
+        if not hasattr(tok, "prefix"):
+            raise ValueError(f"tokenizer {spec!r}: a prefix view needs a CATok tokenizer")
+        return tok.prefix(int(option[6:])), {"source": str(folder), "prefix_tokens": int(option[6:])}
     if sep and Path(folder).is_dir():
         if not (option.startswith("search") and option[6:].isdigit() and int(option[6:]) >= 2):
-            raise ValueError(f"tokenizer {spec!r}: expected FOLDER@searchM with M >= 2, got @{option}")
+            raise ValueError(f"tokenizer {spec!r}: expected FOLDER@searchM with M >= 2 or FOLDER@prefixK, got "
+                             f"@{option}")
         tok = load_tokenizer(folder)
         if not hasattr(tok, "encode_search"):
             raise ValueError(f"tokenizer {spec!r}: encode-time search needs a CATok tokenizer")
