@@ -281,6 +281,10 @@ def test_model_card_and_metrics(tok, chunks, folder, tmp_path):
     assert sum(g["chunks"] for g in eb["groups"].values()) == len(chunks)
     if eb["vrr"] < 1:
         assert "misses of VRR@0.02 by chunk group: " in format_report(report)
+    pc = report["prefix"]  # 1-step decoding of every prefix, k = 1..K
+    assert len(pc["mse"]) == K and pc["mse"][-1] == pytest.approx(report["mse"], rel=1e-5)
+    assert pc["falls_with_every_token"] == all(b < a for a, b in zip(pc["mse"], pc["mse"][1:]))
+    assert "prefix (1 step) MSE: k=1 " in format_report(report)
     report["data"] = "metaworld-mt10"
     run = tok.save_pretrained(tmp_path / "run")
     (run / "eval.json").write_text(json.dumps(report))  # as `catok train` leaves it next to the tokenizer

@@ -147,6 +147,8 @@ def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):
     card = model_card(tok)
     assert "## How K was chosen" in card and f"K={saved['num_tokens']} tokens per chunk" in card
     assert "a linear code" in card and "MMDiT encoder" not in card  # the default runs no encoder
+    if tok.num_tokens > 8:  # the default's first 8 tokens are a code of their own
+        assert tok.coarse_tokens == 8 and "the first 8 are a code of their own" in card
     again = tmp_path / "copy"
     tok.save_pretrained(again)
     assert json.loads((again / "sizing.json").read_text()) == saved

@@ -113,6 +113,12 @@ def _summary(tokenizer: Any) -> tuple[str, list[tuple[str, str]]]:
                 if config.quantizer.grid
                 else []
             ),
+            *(
+                [("coarse tokens", f"the first {tokenizer.coarse_tokens} are a code of their own, the rest "
+                  f"refine it; a policy can model those alone: `tok.prefix()`")]
+                if getattr(tokenizer, "coarse_tokens", None)
+                else []
+            ),
             (
                 "decoder",
                 f"{config.decoder.objective}, conditional annealing "

@@ -57,6 +57,7 @@ def evaluate_tokenizer(
         block["mse_raw"] = float((raw_diff**2).mean())
         block["mae_raw"] = float(np.abs(raw_diff).mean())
         report[f"steps{steps}"] = block
+    report["prefix"] = prefix_curve(tok, ids, gt_norm)
     first = report[f"steps{decode_steps[0]}"]
     report.update(
         mse=first["mse"],
@@ -68,6 +69,19 @@ def evaluate_tokenizer(
         report["throughput"] = measure_throughput(tok, gt_norm)
     report["machine"] = metrics.machine_info()
     return report
+
+
+def prefix_curve(tok: CATokTokenizer, ids: torch.Tensor, gt_norm: np.ndarray) -> dict:
+    """1-step decoding of the first k tokens (the rest zeroed), k = 1..K: MSE (normalized) and
+    VRR@0.02 per k, whether the MSE falls with every token kept, and the coarse tokens (if any)."""
+    mse, vrr = [], []
+    for k in range(1, tok.num_tokens + 1):
+        pred = torch.cat([tok.decode_with_zeroed_tail(p, k) for p in ids.split(tok.batch_size)]).numpy()
+        m = metrics.reconstruction_metrics(pred, gt_norm, (0.02,))
+        mse.append(m["mse"])
+        vrr.append(m["vrr"]["0.02"])
+    return {"mse": mse, "vrr@0.02": vrr, "falls_with_every_token": bool(np.all(np.diff(mse) < 0)),
+            "coarse_tokens": tok.coarse_tokens}
 
 
 def measure_throughput(tok: CATokTokenizer, x_norm: np.ndarray, batches: Sequence[int] = (1, 256)) -> dict:
@@ -112,6 +126,13 @@ def format_report(report: dict) -> str:
     lines.append(
         f"VRR x CR (sigma=0.02, {next(k for k in report if k.startswith('steps'))}): {report['vrr_x_cr']:.2f}"
     )
+    pc = report.get("prefix")
+    if pc:
+        c = pc.get("coarse_tokens")
+        shown = sorted({1, 2, 4, 8, 16, c or 1, len(pc["mse"])} & set(range(1, len(pc["mse"]) + 1)))
+        lines.append("prefix (1 step) MSE: " + ", ".join(f"k={k} {pc['mse'][k - 1]:.2e}" for k in shown)
+                     + ("; falls with every token" if pc["falls_with_every_token"] else
+                        "; does not fall with every token") + (f"; the first {c} are a code of their own" if c else ""))
     eb = report.get("error_breakdown")
     if eb and eb["vrr"] < 1:
         parts = [
