@@ -55,7 +55,7 @@ RECONSTRUCTION: dict[str, dict[str, tuple[str, str | None] | None]] = {
 # TASKS -> TOKENIZER -> (policy_seeds.py JSON, row label inside it) ; None: not measured.
 CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
     "mt10": {
-        "default": (f"{RESULTS}/policy_mt10_default_v256_seeds.json", "default256"),  # the default's choice
+        "default": (f"{RESULTS}/policy_mt10_default_c8_prefix_seeds.json", "default8"),  # its first 8 tokens
         "k8-v256": (f"{RESULTS}/policy_mt10_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt10_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt10_seeds.json", "bin"),
@@ -63,7 +63,7 @@ CLOSED_LOOP: dict[str, dict[str, tuple[str, str] | None]] = {
         "fast-relaxed": (f"{RESULTS}/policy_mt10_seeds.json", "fast relaxed"),
     },
     "mt50-hard": {
-        "default": (f"{RESULTS}/policy_mt50hard_default_v256_seeds.json", "default256"),  # on the tasks' data
+        "default": (f"{RESULTS}/policy_mt50hard_default_c8_prefix_seeds.json", "default8"),  # on the tasks' data
         "k8-v256": (f"{RESULTS}/policy_mt50hard_seeds.json", "catok8v256"),
         "oat": (f"{RESULTS}/policy_mt50hard_seeds.json", "oat"),
         "bin": (f"{RESULTS}/policy_mt50hard_seeds.json", "bin"),
@@ -78,6 +78,9 @@ DEFAULT_TOKENIZER = "default"
 # How a row is shown in the README (its key otherwise).
 SHOWN = {"default": "`small-lin`, K from the data", "fast": "FAST", "fast-relaxed": "FAST, relaxed",
          "oat": "OAT", "bin": "BIN"}
+
+# How a closed-loop row is shown where it differs: a policy models the default's coarse tokens.
+SHOWN_CLOSED_LOOP = {"default": "`small-lin`, K from the data, its first 8 tokens"}
 
 JSON_PATH = ROOT / RESULTS / "headline.json"
 README_PATH = ROOT / "README.md"
@@ -191,8 +194,8 @@ def _link(path: str) -> str:
     return f"[{shown}]({path})"
 
 
-def _name(tok: str, default: str) -> str:
-    text = SHOWN.get(tok, f"`{tok}`")
+def _name(tok: str, default: str, shown: dict | None = None) -> str:
+    text = (shown or {}).get(tok) or SHOWN.get(tok, f"`{tok}`")
     return f"{text} (default)" if tok == default else text
 
 
@@ -228,10 +231,10 @@ def render(headline: dict) -> str:
         for i, (tok, e) in enumerate(rows.items()):
             cell = tasks if i == 0 else ""
             if e is None:
-                lines.append(f"| {cell} | {_name(tok, default)} | not measured | | | |")
+                lines.append(f"| {cell} | {_name(tok, default, SHOWN_CLOSED_LOOP)} | not measured | | | |")
                 continue
             lines.append(
-                f"| {cell} | {_name(tok, default)} | {_fmt(e['success_mean'])} | {e['seeds']} | "
+                f"| {cell} | {_name(tok, default, SHOWN_CLOSED_LOOP)} | {_fmt(e['success_mean'])} | {e['seeds']} | "
                 f"{_fmt(e['latency_ms'], 'ms') if e['latency_ms'] is not None else 'not measured'} | "
                 f"{_link(e['file'])} |"
             )
