@@ -542,3 +542,10 @@ def test_the_prefix_view_is_a_tokenizer_of_the_first_tokens(tmp_path):
         view.decode(tok.encode(x[:2]))
     with pytest.raises(ValueError, match=r"k in \[1, 8\] tokens, got 9"):
         tok.prefix(9)
+    # The processor (and so AutoProcessor, LeRobot's step) takes the view as it takes any tokenizer.
+    from catok.processor import CATokProcessor
+
+    proc = CATokProcessor(view)
+    out = CATokProcessor.from_pretrained(proc.save_pretrained(tmp_path / "proc"))
+    assert out.num_tokens == 3 and out(x[:6], return_tensors="np").tolist() == ids.tolist()
+    np.testing.assert_allclose(out.decode(ids), view.decode(ids), atol=1e-6)

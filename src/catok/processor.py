@@ -109,7 +109,8 @@ def _check_options(out_of_range: str, range_tolerance: float) -> tuple[str, floa
 def load_action_tokenizer(
     path: str | Path, device: str | torch.device = "cpu"
 ) -> CATokTokenizer | ActionTokenizer:
-    """A CATok folder -> ``CATokTokenizer``; a baseline folder (``tokenizer_type``) -> its own class."""
+    """A CATok folder -> ``CATokTokenizer`` (with ``prefix.json``: the view of its first tokens,
+    ``PrefixTokenizer``); a baseline folder (``tokenizer_type``) -> its own class."""
     path = resolve(path)
     try:
         config = json.loads((path / CONFIG_NAME).read_text())
@@ -121,6 +122,10 @@ def load_action_tokenizer(
         from .baselines import load_tokenizer
 
         return load_tokenizer(path)
+    if (path / "prefix.json").is_file():  # the first k tokens of a CATok folder (catok.coarse)
+        from .coarse import PrefixTokenizer
+
+        return PrefixTokenizer.from_pretrained(path)
     return CATokTokenizer.from_pretrained(path, device=device)
 
 
