@@ -59,24 +59,7 @@ def grid_errors(coef: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_bits: int)
 
 def _greedy(err: np.ndarray, total: int, max_bits: int) -> np.ndarray:
     """Bits per component: each round the 1-4 bits that lower the training error most per bit."""
-    n = err.shape[0]
-    bits, left = np.zeros(n, dtype=np.int64), total
-    rows = np.arange(n)
-    while left > 0:
-        best, arg = 0.0, None
-        for j in range(1, min(4, left) + 1):
-            ok = bits + j <= max_bits
-            if not ok.any():
-                continue
-            gain = np.where(ok, (err[rows, bits] - err[rows, np.minimum(bits + j, max_bits)]) / j, -np.inf)
-            i = int(gain.argmax())
-            if gain[i] > best:
-                best, arg = float(gain[i]), (i, j)
-        if arg is None:
-            break
-        bits[arg[0]] += arg[1]
-        left -= arg[1]
-    return bits
+    return _greedy_from(err, np.zeros(err.shape[0], dtype=np.int64), total, max_bits, max_bits)
 
 
 def _pack(bits: np.ndarray, capacity: int, slots: int) -> list[list[int]]:
@@ -219,8 +202,9 @@ def _stage(err: np.ndarray, start: np.ndarray, num_tokens: int, slots: int, capa
                 members.append(c)
                 assigned.add(c)
             extra[c] += j
-        if not members:  # nothing worth a bit: one binary digit still decodes
-            c = int(np.argmax(np.where(start + extra < max_bits, err[np.arange(len(extra)), start + extra], -1)))
+        left = [c for c in range(len(extra)) if c not in assigned and start[c] < max_bits]
+        if not members and left:  # nothing worth a bit: one binary digit of a new component
+            c = max(left, key=lambda c: err[c, start[c]])
             members.append(c)
             assigned.add(c)
             extra[c] += 1
@@ -244,7 +228,8 @@ def allocate_refined(
     coarse one) or codes a component they left out.
 
     Returns, per token, the (component, bits) of its numbers (at most ``slots``, the most bits
-    first); a component has at most one number in each stage, the coarse digit first."""
+    first; none for a token left nothing to code, which then reads as a constant); a component has
+    at most one number in each stage, the coarse digit first."""
     coef = np.asarray(coef, np.float64)
     if not (isinstance(coarse_tokens, int) and 1 <= coarse_tokens < num_tokens):
         raise ValueError(f"coarse_tokens must be an int in [1, num_tokens - 1 = {num_tokens - 1}], got "
