@@ -288,6 +288,15 @@ def test_train_refuses_a_bad_num_tokens_naming_it(tmp_path, capsys, value):
     assert not (tmp_path / "t").exists()
 
 
+def test_train_refuses_a_bad_eval_max_chunks_naming_it(tmp_path, capsys):
+    argv = ["train", "--data", "metaworld-mt10", "--preset", "tiny", "--out", str(tmp_path / "t"),
+            "--steps", "2", "--no-progress", "--no-eval", "--eval-max-chunks", "0"]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and "--eval-max-chunks must be a positive integer, got 0" in (
+        capsys.readouterr().err)
+
+
 def test_train_default_chooses_the_vocabulary_with_k_and_a_given_one_is_kept(tmp_path, capsys):
     """The default (no preset, no K, no codebook size): the vocabulary is one of sizing.VOCAB_SIZES,
     chosen with K on the validation episodes; config.json, sizing.json and the console agree. A
@@ -300,13 +309,13 @@ def test_train_default_chooses_the_vocabulary_with_k_and_a_given_one_is_kept(tmp
     write_npz(data, generate("joint", num_episodes=30, seed=1))
     given = tmp_path / "given"
     assert main(["train", "--data", str(data), "--codebook-size", "1024", "--out", str(given),
-                 "--steps", "2", "--no-progress", "--no-eval"]) == 0
+                 "--steps", "2", "--no-progress", "--no-eval", "--eval-max-chunks", "64"]) == 0
     choice = json.loads((given / "sizing.json").read_text())
     assert json.loads((given / "config.json").read_text())["quantizer"]["codebook_size"] == 1024
     assert choice["codebook_size"] == 1024 and choice["vocabulary_reason"] == "1024 codes, as given"
     out = tmp_path / "t"
     assert main(["train", "--data", str(data), "--out", str(out),
-                 "--steps", "2", "--no-progress", "--no-eval"]) == 0
+                 "--steps", "2", "--no-progress", "--no-eval", "--eval-max-chunks", "64"]) == 0
     config = json.loads((out / "config.json").read_text())
     choice = json.loads((out / "sizing.json").read_text())
     assert config["quantizer"]["codebook_size"] == choice["codebook_size"] in sizing.VOCAB_SIZES

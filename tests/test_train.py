@@ -185,7 +185,7 @@ def test_codebook_size_auto_keeps_a_grid(tmp_path, capsys):
 
     out = tmp_path / "grid"
     argv = ["train", "--data", "metaworld-mt10", "--preset", "small-rvq", "--codebook-size", "auto",
-            "--steps", "1", "--out", str(out), "--no-progress", "--no-eval"]
+            "--steps", "1", "--out", str(out), "--no-progress", "--no-eval", "--eval-max-chunks", "64"]
     assert main(argv) == 0
     assert "quantizer is a fixed grid whose entries need no training data; keeping its 4096 codes" in (
         capsys.readouterr().out)
@@ -193,6 +193,6 @@ def test_codebook_size_auto_keeps_a_grid(tmp_path, capsys):
     # small-rvq records the discrete dims (MT10's gripper: -1, 0, 0.6, 1); --discrete-levels 0 does not
     levels = json.loads((out / "normalizer.json").read_text())["levels"]
     assert list(levels) == ["3"] and [round(v, 3) for v in levels["3"]] == [-1.0, 0.0, 0.6, 1.0]
-    assert main(argv[:-4] + ["--discrete-levels", "0", "--out", str(tmp_path / "off"), "--no-progress",
-                             "--no-eval"]) == 0
+    assert main(argv[:-6] + ["--discrete-levels", "0", "--out", str(tmp_path / "off"), "--no-progress",
+                             "--no-eval", "--eval-max-chunks", "64"]) == 0
     assert "levels" not in json.loads((tmp_path / "off" / "normalizer.json").read_text())

@@ -87,7 +87,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
 def _overrides(args: argparse.Namespace, train_cfg):
     changes = {
         k: getattr(args, k)
-        for k in ("steps", "batch_size", "lr", "seed", "ema_decay", "discrete_levels")
+        for k in ("steps", "batch_size", "lr", "seed", "ema_decay", "discrete_levels", "eval_max_chunks")
         if getattr(args, k, None) is not None
     }
     if changes.get("steps") is not None:
@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
     t.add_argument("--horizon", type=_positive_int("--horizon"), help="override the preset's H")
+    t.add_argument("--eval-max-chunks", type=_positive_int("--eval-max-chunks"),
+                   help="validate during training on at most this many held-out chunks, evenly spaced "
+                   "(default 2048; the final evaluation, eval.json, uses all of them)")
     t.add_argument("--num-tokens", type=lambda v: v if v == "auto" else _positive_int("--num-tokens")(v),
                    help="K tokens per chunk (a positive integer), or 'auto': the smallest K whose linear "
                    "start reaches --target-vrr on the validation episodes (the default without --preset; "
