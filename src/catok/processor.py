@@ -118,14 +118,12 @@ def load_action_tokenizer(
         raise FileNotFoundError(f"tokenizer folder {str(path)!r} is missing ['{CONFIG_NAME}']") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path / CONFIG_NAME} is not valid JSON: {e}") from e
-    if isinstance(config, dict) and "tokenizer_type" in config:
+    from .coarse import PREFIX_NAME
+
+    if isinstance(config, dict) and "tokenizer_type" in config or (path / PREFIX_NAME).is_file():
         from .baselines import load_tokenizer
 
-        return load_tokenizer(path)
-    if (path / "prefix.json").is_file():  # the first k tokens of a CATok folder (catok.coarse)
-        from .coarse import PrefixTokenizer
-
-        return PrefixTokenizer.from_pretrained(path)
+        return load_tokenizer(path)  # a baseline, or the first tokens of a CATok folder
     return CATokTokenizer.from_pretrained(path, device=device)
 
 

@@ -64,8 +64,8 @@ def load_tokenizer(path: str | Path) -> ActionTokenizer:
         raise ValueError(
             f"{path / CONFIG_NAME} names no tokenizer_type (expected one of {list(_REGISTRY)})"
         )
-    if name == "catok" and (path / "prefix.json").is_file():
-        from ..coarse import PrefixTokenizer
+    from ..coarse import PREFIX_NAME, PrefixTokenizer
 
+    if name == "catok" and (path / PREFIX_NAME).is_file():
         return PrefixTokenizer.from_pretrained(path)  # the first tokens of a CATok folder
     return tokenizer_class(name).from_pretrained(path)

@@ -144,9 +144,8 @@ class LinearCode(nn.Module):
         u = self.linear_numbers(estimate)  # (B, K, d): a component's value at its first digit
         if not self.refine_steps:
             return torch.where(mask, u, values)
-        b = values.shape[0] if values.shape[0] > 1 else estimate.shape[0]
-        v = values.expand(b, -1, -1).flatten(1)
-        a = mask.expand(b, -1, -1).flatten(1)
+        v = values.flatten(1)
+        a = mask.expand_as(values).flatten(1)
         target = u.flatten(1)[:, self.first_slots]  # (B, n)
         used = self.comp_of >= 0
         kept = torch.where(a | ~used, 0.0, v * self.scale)
@@ -159,7 +158,7 @@ class LinearCode(nn.Module):
             put = a[:, numbers] & ~placed[:, comp]
             out[:, numbers] = torch.where(put, rest[:, comp] / self.scale[numbers], out[:, numbers])
             placed[:, comp] |= put
-        return out.view_as(values.expand(b, -1, -1))
+        return out.view_as(values)
 
     def values(self, indices: torch.Tensor) -> torch.Tensor:
         """(B, K) int64 -> (B, K, d) each token's cell midpoints."""
