@@ -93,6 +93,7 @@ def main() -> None:
     ap.add_argument("--codebook-size", help="passed to catok bench: an integer, or 'auto' (the vocabulary "
                     "chosen with K)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "default"))
+    ap.add_argument("--save-tokenizers", help="save each data set's fitted tokenizers to DIR/NAME")
     ap.add_argument("--summarize", action="store_true",
                     help="rewrite the summary from the benches in OUT (their run's load and minutes kept)")
     args = ap.parse_args()
@@ -107,6 +108,8 @@ def main() -> None:
                "--seed", str(args.seed), "--out", str(dest), "--no-plots", "--no-progress"]
         if args.codebook_size:
             cmd += ["--codebook-size", args.codebook_size]
+        if args.save_tokenizers:
+            cmd += ["--save-tokenizers", str(Path(args.save_tokenizers) / name)]
         t0 = time.perf_counter()
         if not args.summarize:
             print("+", " ".join(cmd), flush=True)

@@ -73,8 +73,12 @@ def test_linear_code_starts_as_the_linear_grid_code_by_hand():
     with torch.no_grad():
         ids = model.encode(torch.from_numpy(x))
         for lean in (False, True):
-            got = model.decode(ids, 1, lean=lean).numpy()
-            assert np.abs(got - np.clip(want, -1, 1)).max() < 1e-4, lean
+            got = model._decode(ids, 1, None, None, lean).numpy()  # before the clamp and projection
+            assert np.abs(got - want).max() < 1e-4, lean
+            # decode() clamps and moves into the cells: no chunk farther from x than the clipped read
+            out = model.decode(ids, 1, lean=lean).numpy()
+            far = np.linalg.norm((out - x).reshape(len(x), -1), axis=1)
+            assert (far <= np.linalg.norm((np.clip(want, -1, 1) - x).reshape(len(x), -1), axis=1) + 1e-5).all()
     # The allocated code is finer than the same bits as fixed levels (8, 8, 4) on every token.
     fixed = _linear_grid_code(x, (8, 8, 4), groups=6, stages=1)
     assert ((want - x) ** 2).mean() < ((fixed - x) ** 2).mean()
@@ -82,9 +86,9 @@ def test_linear_code_starts_as_the_linear_grid_code_by_hand():
     wide_state, wide = _fitted(cfg, x, margin=0.25)
     wide.eval()
     with torch.no_grad():
-        got = wide.decode(wide.encode(torch.from_numpy(x)), 1).numpy()
+        got = wide._decode(wide.encode(torch.from_numpy(x)), 1, None, None, False).numpy()
     want_wide = _linear_grid_code(x, wide_state.token_levels, groups=6, stages=1, margin=0.25)
-    assert np.abs(got - np.clip(want_wide, -1, 1)).max() < 1e-4
+    assert np.abs(got - want_wide).max() < 1e-4
     assert np.abs(want_wide - want).max() > 1e-3  # a different grid
     with pytest.raises(ValueError, match=r"margin must be in \[0, 1\], got 2"):
         fit_linear_code(torch.from_numpy(x), 6, 3, 256, margin=2)
@@ -245,7 +249,8 @@ def test_pattern_token_codes_the_discrete_dims_exactly_and_the_rest_linearly():
         other = x.copy()
         other[:, :, 2] = 0
         want = _linear_grid_code(other, state.token_levels[1:], groups=3, stages=1)
-        assert np.abs(got[:, :, :2] - np.clip(want[:, :, :2], -1, 1)).max() < 1e-4
+        got = model._decode(ids, 1, None, None, False).numpy()  # before the clamp and projection
+        assert np.abs(got[:, :, :2] - want[:, :, :2]).max() < 1e-4
         # Token 0 left out (prefix decoding): the dims are the network's, not a pattern.
         keep = torch.ones_like(ids, dtype=torch.bool)
         keep[:, 0] = False
@@ -549,3 +554,32 @@ def test_the_prefix_view_is_a_tokenizer_of_the_first_tokens(tmp_path):
     out = CATokProcessor.from_pretrained(proc.save_pretrained(tmp_path / "proc"))
     assert out.num_tokens == 3 and out(x[:6], return_tensors="np").tolist() == ids.tolist()
     np.testing.assert_allclose(out.decode(ids), view.decode(ids), atol=1e-6)
+
+
+def test_decoding_moves_into_the_ids_cells_and_no_chunk_gets_farther_from_its_truth():
+    """LinearCode.project: every chunk with the ids (its truth too, beyond the grid or not, with any
+    prefix kept) is left where it is; a decoder whose output strays from the cells is brought back,
+    each chunk no farther from its truth than the plain decode (1 and 10 steps), most nearer."""
+    x = torch.from_numpy(_smooth_chunks(n=400, dims=4))
+    cfg = _lincode_config(num_tokens=8, numbers=3, codebook_size=256, action_dim=4)
+    state = fit_linear_code(x[:300], 8, 3, 256, margin=0.0, coarse_tokens=3)
+    torch.manual_seed(0)
+    model = CATokModel(cfg, state).eval()
+    held = torch.cat([x[300:], (1.5 * x[300:320]).clamp(-1, 1)])  # the last 20 partly beyond the grid
+    code = model.quantizer
+    assert bool(code.beyond_grid(held[-20:]).any())
+    ids = model.encode(held)
+    for k in (None, 1, 3, 5):
+        keep = None if k is None else (torch.arange(8)[None] < k).expand_as(ids)
+        torch.testing.assert_close(code.project(held, ids, keep), held, atol=1e-5, rtol=0)
+    with torch.no_grad():
+        for p in model.decoder.parameters():  # a decoder whose correction leaves the cells
+            p.add_(0.05 * torch.randn_like(p))
+        for steps in (1, 10):
+            raw = code.write_patterns(model._decode(ids, steps, None, None, False), ids, None).clamp(-1, 1)
+            out = model.decode(ids, steps, lean=False)
+            before = (raw - held).flatten(1).norm(dim=1)
+            after = (out - held).flatten(1).norm(dim=1)
+            assert bool((after <= before + 1e-5).all()), (after - before).max()
+            assert float((after < before - 1e-6).float().mean()) > 0.5
+            assert out.abs().max() <= 1.0

@@ -29,6 +29,9 @@ from .lean import LeanCache, LeanTables, decode_lean
 from .lincode import LinearCode, LinearCodeState
 from .quantizer import make_quantizer
 
+# Rounds of (move into the ids' cells, clamp to [-1, 1]) after a linear code's decode.
+PROJECTION_ROUNDS = 2
+
 
 def dct_matrix(n: int) -> torch.Tensor:
     """Orthonormal DCT-II matrix M (n, n): dct(x) = M @ x along time (matches scipy norm='ortho')."""
@@ -165,14 +168,26 @@ class CATokModel(nn.Module):
         neutral value conditional annealing uses -- for prefix decoding and token removal.
         ``lean``: the lean path (True; it needs eval mode and no autograd, else the plain one runs)
         or the plain one (False); None: ``lean_decode``.
-        With ``config.decode_clamp`` the result is clamped to [-1, 1], the range of every
+        A linear code's decode is moved into the cells its ids name (``LinearCode.project``), which
+        brings no chunk farther from its ground truth (alternated with the clamp below,
+        ``PROJECTION_ROUNDS`` times). With ``config.decode_clamp`` the result is clamped to [-1, 1],
+        the range of every
         normalized chunk (the normalizer clips to it), so the clamp never moves a chunk away from
         its ground truth.
         """
         x = self._decode(indices, num_steps, x0, keep, lean)
-        if self.linear:  # token 0 names the discrete dims' pattern exactly
-            x = self.quantizer.write_patterns(x, indices, keep)
-        return x.clamp(-1.0, 1.0) if self.config.decode_clamp else x
+        clamp = self.config.decode_clamp
+        if not self.linear:
+            return x.clamp(-1.0, 1.0) if clamp else x
+        x = self.quantizer.write_patterns(x, indices, keep)  # token 0 names the discrete dims' pattern
+        if not clamp:
+            return self.quantizer.project(x, indices, keep)
+        # Alternating the two projections (both sets hold the ground truth) brings no chunk farther
+        # from it than the clamp alone, and ends in [-1, 1].
+        x = x.clamp(-1.0, 1.0)
+        for _ in range(PROJECTION_ROUNDS):
+            x = self.quantizer.project(x, indices, keep).clamp(-1.0, 1.0)
+        return x
 
     def _decode(
         self,

@@ -184,6 +184,36 @@ class LinearCode(nn.Module):
         z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
         return (z.abs() > 1.0 + 1e-6).any(dim=1)
 
+    def project(self, x: torch.Tensor, indices: torch.Tensor, keep: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """Decoded (B, H, D) -> the nearest chunk whose ids are ``indices`` (B, K): each principal
+        component whose digits ``keep`` keeps (all: None; a further digit counts with its parents
+        only) is moved into its cell, the outer cells of the grid left open outward (a chunk beyond
+        the grid has its component there). Every chunk with these ids lies in that set, and the
+        components are orthonormal, so the move brings a decoded chunk no farther from any chunk
+        the ids can code, its ground truth included (beyond the paper; docs/recipe.md)."""
+        v = self.values(indices).flatten(1).to(x.dtype)  # (B, K*d) the digits' cell midpoints
+        kept = torch.ones_like(v, dtype=torch.bool) if keep is None else (
+            keep[..., None].expand(-1, -1, self.per_token).flatten(1).expand(v.shape[0], -1))
+        valid = torch.zeros_like(kept)
+        valid[:, self.first_slots] = kept[:, self.first_slots]
+        for numbers, parents in self.refine_steps:
+            valid[:, numbers] = kept[:, numbers] & valid[:, parents]
+        used = self.comp_of >= 0
+        n = self.first_slots.shape[0]
+        centre = torch.zeros(v.shape[0], n, dtype=x.dtype, device=x.device).index_add_(
+            1, self.comp_of[used], torch.where(valid, v * self.scale, 0.0)[:, used])
+        width = torch.where(valid, (self.scale / self.flat_levels).to(x.dtype), torch.inf)[:, used]
+        half = torch.full_like(centre, torch.inf).scatter_reduce_(
+            1, self.comp_of[used].expand_as(width), width, "amin")
+        eps = 1e-6
+        low = torch.where(centre - half <= -1.0 + eps, -torch.inf, centre - half)
+        high = torch.where(centre + half >= 1.0 - eps, torch.inf, centre + half)
+        flat = x.flatten(1)
+        c = F.linear(flat, self.enc_w[self.first_slots], self.enc_b[self.first_slots])  # (B, n) unclipped
+        delta = torch.minimum(torch.maximum(c, low), high) - c
+        return (flat + delta @ self.read_w[:, self.first_slots].T).view_as(x)
+
     def read(self, values: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
         """(B, K, d) cell midpoints, (B or 1, K) bool (None: all) -> (B, H, D) the linear decode."""
         if active is not None:
