@@ -142,10 +142,6 @@ def test_train_auto_saves_the_choice_and_the_card_shows_it(tmp_path):
     result = train(data, cfg, tcfg, tmp_path / "tok", progress=False, num_tokens="auto", target_vrr=0.8)
     saved = json.loads((tmp_path / "tok" / "sizing.json").read_text())
     assert saved["num_tokens"] == result.tokenizer.num_tokens == result.sizing["num_tokens"]
-    # The grid margin is chosen with K and the linear code is fitted with it.
-    assert [c["margin"] for c in saved["margin_candidates"]] == sorted({tcfg.linear_code_margin, *sizing.MARGINS})
-    trained = json.loads((tmp_path / "tok" / "checkpoint" / "train_config.json").read_text())
-    assert trained["linear_code_margin"] == saved["margin"]
     tok = CATokTokenizer.from_pretrained(tmp_path / "tok")
     assert tok.num_tokens == saved["num_tokens"] and tok.sizing == saved
     card = model_card(tok)
@@ -209,7 +205,7 @@ def test_few_held_out_episodes_are_sized_by_cross_validation_and_many_are_not():
     norm = fit_normalizer(data, np.arange(7), 0, max_levels=8)
     cfg, _ = _tiny_default(data.action_dim)
     train, val = ChunkDataset(data, np.arange(7), 20), ChunkDataset(data, np.array([7]), 20)
-    _, choice = sizing.size_config(cfg, train, val, norm, margin=0.1, max_tokens=12, margins=())
+    _, choice = sizing.size_config(cfg, train, val, norm, margin=0.1, max_tokens=12)
     assert choice["folds"] == sizing.MAX_FOLDS
     assert choice["val_chunks"] == len(ChunkDataset(data, None, 20))
     assert "cross-validation folds" in sizing.describe(choice)
@@ -222,36 +218,3 @@ def test_few_held_out_episodes_are_sized_by_cross_validation_and_many_are_not():
     _, single = sizing.size_config(cfg, ChunkDataset(many, np.arange(8), 20),
                                    ChunkDataset(many, np.arange(8, 12), 20), norm, margin=0.1, max_tokens=12)
     assert single["folds"] == 1 and single["val_chunks"] == len(ChunkDataset(many, np.arange(8, 12), 20))
-
-
-def _choice(k, met, vrr05=1.0, vrr02=1.0):
-    target = 0.9 if met else 1.01
-    return {"num_tokens": k, "linear_start": _score(vrr02, vrr05), "target": {"vrr@0.02": target, "vrr@0.05": 0.9}}
-
-
-def test_the_margin_that_reaches_the_target_with_the_fewest_tokens_is_kept():
-    """_pick_margin: the fewest tokens among the margins that reach the target, the narrower on a
-    tie; where none does, the most precise plateau; a bad margin is refused naming it."""
-    assert sizing._pick_margin({0.1: _choice(30, True), 0.25: _choice(26, True), 0.5: _choice(20, False)}) == 0.25
-    assert sizing._pick_margin({0.1: _choice(26, True), 0.25: _choice(26, True)}) == 0.1
-    assert sizing._pick_margin({0.1: _choice(40, False, 0.95), 0.5: _choice(44, False, 0.99)}) == 0.5
-    with pytest.raises(ValueError, match=r"grid margins must be numbers in \[0, 1\], got \(0.1, 2\)"):
-        sizing._margin_candidates((0.1, 2))
-    data = generate("teleop", num_episodes=12, seed=5, mean_length=60)
-    from catok.data.episodes import ChunkDataset
-    from catok.train import fit_normalizer
-
-    norm = fit_normalizer(data, np.arange(9), 0, max_levels=8)
-    cfg, _ = _tiny_default(data.action_dim)
-    train, val = ChunkDataset(data, np.arange(9), 20), ChunkDataset(data, np.arange(9, 12), 20)
-    _, choice = sizing.size_config(cfg, train, val, norm, margin=0.1, max_tokens=24)
-    cands = {c["margin"]: c for c in choice["margin_candidates"]}
-    assert sorted(cands) == sorted({0.1, *sizing.MARGINS}) and choice["margin"] in cands
-    met = [c["num_tokens"] for c in cands.values() if c["meets_target"]]
-    if met:
-        assert choice["num_tokens"] == min(met) and cands[choice["margin"]]["meets_target"]
-    assert choice["num_tokens"] == cands[choice["margin"]]["num_tokens"]
-    assert f"on a grid of margin {choice['margin']:g}" in sizing.describe(choice)
-    tcfg = get_preset(sizing.DEFAULT_PRESET).train
-    assert sizing.with_margin(tcfg, choice).linear_code_margin == choice["margin"]
-    assert sizing.with_margin(tcfg, None) is tcfg

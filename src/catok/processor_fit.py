@@ -62,7 +62,7 @@ def fit_processor(
     from .evaluate import evaluate_tokenizer
     from .normalize import QuantileNormalizer
     from .presets import get_preset
-    from .sizing import DEFAULT_PRESET, VOCAB_SIZES, parse_num_tokens, size_config, with_margin
+    from .sizing import DEFAULT_PRESET, VOCAB_SIZES, parse_num_tokens, size_config
     from .train import train_on_chunks
 
     chunks = _as_chunks(action_data, time_horizon, action_dim)
@@ -96,7 +96,6 @@ def fit_processor(
                                         target_vrr=target_vrr,
                                         vocab_sizes=VOCAB_SIZES if vocab_size is None and preset is None else None)
         logger.info("fit: K=%d chosen from the data", choice["num_tokens"])
-        train_cfg = with_margin(train_cfg, choice)
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="catok-fit-"))
     result = train_on_chunks(
         tr, model_cfg, train_cfg, normalizer=normalizer, val_chunks=val if n_val else None, out_dir=out,

@@ -67,12 +67,6 @@ VOCAB_SIZES = (256, 1024, 4096)
 # target VRRs (one chunk in 200): on MT10 the 256-code default, 0.004 short at the cap, succeeds in
 # closed loop in more episodes than with 1024 or 4096 codes (docs/recipe.md, "The vocabulary").
 VOCAB_PLATEAU = 0.005
-# The grid margins (``TrainConfig.linear_code_margin``) the default chooses from with K, beside the
-# config's own: a wider grid clips fewer held-out chunks beyond the training range (a held-out
-# episode in new configurations), with coarser cells for every chunk. K is chosen for each, and
-# the margin that reaches the target with the fewest tokens is kept (docs/recipe.md, "A margin on
-# the grid"; benchmarks/results/sizing_margin.md).
-MARGINS = (0.1, 0.25, 0.5)
 
 
 def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
@@ -165,16 +159,14 @@ def _evenly(a: np.ndarray, n: int) -> np.ndarray:
 def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.ndarray | None, normalizer, *,
                       discrete_dims=(), margin: float = 0.0, target_vrr: float | None = None,
                       max_tokens: int | None = None, train_chunks: int = 20_000, folds=None,
-                      vocab_sizes=None, fast: dict | None = None, beat: int | None = None) -> dict:
+                      vocab_sizes=None) -> dict:
     """Choose K for ``model_config`` (a linear-code config) from raw training and validation chunks
     (N, H, D), or from ``folds``, a list of (raw training, raw validation) pairs whose validation
     chunks are pooled (cross-validation; ``train_raw`` and ``val_raw`` are then None); see the module
     docstring. ``target_vrr`` sets both VRR@0.02 and VRR@0.05 targets; ``max_tokens`` caps the
     candidates; ``vocab_sizes`` (codebook sizes, e.g. ``VOCAB_SIZES``) chooses the vocabulary too,
-    None keeps the config's; ``fast``: FAST's scores on the same chunks, from an earlier choice
-    (computed where None); ``beat``: only a K below it is wanted (the config's vocabulary): where
-    K = ``beat`` - 1 misses the target no search is made and the choice's ``num_tokens`` is None.
-    Returns the choice as a JSON-ready dict (``codebook_size`` the vocabulary chosen or kept)."""
+    None keeps the config's. Returns the choice as a JSON-ready dict (``codebook_size`` the
+    vocabulary chosen or kept)."""
     folds = [(train_raw, val_raw)] if folds is None else list(folds)
     if not folds or any(v is None or len(v) == 0 for _, v in folds):
         raise ValueError("choosing K needs validation chunks: the split holds out no episode "
@@ -187,7 +179,7 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     def normalize(a: np.ndarray) -> np.ndarray:
         return normalizer.normalize(torch.from_numpy(np.asarray(a, np.float32))).numpy()
 
-    fast = fast_reference(folds, normalize) if fast is None else fast
+    fast = fast_reference(folds, normalize)
     if target_vrr is None:
         target, source = {f"vrr@{s}": fast[f"vrr@{s}"] for s in SIGMAS}, "FAST on the validation chunks"
     else:
@@ -199,12 +191,6 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     low = MIN_TOKENS + (1 if discrete_dims else 0)  # the pattern token takes one of them
     high = max(high, low)
     x_folds = [(torch.from_numpy(normalize(t)), torch.from_numpy(normalize(v))) for t, v in folds]
-    if beat is not None:  # precision grows with K: below beat - 1 nothing reaches the target either
-        probe = linear_start_score(model_config, beat - 1, x_folds, discrete_dims, margin) if beat - 1 >= low else {}
-        if not (probe and _meets(probe, target)):
-            return {"num_tokens": None, "codebook_size": model_config.quantizer.codebook_size,
-                    "probe": {"num_tokens": beat - 1, **probe}, "target": {**target, "source": source}, "fast": fast,
-                    "seconds": time.perf_counter() - t0}
     sizes = _vocab_candidates(vocab_sizes, model_config.quantizer.codebook_size)
     # A smaller vocabulary is kept where its linear start at the cap comes within VOCAB_PLATEAU of
     # the target (one chunk in 200); K is then chosen for it as for a given vocabulary.
@@ -261,24 +247,6 @@ def choose_num_tokens(model_config, train_raw: np.ndarray | None, val_raw: np.nd
     return choice
 
 
-def _margin_candidates(margins) -> tuple[float, ...]:
-    """The grid margins to try, narrowest first; each must be a number in [0, 1]."""
-    if any(isinstance(m, bool) or not isinstance(m, int | float) or not 0.0 <= m <= 1.0 for m in margins):
-        raise ValueError(f"grid margins must be numbers in [0, 1], got {margins!r}")
-    return tuple(sorted({float(m) for m in margins}))
-
-
-def _pick_margin(sized: dict) -> float:
-    """The margin of {margin: choice} whose K reaches its target with the fewest tokens (the
-    narrower on a tie); where none reaches it, the one whose linear start is the most precise."""
-    sized = {m: c for m, c in sized.items() if c["num_tokens"] is not None}
-    met = [m for m, c in sized.items() if _meets(c["linear_start"], c["target"])]
-    if met:
-        return min(met, key=lambda m: (sized[m]["num_tokens"], m))
-    start = {m: c["linear_start"] for m, c in sized.items()}
-    return max(sized, key=lambda m: (start[m]["vrr@0.05"], start[m]["vrr@0.02"], -sized[m]["num_tokens"], -m))
-
-
 def _vocab_candidates(vocab_sizes, given: int) -> tuple[int, ...]:
     """The codebook sizes to try, smallest first (``(given,)`` where ``vocab_sizes`` is None)."""
     if vocab_sizes is None:
@@ -294,12 +262,6 @@ def describe(choice: dict) -> str:
     f, s, t = choice["fast"], choice["linear_start"], choice["target"]
     folds = choice.get("folds", 1)
     vocab = f" of {choice['codebook_size']} codes ({choice['vocabulary_reason']})" if "codebook_size" in choice else ""
-    if choice.get("margin_candidates"):
-        vocab += (f", on a grid of margin {choice['margin']:g} (K for each margin tried: "
-                  + ", ".join(f"{c['margin']:g}: " + (f"{c['num_tokens']}" + ("" if c["meets_target"] else " short")
-                                                        if c["num_tokens"] is not None else
-                                                        f"short at {c['probe']['num_tokens']}")
-                              for c in choice["margin_candidates"]) + ")")
     return (
         f"K={choice['num_tokens']} tokens per chunk{vocab}, chosen on {choice['val_chunks']} validation chunks"
         + (f" ({folds} cross-validation folds of the episodes)" if folds > 1 else "")
@@ -365,17 +327,12 @@ def _folds_for(train_chunks, val_chunks, sample: int):
 
 def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: float,
                 target_vrr: float | None = None, max_tokens: int | None = None, sample: int = 20_000,
-                vocab_sizes=None, margins=MARGINS):
+                vocab_sizes=None):
     """``model_config`` with K, and the vocabulary unless ``vocab_sizes`` is None (a codebook size
     the user gave), chosen by :func:`choose_num_tokens` on ``train_chunks`` and
     ``val_chunks`` (datasets with ``len`` and ``chunks(idx)``, or raw arrays), and the choice. Chunk
     datasets whose validation split holds fewer than ``MIN_VAL_EPISODES`` episodes are sized by
-    cross-validation over all their episodes (:func:`episode_folds`).
-
-    The grid margin is chosen too, from ``margin`` (the config's) and ``margins`` (empty: ``margin``
-    alone): K is chosen for each, and the margin whose K reaches the target with the fewest tokens is
-    kept (the narrower on a tie; where none reaches it, the one whose plateau is the most precise).
-    It is ``choice["margin"]``, which the linear code must be fitted with (:func:`with_margin`)."""
+    cross-validation over all their episodes (:func:`episode_folds`)."""
     if model_config.quantizer.kind != "linear":
         raise ValueError("--num-tokens auto sizes the linear code path (the default, "
                          f"{DEFAULT_PRESET!r}); this config has "
@@ -390,37 +347,14 @@ def size_config(model_config, train_chunks, val_chunks, normalizer, *, margin: f
     if val_chunks is None or len(val_chunks) == 0:
         raise ValueError("--num-tokens auto chooses K on validation episodes, and this split holds none "
                          "out (val_fraction 0, or too few episodes); give --num-tokens K")
-    kwargs = dict(discrete_dims=normalizer.discrete_dims, target_vrr=target_vrr, max_tokens=max_tokens,
-                  vocab_sizes=vocab_sizes)
+    kwargs = dict(discrete_dims=normalizer.discrete_dims, margin=margin, target_vrr=target_vrr,
+                  max_tokens=max_tokens, vocab_sizes=vocab_sizes)
     folds = _folds_for(train_chunks, val_chunks, sample)
-    if folds is None:
-        args = (rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS))
+    if folds is not None:
+        choice = choose_num_tokens(model_config, None, None, normalizer, folds=folds, **kwargs)
     else:
-        args, kwargs["folds"] = (None, None), folds
-    # K and the vocabulary with the config's margin; then each other margin, at that vocabulary, is
-    # kept where it reaches the target with fewer tokens (only K - 1 is tried where it cannot).
-    first = choose_num_tokens(model_config, *args, normalizer, margin=margin, **kwargs)
-    sized = {margin: first}
-    met = _meets(first["linear_start"], first["target"])
-    best = first["num_tokens"]
-    fixed = model_config.replace(quantizer=dataclasses.replace(model_config.quantizer,
-                                                               codebook_size=first["codebook_size"]))
-    for m in _margin_candidates((margin, *(margins or ()))):
-        if m != margin:
-            sized[m] = choose_num_tokens(fixed, *args, normalizer, margin=m, fast=first["fast"],
-                                         beat=best if met else None, **{**kwargs, "vocab_sizes": None})
-            if met and sized[m]["num_tokens"] is not None:
-                best = min(best, sized[m]["num_tokens"])
-    kept = _pick_margin(sized)
-    choice = {**sized[kept], "margin": kept, "seconds": sum(c["seconds"] for c in sized.values())}
-    if kept != margin:  # the vocabulary was chosen with the config's margin
-        choice.update({k: first[k] for k in ("vocabulary_reason", "vocabulary_candidates")})
-    if len(sized) > 1:
-        choice["margin_candidates"] = [
-            {"margin": m, "num_tokens": c["num_tokens"], "codebook_size": c["codebook_size"],
-             "meets_target": c["num_tokens"] is not None and _meets(c["linear_start"], c["target"]),
-             **(c["linear_start"] if c["num_tokens"] is not None else {"probe": c["probe"]})}
-            for m, c in sorted(sized.items())]
+        choice = choose_num_tokens(model_config, rows(train_chunks, sample), rows(val_chunks, MAX_VAL_CHUNKS),
+                                   normalizer, **kwargs)
     quantizer = dataclasses.replace(model_config.quantizer, codebook_size=choice["codebook_size"])
     return model_config.replace(quantizer=quantizer).with_num_tokens(choice["num_tokens"]), choice
 
@@ -436,14 +370,6 @@ def size_on_chunks(model_config, chunks: np.ndarray, normalizer, *, margin: floa
                                  target_vrr=target_vrr, vocab_sizes=vocab_sizes)
     logger.info("num_tokens auto: %s", describe(choice))
     return config, choice
-
-
-def with_margin(train_config, choice: dict | None):
-    """``train_config`` with the grid margin ``choice`` kept (unchanged without a choice, or with
-    one saved before the margin was chosen)."""
-    if not choice or "margin" not in choice:
-        return train_config
-    return train_config.replace(linear_code_margin=float(choice["margin"]))
 
 
 def card_lines(choice: dict | None) -> list[str]:

@@ -203,8 +203,7 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
                                                                  target_vrr=target_vrr, vocab_sizes=vocab_sizes)
         elif num_tokens is not None:
             self.config = self.config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
-        cfg = sizing.with_margin(base, self.sizing if sizing.parse_num_tokens(num_tokens) == "auto" else None
-                                 ).replace(val_fraction=0.0, seed=seed)
+        cfg = base.replace(val_fraction=0.0, seed=seed)
         total = int(steps) if steps is not None else cfg.steps
         if steps is not None and total <= 0:
             raise ValueError(f"steps must be positive, got {steps!r}")

@@ -384,7 +384,6 @@ def train(
     model_config, choice = sizing.resolve_num_tokens(model_config, num_tokens, target_vrr, out, resume,
                                                      train_ds, val_ds, normalizer, cfg.linear_code_margin,
                                                      vocab_sizes)
-    cfg = sizing.with_margin(cfg, choice)
     x_val = None
     if val_ds is not None:
         pick = np.linspace(0, len(val_ds) - 1, min(cfg.eval_max_chunks, len(val_ds))).astype(np.int64)
@@ -437,7 +436,6 @@ def train_on_chunks(
         model_config, choice = sizing.size_on_chunks(model_config, chunks, normalizer,
                                                      margin=train_config.linear_code_margin,
                                                      target_vrr=target_vrr)
-        train_config = sizing.with_margin(train_config, choice)
     elif num_tokens is not None:
         model_config = model_config.with_num_tokens(sizing.parse_num_tokens(num_tokens))
     split = {"train": "<in-memory chunks>", "num_train_chunks": len(chunks),
