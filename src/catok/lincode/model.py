@@ -186,12 +186,13 @@ class LinearCode(nn.Module):
 
     def project(self, x: torch.Tensor, indices: torch.Tensor, keep: torch.Tensor | None = None
                 ) -> torch.Tensor:
-        """Decoded (B, H, D) -> the nearest chunk whose ids are ``indices`` (B, K): each principal
-        component whose digits ``keep`` keeps (all: None; a further digit counts with its parents
-        only) is moved into its cell, the outer cells of the grid left open outward (a chunk beyond
-        the grid has its component there). Every chunk with these ids lies in that set, and the
-        components are orthonormal, so the move brings a decoded chunk no farther from any chunk
-        the ids can code, its ground truth included (beyond the paper; docs/recipe.md)."""
+        """Decoded (B, H, D) -> the nearest chunk whose principal components lie in the cells the
+        ids ``indices`` (B, K) name: each component whose digits ``keep`` keeps (all: None; a
+        further digit counts with its parents only) is moved into its cell, the outer cells of the
+        grid open outward (a chunk beyond the grid has its component there). Every chunk with these
+        ids lies in that set, and the components are orthonormal, so the move brings a decoded
+        chunk no farther from any chunk the ids can code, its ground truth included (beyond the
+        paper; docs/recipe.md, "Multi-step decoding of the linear code")."""
         v = self.values(indices).flatten(1).to(x.dtype)  # (B, K*d) the digits' cell midpoints
         kept = torch.ones_like(v, dtype=torch.bool) if keep is None else (
             keep[..., None].expand(-1, -1, self.per_token).flatten(1).expand(v.shape[0], -1))
