@@ -571,7 +571,7 @@ def test_decoding_moves_into_the_ids_cells_and_no_chunk_gets_farther_from_its_tr
     ids = model.encode(held)
     for k in (None, 1, 3, 5):
         keep = None if k is None else (torch.arange(8)[None] < k).expand_as(ids)
-        torch.testing.assert_close(code.project(held, ids, keep), held, atol=1e-5, rtol=0)
+        torch.testing.assert_close(code.project(held, code.cell_bounds(ids, keep)), held, atol=1e-5, rtol=0)
     with torch.no_grad():
         for p in model.decoder.parameters():  # a decoder whose correction leaves the cells
             p.add_(0.05 * torch.randn_like(p))

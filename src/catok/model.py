@@ -168,7 +168,8 @@ class CATokModel(nn.Module):
         neutral value conditional annealing uses -- for prefix decoding and token removal.
         ``lean``: the lean path (True; it needs eval mode and no autograd, else the plain one runs)
         or the plain one (False); None: ``lean_decode``.
-        A linear code's decode is moved into the cells its ids name (``LinearCode.project``), which
+        A linear code's decode is moved into the cells its ids name (``LinearCode.cell_bounds``,
+        ``LinearCode.project``), which
         brings no chunk farther from its ground truth (alternated with the clamp below,
         ``PROJECTION_ROUNDS`` times). With ``config.decode_clamp`` the result is clamped to [-1, 1],
         the range of every
@@ -180,13 +181,14 @@ class CATokModel(nn.Module):
         if not self.linear:
             return x.clamp(-1.0, 1.0) if clamp else x
         x = self.quantizer.write_patterns(x, indices, keep)  # token 0 names the discrete dims' pattern
+        bounds = self.quantizer.cell_bounds(indices, keep)
         if not clamp:
-            return self.quantizer.project(x, indices, keep)
+            return self.quantizer.project(x, bounds)
         # Alternating the two projections (both sets hold the ground truth) brings no chunk farther
         # from it than the clamp alone, and ends in [-1, 1].
         x = x.clamp(-1.0, 1.0)
         for _ in range(PROJECTION_ROUNDS):
-            x = self.quantizer.project(x, indices, keep).clamp(-1.0, 1.0)
+            x = self.quantizer.project(x, bounds).clamp(-1.0, 1.0)
         return x
 
     def _decode(

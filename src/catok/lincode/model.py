@@ -90,6 +90,19 @@ class LinearCode(nn.Module):
         self.register_buffer("scale", scale.float(), persistent=False)
         self.register_buffer("comp_of", comp_of, persistent=False)
         self.register_buffer("first_slots", torch.tensor(state.slots, dtype=torch.long), persistent=False)
+        # For ``cell_bounds`` / ``project``: each number's weight in its component's value (K*d, n),
+        # each component's finest cell half-width with every digit kept (n,), and the encoding map
+        # and read of the components' values.
+        n = len(state.slots)
+        used = comp_of >= 0
+        comp_sum = torch.zeros(k * d, n, dtype=torch.float64)
+        comp_sum[used.nonzero()[:, 0], comp_of[used]] = scale[used]
+        finest = torch.full((n,), torch.inf, dtype=torch.float64).scatter_reduce(
+            0, comp_of[used], (scale / flat_levels)[used], "amin")
+        first = list(state.slots)
+        for name, tensor in (("comp_sum", comp_sum), ("finest_half", finest), ("comp_enc_w", enc_w[first]),
+                             ("comp_enc_b", enc_b[first]), ("comp_read", read_w[:, first].T)):
+            self.register_buffer(name, tensor.float().contiguous(), persistent=False)
         values, token_book, levels, place = value_tables(state.token_levels, q.codebook_size)
         for name, tensor in (("enc_w", enc_w), ("enc_b", enc_b), ("read_w", read_w), ("read_b", const),
                              ("codebook", values), ("levels", levels)):
@@ -184,36 +197,43 @@ class LinearCode(nn.Module):
         z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
         return (z.abs() > 1.0 + 1e-6).any(dim=1)
 
-    def project(self, x: torch.Tensor, indices: torch.Tensor, keep: torch.Tensor | None = None
-                ) -> torch.Tensor:
-        """Decoded (B, H, D) -> the nearest chunk whose principal components lie in the cells the
-        ids ``indices`` (B, K) name: each component whose digits ``keep`` keeps (all: None; a
-        further digit counts with its parents only) is moved into its cell, the outer cells of the
-        grid open outward (a chunk beyond the grid has its component there). Every chunk with these
-        ids lies in that set, and the components are orthonormal, so the move brings a decoded
-        chunk no farther from any chunk the ids can code, its ground truth included (beyond the
-        paper; docs/recipe.md, "Multi-step decoding of the linear code")."""
-        v = self.values(indices).flatten(1).to(x.dtype)  # (B, K*d) the digits' cell midpoints
-        kept = torch.ones_like(v, dtype=torch.bool) if keep is None else (
-            keep[..., None].expand(-1, -1, self.per_token).flatten(1).expand(v.shape[0], -1))
-        valid = torch.zeros_like(kept)
-        valid[:, self.first_slots] = kept[:, self.first_slots]
-        for numbers, parents in self.refine_steps:
-            valid[:, numbers] = kept[:, numbers] & valid[:, parents]
-        used = self.comp_of >= 0
-        n = self.first_slots.shape[0]
-        centre = torch.zeros(v.shape[0], n, dtype=x.dtype, device=x.device).index_add_(
-            1, self.comp_of[used], torch.where(valid, v * self.scale, 0.0)[:, used])
-        width = torch.where(valid, (self.scale / self.flat_levels).to(x.dtype), torch.inf)[:, used]
-        half = torch.full_like(centre, torch.inf).scatter_reduce_(
-            1, self.comp_of[used].expand_as(width), width, "amin")
+    def cell_bounds(self, indices: torch.Tensor, keep: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, K) ids -> (B, n) lower and upper bounds of each principal component's value (in the
+        units of its first number) in the cells the ids name: the finest cell of the digits ``keep``
+        keeps (all: None; a further digit counts with its parents only), -inf / +inf for a
+        component with no digit kept and on the open side of the grid's outer cells (a chunk
+        beyond the grid has its component there)."""
+        v = self.values(indices).flatten(1)  # (B, K*d) the digits' cell midpoints
+        if keep is None:
+            centre = v @ self.comp_sum
+            half = self.finest_half.expand_as(centre)
+        else:
+            kept = keep[..., None].expand(-1, -1, self.per_token).flatten(1).expand(v.shape[0], -1)
+            valid = torch.zeros_like(kept)
+            valid[:, self.first_slots] = kept[:, self.first_slots]
+            for numbers, parents in self.refine_steps:
+                valid[:, numbers] = kept[:, numbers] & valid[:, parents]
+            centre = torch.where(valid, v, 0.0) @ self.comp_sum
+            used = self.comp_of >= 0
+            width = torch.where(valid, self.scale / self.flat_levels, torch.inf)[:, used]
+            half = torch.full_like(centre, torch.inf).scatter_reduce_(
+                1, self.comp_of[used].expand_as(width), width, "amin")
         eps = 1e-6
         low = torch.where(centre - half <= -1.0 + eps, -torch.inf, centre - half)
         high = torch.where(centre + half >= 1.0 - eps, torch.inf, centre + half)
+        return low, high
+
+    def project(self, x: torch.Tensor, bounds: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Decoded (B, H, D) -> the nearest chunk whose principal components lie within ``bounds``
+        (``cell_bounds`` of its ids). Every chunk with those ids lies in that set, and the
+        components are orthonormal, so the move brings a decoded chunk no farther from any chunk
+        the ids can code, its ground truth included (beyond the paper; docs/recipe.md,
+        "Multi-step decoding of the linear code")."""
         flat = x.flatten(1)
-        c = F.linear(flat, self.enc_w[self.first_slots], self.enc_b[self.first_slots])  # (B, n) unclipped
-        delta = torch.minimum(torch.maximum(c, low), high) - c
-        return (flat + delta @ self.read_w[:, self.first_slots].T).view_as(x)
+        c = F.linear(flat, self.comp_enc_w, self.comp_enc_b)  # (B, n) unclipped
+        delta = torch.minimum(torch.maximum(c, bounds[0]), bounds[1]) - c
+        return (flat + delta @ self.comp_read).view_as(x)
 
     def read(self, values: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
         """(B, K, d) cell midpoints, (B or 1, K) bool (None: all) -> (B, H, D) the linear decode."""
