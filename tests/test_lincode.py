@@ -7,10 +7,13 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from catok import CATokTokenizer, get_preset
 from catok.config import CATokConfig, QuantizerConfig
 from catok.lincode import LinearCodeState, fit_linear_code
+from catok.lincode.fit import COMPAND
+from catok.lincode.grid import compand
 from catok.model import CATokModel
 
 
@@ -35,11 +38,27 @@ def _fitted(cfg, x, discrete_dims=(), margin=0.0):
     return state, CATokModel(cfg, state)
 
 
-def _linear_grid_code(x, levels, groups, stages, tail=1e-3, margin=0.0):
+def _linear_grid_code(x, levels, groups, stages, tail=1e-3, margin=0.0, compand=COMPAND):
     """The linear code by hand (numpy, float64): principal components, the ones of most variance on
-    the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail].
+    the numbers with most levels, each on a uniform grid of L^S cells over its [q_tail, q_1-tail]
+    (widened by the margin), the grid's number s companded into (-1, 1): s up to ``start``, beyond
+    it start + (1 - start) tanh((|s| - start) / scale) (None: clipped).
     ``levels``: the d levels of every latent, or (token_levels) one tuple per latent."""
     import numpy as np
+
+    def squash(s):
+        if compand is None:
+            return np.clip(s, -1, 1)
+        start, scale = compand
+        a = np.abs(s)
+        return np.where(a <= start, s, np.sign(s) * (start + (1 - start) * np.tanh((a - start) / scale)))
+
+    def unsquash(z):
+        if compand is None:
+            return z
+        start, scale = compand
+        a = np.abs(z)
+        return np.where(a <= start, z, np.sign(z) * (start + scale * np.arctanh((a - start) / (1 - start))))
 
     flat = x.reshape(len(x), -1).astype(np.float64)
     mean = flat.mean(0)
@@ -51,10 +70,10 @@ def _linear_grid_code(x, levels, groups, stages, tail=1e-3, margin=0.0):
         c = (flat - mean) @ vt[rank]
         lo, hi = np.quantile(c, tail), np.quantile(c, 1 - tail)
         lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
-        z = np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1)
+        z = squash(2 * (c - lo) / (hi - lo) - 1)
         cells = per_slot[slot] ** stages
         j = np.minimum(np.floor((z + 1) / 2 * cells), cells - 1)
-        zq = 2 * (j + 0.5) / cells - 1
+        zq = unsquash(2 * (j + 0.5) / cells - 1)
         out += np.outer(zq * (hi - lo) / 2 + (hi + lo) / 2, vt[rank])
     return out.reshape(x.shape)
 
@@ -399,7 +418,8 @@ def test_more_euler_steps_keep_the_linear_decode():
 
 def test_chunks_beyond_the_training_range_are_counted_and_warned(caplog):
     """A chunk whose principal components leave their grid (the training range plus the margin) is
-    coded clipped: encode counts it and warns; chunks inside the range raise nothing."""
+    coded on the grid's outer cells: encode counts it and warns; chunks inside the range raise
+    nothing."""
     from catok.normalize import QuantileNormalizer
 
     x = 0.5 * _smooth_chunks(n=300)
@@ -417,6 +437,53 @@ def test_chunks_beyond_the_training_range_are_counted_and_warned(caplog):
         tok.encode(tok.normalizer.unnormalize(far).numpy())
     assert tok.beyond_grid == {"chunks": 72, "beyond": 3}
     assert "3 of 8 chunks lie beyond the training range of the linear code" in caplog.text
+
+
+def test_a_chunk_beyond_the_grid_is_coded_on_outer_cells_rather_than_clipped(tmp_path):
+    """With ``compand`` (the default fit) a component beyond its grid falls on outer cells that grow
+    with the distance: chunks pushed beyond the training range read back nearer to themselves than
+    the clipped code of the same fit reads them, chunks whose components stay within the linear part
+    get the same ids from both, and a state saved without ``compand`` loads as the clipped code."""
+    from catok.lincode.grid import expand
+
+    s = torch.linspace(-3, 3, 601, dtype=torch.float64)
+    z = compand(s, *COMPAND)
+    assert (z.diff() > 0).all() and z.abs().max() < 1.0
+    torch.testing.assert_close(expand(z, *COMPAND), s)
+    assert expand(torch.tensor([-1.0, 1.0]), *COMPAND).isinf().all()
+    x = torch.from_numpy(_smooth_chunks(n=600))
+    cfg = _lincode_config()
+    q = cfg.quantizer
+    codes = {}
+    for name, comp in (("compand", COMPAND), ("clip", None)):
+        state = fit_linear_code(x, cfg.num_tokens, q.code_dim, q.codebook_size, (), 0.1, compand=comp)
+        codes[name] = CATokModel(cfg, state).eval().quantizer
+    wide, clip = codes["compand"], codes["clip"]
+    assert wide.state.compand == COMPAND and clip.state.compand is None
+    st = wide.state
+    step = (st.hi[0] - st.lo[0]).float() * st.components[0].float().view(x.shape[1:])
+    far = x[:50] + 0.6 * step  # component 0 moved by 0.6 of its range
+    with torch.no_grad():
+        s0 = F.linear(far.flatten(1).float(), wide.comp_enc_w, wide.comp_enc_b)[:, 0]
+        out = s0 > 1.2  # well beyond its grid (1 = the training range plus the margin)
+        assert out.sum() >= 15 and wide.beyond_grid(far)[out].all()
+
+        def error(code, chunks):
+            ids = code.ids(chunks)
+            return (code.read(code.values(ids), None) - chunks).flatten(1).norm(dim=1)
+
+        assert (error(wide, far[out]) < error(clip, far[out]) - 1e-3).all()
+        s_all = F.linear(x.flatten(1).float(), wide.comp_enc_w, wide.comp_enc_b).abs().amax(1)
+        inner = s_all <= COMPAND[0]
+        assert inner.sum() > 100
+        assert torch.equal(wide.ids(x[inner]), clip.ids(x[inner]))
+    clip.state.save(tmp_path)
+    assert "compand" not in json.loads((tmp_path / "lincode.json").read_text())
+    assert LinearCodeState.load(tmp_path).compand is None
+    st.save(tmp_path)
+    assert LinearCodeState.load(tmp_path).compand == COMPAND
+    with pytest.raises(ValueError, match="compand must be"):
+        dataclasses.replace(st, compand=(1.5, 0.5))
 
 
 def test_a_decoder_that_does_not_beat_the_linear_start_is_not_published(mt10, tmp_path):
@@ -482,7 +549,7 @@ def test_a_refined_code_starts_with_a_code_of_its_own_and_each_token_refines_it(
 
 def test_the_digits_of_a_refined_component_are_one_nested_grid():
     """A component coded by a coarse digit of L1 levels and a further one of L2 reads as the
-    midpoint of its cell on one grid of L1 x L2 levels; without the further digit, as the middle
+    midpoint of its cell on one grid of L1 x L2 levels (of the companded value); without the further digit, as the middle
     of its coarse cell."""
     x = torch.from_numpy(_smooth_chunks(n=600, dims=4))
     cfg = _lincode_config(num_tokens=8, numbers=3, codebook_size=256, action_dim=4)
@@ -492,7 +559,7 @@ def test_the_digits_of_a_refined_component_are_one_nested_grid():
     coarse = state.slots[j]
     l1, l2 = (state.token_levels[s // 3][s % 3] for s in (coarse, fine))
     half, mid = (state.hi[j] - state.lo[j]) / 2, (state.hi[j] + state.lo[j]) / 2
-    u = (((x.double().flatten(1) - state.mean) @ state.components[j] - mid) / half).clamp(-1, 1)
+    u = compand(((x.double().flatten(1) - state.mean) @ state.components[j] - mid) / half, *state.compand)
     with torch.no_grad():
         values = code.values(code.ids(x)).flatten(1).double()
     both = values[:, coarse] + values[:, fine] / l1

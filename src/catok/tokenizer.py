@@ -244,8 +244,10 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
 
     @torch.inference_mode()
     def beyond_grid_count(self, x: torch.Tensor) -> int | None:
-        """Normalized chunks (B, H, D) -> how many the linear code clips (a principal component
-        beyond its training range, margin included); None for the learned bottlenecks."""
+        """Normalized chunks (B, H, D) -> how many lie beyond the linear code's grid (a principal
+        component beyond its training range, margin included: coded on the grid's outer cells, which
+        grow with the distance, or clipped by a code saved without them); None for the learned
+        bottlenecks."""
         model = self._require_model()
         if not model.linear:
             return None
@@ -313,8 +315,8 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
             state: with an ``action_transform`` that has relative dims: the state (B, S) or (S,) at the
                 chunks' first step; the actions are absolute and made relative to it here.
 
-        A linear-code tokenizer counts the chunks beyond its training range, which it codes clipped,
-        in ``beyond_grid`` and logs a warning when a call has any.
+        A linear-code tokenizer counts the chunks beyond its training range, which it codes on its
+        grid's coarser outer cells, in ``beyond_grid`` and logs a warning when a call has any.
         """
         from .search import check_search
 
@@ -331,8 +333,9 @@ class CATokTokenizer(ConfigSizes, ActionTokenizer):
         if beyond:
             logger.warning(
                 "%d of %d chunks lie beyond the training range of the linear code (a principal component "
-                "outside its grid, margin included): they are coded clipped, so expect a larger error on "
-                "them; train on data that covers them (tok.beyond_grid counts them)", beyond, len(x))
+                "outside its grid, margin included): they are coded %s, so expect a larger error on "
+                "them; train on data that covers them (tok.beyond_grid counts them)", beyond, len(x),
+                "clipped" if self._require_model().quantizer.compand is None else "on the grid's coarser outer cells")
         ids = self.search_normalized(x, search, sweeps) if search else self.encode_normalized(x)
         ids = ids if batched else ids[0]
         return ids.numpy() if was_numpy else ids

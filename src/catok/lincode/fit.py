@@ -26,6 +26,10 @@ from .patterns import discrete_pattern_table
 STATE_JSON = "lincode.json"
 STATE_TENSORS = "lincode.safetensors"
 FORMAT = 1
+# (start, scale) of ``grid.compand`` for a new fit: beyond 0.9 of its grid (the training range ends
+# at 1 / (1 + 2 margin)) a component's outer cells grow with the distance, so a chunk beyond the
+# training range is coded, coarser, rather than clipped (docs/recipe.md, "A margin on the grid").
+COMPAND = (0.9, 0.5)
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +43,8 @@ class LinearCodeState:
     successive-refinement code (``coarse_tokens``), each (j, number): that number codes, on its own
     levels, where in the cell of component j's previous digit the value lies (``LinearCode``).
     ``patterns``: (C, H, len(discrete_dims)).
+    ``compand``: (start, scale) of ``grid.compand``, which codes a component beyond its grid on
+    outer cells that grow with the distance; None (states saved before it): clipped to the grid.
     """
 
     token_levels: tuple[tuple[int, ...], ...]
@@ -51,8 +57,13 @@ class LinearCodeState:
     patterns: torch.Tensor | None = None  # (C, H, n_discrete)
     info: dict = field(default_factory=dict, compare=False)
     refine: tuple[tuple[int, int], ...] = ()
+    compand: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.compand is not None and not (len(self.compand) == 2 and 0.0 < self.compand[0] < 1.0
+                                             and self.compand[1] > 0.0):
+            raise ValueError(f"linear code state: compand must be (start in (0, 1), scale > 0), got "
+                             f"{self.compand!r}")
         n = self.components.shape[0]
         if not (len(self.slots) == n == self.lo.shape[0] == self.hi.shape[0]):
             raise ValueError(f"linear code state: {n} components but {len(self.slots)} slots and "
@@ -80,6 +91,8 @@ class LinearCodeState:
                 "discrete_dims": list(self.discrete_dims), "slots": list(self.slots), "info": self.info}
         if self.refine:
             meta["refine"] = [list(r) for r in self.refine]
+        if self.compand is not None:
+            meta["compand"] = list(self.compand)
         (folder / STATE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         tensors = {"mean": self.mean, "components": self.components, "lo": self.lo, "hi": self.hi}
         if self.patterns is not None:
@@ -99,7 +112,8 @@ class LinearCodeState:
         t = load_file(str(folder / STATE_TENSORS))
         return cls(tuple(tuple(r) for r in meta["token_levels"]), tuple(meta["discrete_dims"]),
                    tuple(meta["slots"]), t["mean"], t["components"], t["lo"], t["hi"], t.get("patterns"),
-                   meta.get("info", {}), tuple(tuple(r) for r in meta.get("refine", ())))
+                   meta.get("info", {}), tuple(tuple(r) for r in meta.get("refine", ())),
+                   tuple(meta["compand"]) if meta.get("compand") is not None else None)
 
 
 def pattern_row(codebook_size: int, numbers: int) -> tuple[int, ...]:
@@ -116,6 +130,7 @@ def fit_linear_code(
     margin: float = 0.0,
     tail: float = 1e-3,
     coarse_tokens: int = 0,
+    compand: tuple[float, float] | None = COMPAND,
 ) -> LinearCodeState:
     """The linear code of (N, H, D) normalized training chunks in ``num_tokens`` tokens of
     ``numbers`` numbers and ``codebook_size`` ids each.
@@ -132,6 +147,8 @@ def fit_linear_code(
     (``allocate_refined``): its first ``coarse_tokens`` tokens (the pattern token among them) are
     a code of that many tokens, and the others add digits to it, so that a prefix of that length
     decodes as well as a code of its own length.
+
+    ``compand``: see ``LinearCodeState``; None clips each component to its grid.
     """
     if chunks.ndim != 3 or len(chunks) < 2:
         raise ValueError(f"fit_linear_code expects normalized chunks (N >= 2, H, D), got shape "
@@ -155,7 +172,7 @@ def fit_linear_code(
         raise ValueError(f"coarse_tokens must be an int >= 0 (0: no refinement), got {coarse_tokens!r}")
     if len(head or ()) < coarse_tokens < num_tokens:
         return _fit_refined(chunks, num_tokens - len(head or ()), coarse_tokens - len(head or ()), numbers,
-                            codebook_size, dims, head, patterns, info, margin, tail)
+                            codebook_size, dims, head, patterns, info, margin, tail, compand)
     levels = (head or ()) + levels_for_chunks(chunks, num_tokens - len(head or ()), numbers, codebook_size,
                                               tail=tail, margin=margin)
     per_number = [n for i, row in enumerate(levels) for n in row if not (dims and i == 0)]
@@ -168,11 +185,11 @@ def fit_linear_code(
     info["components"] = len(comps)
     info["explained_variance"] = float(coef.var(0).sum() / (x - mean).var(0).sum().clamp(min=1e-12))
     info["bits_per_token"] = [round(math.log2(math.prod(r))) for r in levels]
-    return LinearCodeState(levels, dims, tuple(slots), mean, comps, lo, hi, patterns, info)
+    return LinearCodeState(levels, dims, tuple(slots), mean, comps, lo, hi, patterns, info, compand=compand)
 
 
 def _fit_refined(chunks, num_tokens, coarse_tokens, numbers, codebook_size, dims, head, patterns, info,
-                 margin, tail) -> LinearCodeState:
+                 margin, tail, compand) -> LinearCodeState:
     """``fit_linear_code`` with refinement, for the tokens after the pattern token (if any)."""
     mean, comps, coef, lo, hi = principal_components(chunks, chunks.shape[1] * chunks.shape[2], tail, margin)
     plan = allocate_refined(coef.numpy(), lo.numpy(), hi.numpy(), num_tokens, coarse_tokens, numbers,
@@ -198,4 +215,4 @@ def _fit_refined(chunks, num_tokens, coarse_tokens, numbers, codebook_size, dims
     info["coarse_tokens"] = coarse_tokens + len(head or ())
     slots = tuple(first[j] for j in range(len(used)))
     return LinearCodeState(tuple(levels), dims, slots, mean, comps[pick], lo[pick], hi[pick], patterns, info,
-                           tuple(refine))
+                           tuple(refine), compand)

@@ -40,3 +40,20 @@ def grid_ids(z: torch.Tensor, levels: torch.Tensor, place: torch.Tensor) -> torc
     scaled = ((z.double() + 1) / 2).clamp(0.0, 1.0) * lv
     j = torch.minimum(scaled.floor(), lv - 1)
     return (j.long() * place.long()).sum(-1)
+
+
+def compand(s: torch.Tensor, start: float, scale: float) -> torch.Tensor:
+    """A component's value s (in the units of its first number: the grid spans [-1, 1]) -> the
+    number its digits code, in (-1, 1): s itself where |s| <= ``start``, beyond it
+    start + (1 - start) tanh((|s| - start) / scale) with s's sign, so that a value beyond the grid
+    falls on the outer cells, which grow with the distance, instead of being clipped."""
+    a = s.abs()
+    tail = start + (1 - start) * torch.tanh((a - start).clamp(min=0) / scale)
+    return torch.where(a <= start, s, torch.copysign(tail, s))
+
+
+def expand(z: torch.Tensor, start: float, scale: float) -> torch.Tensor:
+    """The inverse of ``compand``: a number in [-1, 1] -> the component's value (+-inf at +-1)."""
+    a = z.abs()
+    tail = start + scale * torch.atanh(((a - start) / (1 - start)).clamp(0.0, 1.0))
+    return torch.where(a <= start, z, torch.copysign(tail, z))

@@ -5,14 +5,17 @@ grid cell (``catok.lincode.grid``) of the chunk's principal components, fitted o
 chunks (``fit_linear_code``). Every fitted layer is a buffer built from the fitted state:
 
 - the encoding map, chunk -> numbers: number ``slots[j]`` reads component j as
-  2 (c_j - lo_j) / (hi_j - lo_j) - 1, clipped to [-1, 1];
+  s = 2 (c_j - lo_j) / (hi_j - lo_j) - 1, companded into (-1, 1) (``grid.compand``: s itself up
+  to 0.9, beyond it outer cells that grow with the distance; a state fitted without it clips to
+  [-1, 1]);
 - a successive-refinement code (``LinearCodeState.refine``): a further digit of component j reads
   where in the cell of j's previous digit (L levels) the value lies, as a number in [-1, 1] of
   its own: r' = L (r - midpoint of r's cell); in the read it weighs 1 / L of the previous digit,
   so the digits together are one grid with the product of their levels, and a prefix without the
   further digits reads the coarse cell's middle;
 - the read, numbers -> chunk: mean + sum_j component_j (half_j v_j + mid_j), the linear decode the
-  flow network's output is added to (x-prediction). A token left out of a prefix reads as the
+  flow network's output is added to (x-prediction), each component's value expanded back from its
+  digits (``grid.expand``) where the code is companded. A token left out of a prefix reads as the
   middle of its grid (v = 0); a token that conditional annealing masks at flow time t reads the
   numbers of the current estimate of the chunk instead (``CATokModel.fixed_read``);
 - with discrete dims, token 0 is the index of the nearest pattern of those dims in the pattern
@@ -32,7 +35,7 @@ from torch import nn
 
 from ..quantizer import VQOutput, _track_usage
 from .fit import LinearCodeState
-from .grid import grid_ids, value_tables
+from .grid import compand, expand, grid_ids, value_tables
 
 
 class LinearCode(nn.Module):
@@ -55,6 +58,7 @@ class LinearCode(nn.Module):
             raise ValueError(f"the linear code was fitted on chunks of {state.mean.shape[0]} numbers, the "
                              f"config has H x D = {hd}")
         self.state = state
+        self.compand = state.compand
         self.num_tokens, self.per_token = k, d
         self.chunk_shape = (config.horizon, config.action_dim)
         self.proj_out = nn.Linear(d, config.width)  # phi
@@ -128,7 +132,7 @@ class LinearCode(nn.Module):
 
     def numbers(self, x1: torch.Tensor) -> torch.Tensor:
         """(B, H, D) -> (B, K, d) the numbers the ids are the grid cells of, in [-1, 1]."""
-        z = self._refined(F.linear(x1.flatten(1), self.enc_w, self.enc_b).clamp(-1.0, 1.0))
+        z = self._refined(self._squash(F.linear(x1.flatten(1), self.enc_w, self.enc_b)))
         z = z.view(-1, self.num_tokens, self.per_token)
         if not self.state.discrete_dims:
             return z
@@ -136,6 +140,15 @@ class LinearCode(nn.Module):
         pid = self.pattern_ids(x1).to(z.dtype)
         first[:, 0, 0] = 2 * (pid + 0.5) / self.codebook_size - 1  # the midpoint of the pattern's cell
         return torch.cat([first, z[:, 1:]], dim=1)
+
+    def _squash(self, s: torch.Tensor) -> torch.Tensor:
+        """The encoding map's values -> numbers in [-1, 1]: companded, or clipped (no ``compand``)."""
+        return s.clamp(-1.0, 1.0) if self.compand is None else compand(s, *self.compand)
+
+    def _expand(self, z: torch.Tensor) -> torch.Tensor:
+        """Components' numbers -> their values (``grid.expand``), finite (+-1 reads as the value
+        whose number is 1 - 1e-6); the identity without ``compand``."""
+        return z if self.compand is None else expand(z.clamp(-1 + 1e-6, 1 - 1e-6), *self.compand)
 
     def _refined(self, z: torch.Tensor) -> torch.Tensor:
         """(B, K*d) numbers with the first digits set -> with every further digit set: the place
@@ -186,14 +199,15 @@ class LinearCode(nn.Module):
         return table[self.token_book, indices]
 
     def linear_numbers(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) -> (B, K, d) the encoding map's numbers, clipped to [-1, 1] and not rounded to
-        the grid (the pattern token's are 0: its read is zero)."""
-        z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
-        return z.view(-1, self.num_tokens, self.per_token).clamp(-1.0, 1.0)
+        """(B, H, D) -> (B, K, d) the encoding map's numbers, companded or clipped into [-1, 1] and
+        not rounded to the grid (the pattern token's are 0: its read is zero)."""
+        z = self._squash(F.linear(x.flatten(1), self.enc_w, self.enc_b))
+        return z.view(-1, self.num_tokens, self.per_token)
 
     def beyond_grid(self, x: torch.Tensor) -> torch.Tensor:
         """(B, H, D) -> (B,) bool: the chunks with a number outside its grid (a principal component
-        beyond its training range and the margin), which the code clips."""
+        beyond its training range and the margin), which the code puts on its outer cells (or
+        clips, without ``compand``)."""
         z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
         return (z.abs() > 1.0 + 1e-6).any(dim=1)
 
@@ -222,7 +236,10 @@ class LinearCode(nn.Module):
         eps = 1e-6
         low = torch.where(centre - half <= -1.0 + eps, -torch.inf, centre - half)
         high = torch.where(centre + half >= 1.0 - eps, torch.inf, centre + half)
-        return low, high
+        if self.compand is None:
+            return low, high
+        return (torch.where(low.isinf(), low, self._expand(low)),
+                torch.where(high.isinf(), high, self._expand(high)))
 
     def project(self, x: torch.Tensor, bounds: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         """Decoded (B, H, D) -> the nearest chunk whose principal components lie within ``bounds``
@@ -239,7 +256,10 @@ class LinearCode(nn.Module):
         """(B, K, d) cell midpoints, (B or 1, K) bool (None: all) -> (B, H, D) the linear decode."""
         if active is not None:
             values = values * active[..., None].to(values.dtype)
-        out = F.linear(values.flatten(1), self.read_w, self.read_b)  # (B, H*D)
+        if self.compand is None:
+            out = F.linear(values.flatten(1), self.read_w, self.read_b)  # (B, H*D)
+        else:  # each component's value expanded from its digits' number
+            out = torch.addmm(self.read_b, self._expand(values.flatten(1) @ self.comp_sum), self.comp_read)
         return out.view(values.shape[0], *self.chunk_shape)
 
     def write_patterns(
