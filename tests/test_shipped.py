@@ -12,7 +12,7 @@ from catok.data.episodes import ChunkDataset
 from catok.pretrained import resolve, shipped_names
 from catok.processor import CATokProcessor
 
-SHIPPED = {"metaworld-mt10": 35, "metaworld-mt10-k8": 8, "metaworld-mt10-2h": 16, "metaworld-mt10-k8-2h": 8}
+SHIPPED = {"metaworld-mt10": 36, "metaworld-mt10-k8": 8, "metaworld-mt10-2h": 16, "metaworld-mt10-k8-2h": 8}
 
 
 def test_every_tokenizer_ships():
