@@ -383,8 +383,9 @@ class TrainConfig(OptimConfig):
     discrete_levels: int = 0
     # quantizer.kind "linear" only: each principal component's grid spans its training range
     # widened by this fraction of the range on each side, so that held-out chunks a little beyond
-    # the training chunks are not clipped (docs/recipe.md, "A margin on the grid"); 0 is the
-    # training range itself. The discrete dims (``discrete_levels``) get the pattern token.
+    # the training chunks stay on its fine cells (farther out, a new fit's outer cells grow,
+    # ``catok.lincode.grid.compand``; docs/recipe.md, "A margin on the grid"); 0 is the training
+    # range itself. The discrete dims (``discrete_levels``) get the pattern token.
     linear_code_margin: float = 0.0
 
     def __post_init__(self) -> None:
