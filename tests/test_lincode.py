@@ -482,8 +482,9 @@ def test_a_chunk_beyond_the_grid_is_coded_on_outer_cells_rather_than_clipped(tmp
     assert LinearCodeState.load(tmp_path).compand is None
     st.save(tmp_path)
     assert LinearCodeState.load(tmp_path).compand == COMPAND
-    with pytest.raises(ValueError, match="compand must be"):
-        dataclasses.replace(st, compand=(1.5, 0.5))
+    for bad in ((1.5, 0.5), (0.9, "wide"), (0.9,)):
+        with pytest.raises(ValueError, match="compand must be"):
+            dataclasses.replace(st, compand=bad)
 
 
 def test_a_decoder_that_does_not_beat_the_linear_start_is_not_published(mt10, tmp_path):

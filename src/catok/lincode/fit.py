@@ -60,8 +60,9 @@ class LinearCodeState:
     compand: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
-        if self.compand is not None and not (len(self.compand) == 2 and 0.0 < self.compand[0] < 1.0
-                                             and self.compand[1] > 0.0):
+        c = self.compand
+        if c is not None and not (len(c) == 2 and all(isinstance(v, int | float) and not isinstance(v, bool)
+                                                      for v in c) and 0.0 < c[0] < 1.0 and c[1] > 0.0):
             raise ValueError(f"linear code state: compand must be (start in (0, 1), scale > 0), got "
                              f"{self.compand!r}")
         n = self.components.shape[0]

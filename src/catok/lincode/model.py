@@ -208,8 +208,8 @@ class LinearCode(nn.Module):
         """(B, H, D) -> (B,) bool: the chunks with a number outside its grid (a principal component
         beyond its training range and the margin), which the code puts on its outer cells (or
         clips, without ``compand``)."""
-        z = F.linear(x.flatten(1), self.enc_w, self.enc_b)
-        return (z.abs() > 1.0 + 1e-6).any(dim=1)
+        c = F.linear(x.flatten(1), self.comp_enc_w, self.comp_enc_b)  # (B, n): the other numbers read 0
+        return (c.abs() > 1.0 + 1e-6).any(dim=1)
 
     def cell_bounds(self, indices: torch.Tensor, keep: torch.Tensor | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
