@@ -58,7 +58,7 @@ def _linear_grid_code(x, levels, groups, stages, tail=1e-3, margin=0.0, compand=
             return z
         start, scale = compand
         a = np.abs(z)
-        return np.where(a <= start, z, np.sign(z) * (start + scale * np.arctanh((a - start) / (1 - start))))
+        return np.where(a <= start, z, np.sign(z) * (start + scale * np.arctanh(np.clip((a - start) / (1 - start), 0, 1 - 1e-12))))
 
     flat = x.reshape(len(x), -1).astype(np.float64)
     mean = flat.mean(0)
